@@ -1,0 +1,39 @@
+"""The one `egoallo` command: each subcommand lives in its own module under `egoallo_ros.cli`.
+
+A subcommand module exposes `register(subparsers)`, which adds its parser and sets `func`
+(a callable taking the parsed `argparse.Namespace` and returning an exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: Modules that contribute subcommands, imported lazily so `egoallo --help` stays fast.
+SUBCOMMAND_MODULES: tuple[str, ...] = (
+    "egoallo_ros.cli.body",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(prog="egoallo", description=__doc__.splitlines()[0])
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `egoallo` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"egoallo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

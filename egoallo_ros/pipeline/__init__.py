@@ -1,0 +1,1 @@
+"""egoallo_ros.pipeline."""
