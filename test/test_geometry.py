@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
+import torch
 
 from egoallo_ros import geometry as g
-
 
 
 @pytest.fixture(autouse=True)

@@ -1,0 +1,41 @@
+# The project's two commands: `make demo` and `make test`. Both build .venv first if needed
+# (idempotent: a second run only checks a stamp). Everything else here is a helper target.
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+# The stamp changes whenever the inputs of the environment change.
+STAMP := $(VENV)/.stamp-$(shell cat requirements.txt tools/gen_tf2_msgs.py setup.py | sha1sum | cut -c1-12)
+ROS_ENV := . tools/ros_env.sh
+OUT ?= out/demo
+
+.PHONY: demo test venv clean-venv bench
+
+venv: $(STAMP)
+
+$(STAMP):
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt
+	@# projectaria-tools' wheel pins old numpy/pandas; its readers need only what is installed.
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps projectaria-tools==2.3.0
+	$(PY) tools/gen_tf2_msgs.py $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@rm -f $(VENV)/.stamp-*
+	@touch $@
+
+# pytest exits 5 when it collected nothing: that is a failure, not a pass.
+test: venv
+	rc=0; $(ROS_ENV) && $(PY) -m pytest -q -p no:cacheprovider test || rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
+
+demo: venv
+	$(ROS_ENV) && $(VENV)/bin/egoallo body-info
+	$(ROS_ENV) && $(VENV)/bin/egoallo body-render --out $(OUT)/body_shapes.png
+	@echo "demo outputs in $(OUT)/"
+
+bench: venv
+	$(ROS_ENV) && $(VENV)/bin/egoallo bench --json $(OUT)/bench.json
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,88 @@
+"""The training loss: per-term masked MSE on x̂₀, weighted to emulate ε-prediction."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from egoallo_ros.diffusion.schedule import NoiseSchedule
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.model.state import DenoiseState
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Term weights of the reference loss."""
+
+    betas: float = 0.1
+    body_rotmats: float = 1.0
+    contacts: float = 0.1
+    hand_rotmats: float = 0.01
+    #: Lower bound on the hand term's denominator (guards tiny batches and mixed precision).
+    hand_min_frames: int = 256
+
+
+@dataclass(frozen=True)
+class TrainingBatch:
+    """A batch of ground-truth windows.
+
+    Shapes: `x_0` the packed state (B, T, 496); `T_world_cpf`, `T_cpf_tm1_cpf_t` (B, T, 7) with
+    the floor at z = 0; `mask` (B, T) bool.
+    """
+
+    x_0: Tensor
+    T_world_cpf: Tensor
+    T_cpf_tm1_cpf_t: Tensor
+    mask: Tensor
+
+
+def noise_level_weights(schedule: NoiseSchedule) -> Tensor:
+    """Weights w_t = 0.99·w̃_t/w̃_1 + 0.01, w̃_t = ᾱ_t/(1−ᾱ_t): (max_t + 1,) float32."""
+    ab = schedule.alpha_bar
+    w = ab / (1 - ab).clamp_min(1e-30)
+    return (0.99 * w / w[1] + 0.01).float()
+
+
+def diffusion_loss(model: EgoDenoiser, schedule: NoiseSchedule, batch: TrainingBatch,
+                   config: LossConfig = LossConfig(),
+                   generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+    """Total loss and its weighted terms for one batch (t ~ U{1..max_t} per sample)."""
+    x_0, mask = batch.x_0, batch.mask
+    B, T, _ = x_0.shape
+    device = x_0.device
+    t = torch.randint(1, schedule.max_t + 1, (B,), device=device, generator=generator)
+    alpha_bar = schedule.alpha_bar.to(device=device, dtype=torch.float32)[t]
+    eps = torch.randn(x_0.shape, device=device, generator=generator, dtype=x_0.dtype)
+    x_t = alpha_bar.sqrt()[:, None, None] * x_0 + (1 - alpha_bar).sqrt()[:, None, None] * eps
+    x_0_hat = model(x_t, t, batch.T_world_cpf, batch.T_cpf_tm1_cpf_t, mask=mask)
+
+    w_t = noise_level_weights(schedule).to(device)[t]
+    pred = DenoiseState.unpack(x_0_hat, model.config.include_hands)
+    gt = DenoiseState.unpack(x_0, model.config.include_hands)
+    maskf = mask.to(x_0.dtype)
+
+    def masked(err: Tensor, frame_mask: Tensor, denom: Tensor) -> Tensor:
+        # err (B, T, d) → Σ_b w_b Σ_t m_bt mean_d(err) / denom
+        return (w_t * (frame_mask * err.mean(-1)).sum(-1)).sum() / denom
+
+    denom = maskf.sum().clamp_min(1.0)
+    beta_coeffs = 1.0 / torch.arange(1, 17, device=device, dtype=x_0.dtype)
+    terms = {
+        "betas": masked((pred.betas - gt.betas) ** 2 * beta_coeffs, maskf, denom),
+        "body_rotmats": masked((pred.body_rotmats - gt.body_rotmats).flatten(-3) ** 2,
+                               maskf, denom),
+        "contacts": masked((pred.contacts - gt.contacts) ** 2, maskf, denom),
+    }
+    if pred.hand_rotmats is not None and gt.hand_rotmats is not None:
+        # Only sequences whose hands move: static (unknown) hands teach nothing.
+        hands = gt.hand_rotmats.flatten(-3)
+        moving = ((maskf[..., None] * (hands - hands[:, :1]).abs()).sum((1, 2)) > 1e-5)
+        hand_mask = maskf * moving[:, None].to(maskf.dtype)
+        hand_denom = hand_mask.sum().clamp_min(float(config.hand_min_frames))
+        terms["hand_rotmats"] = masked(
+            (pred.hand_rotmats.flatten(-3) - hands) ** 2, hand_mask, hand_denom)
+    weighted = {k: getattr(config, k) * v for k, v in terms.items()}
+    total = torch.stack(list(weighted.values())).sum()
+    return total, weighted

@@ -1,0 +1,240 @@
+"""Training the motion prior: AdamW, warm-up then constant LR, grad clipping, resumable.
+
+CPU by default; CUDA with bf16 autocast when a GPU is present; data parallel under `torchrun`
+(each process draws its own windows; gradients are averaged by DDP). Checkpoints are written in
+the official layout, and the optimizer state in a safetensors file beside them (no pickles),
+so a run stopped at any time resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+import csv
+from dataclasses import asdict, dataclass
+import json
+import math
+import os
+from pathlib import Path
+import time
+
+import numpy as np
+from safetensors.torch import load_file, save_file
+import torch
+from tqdm import tqdm
+
+from egoallo_ros.diffusion.loss import diffusion_loss, TrainingBatch
+from egoallo_ros.diffusion.schedule import NoiseSchedule
+from egoallo_ros.geometry import quat_to_matrix
+from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
+from egoallo_ros.model.config import DenoiserConfig, NAMED_CONFIGS
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.model.state import DenoiseState
+
+OPTIMIZER_FILE = "optimizer.safetensors"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings (reference: lr 1e-4, wd 1e-4, warm-up 1000, batch 256, clip 1)."""
+
+    batch_size: int = 32
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 1000
+    max_grad_norm: float = 1.0
+    subseq_len: int = 128
+    max_steps: int = 1_000_000
+    max_minutes: float = math.inf
+    checkpoint_every: int = 500
+    log_every: int = 10
+    val_every: int = 500
+    val_windows: int = 64
+    seed: int = 0
+
+
+def windows_to_batch(windows: Sequence[dict[str, np.ndarray]],
+                     device: torch.device | str = "cpu") -> TrainingBatch:
+    """Stack training-set windows (see `egoallo_ros.motion.dataset`) into a TrainingBatch."""
+    def stack(key: str) -> torch.Tensor:
+        return torch.from_numpy(np.stack([w[key] for w in windows])).to(device)
+
+    body_quats = stack("body_quats").float()           # (B, T, 21, 4)
+    hand_quats = stack("hand_quats").float()           # (B, T, 30, 4)
+    B, T = body_quats.shape[:2]
+    betas = stack("betas").float().reshape(B, 1, 16).expand(B, T, 16)
+    state = DenoiseState(
+        betas=betas,
+        body_rotmats=quat_to_matrix(body_quats),
+        contacts=stack("contacts").float(),
+        hand_rotmats=quat_to_matrix(hand_quats),
+    )
+    return TrainingBatch(
+        x_0=state.pack(),
+        T_world_cpf=stack("T_world_cpf").float(),
+        T_cpf_tm1_cpf_t=stack("T_cpf_tm1_cpf_t").float(),
+        mask=stack("mask").bool(),
+    )
+
+
+def lr_at(step: int, config: TrainConfig) -> float:
+    """Linear warm-up, then constant."""
+    return config.learning_rate * min(1.0, (step + 1) / max(config.warmup_steps, 1))
+
+
+def save_optimizer(path: Path, optimizer: torch.optim.AdamW, model: torch.nn.Module,
+                   step: int) -> None:
+    """AdamW moments by parameter name, plus the step, in safetensors."""
+    names = {id(p): n for n, p in model.named_parameters()}
+    tensors: dict[str, torch.Tensor] = {}
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            st = optimizer.state.get(p)
+            if not st:
+                continue
+            n = names[id(p)]
+            tensors[f"exp_avg/{n}"] = st["exp_avg"].detach().cpu().contiguous()
+            tensors[f"exp_avg_sq/{n}"] = st["exp_avg_sq"].detach().cpu().contiguous()
+            tensors[f"step/{n}"] = torch.as_tensor(st["step"], dtype=torch.float32).reshape(1)
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata={"step": str(step)})
+    tmp.replace(path)
+
+
+def load_optimizer(path: Path, optimizer: torch.optim.AdamW, model: torch.nn.Module) -> None:
+    """Restore what `save_optimizer` wrote."""
+    tensors = load_file(str(path))
+    params = dict(model.named_parameters())
+    for n, p in params.items():
+        if f"exp_avg/{n}" not in tensors:
+            continue
+        optimizer.state[p] = {
+            "exp_avg": tensors[f"exp_avg/{n}"].to(p.device),
+            "exp_avg_sq": tensors[f"exp_avg_sq/{n}"].to(p.device),
+            "step": tensors[f"step/{n}"].reshape(()),
+        }
+
+
+@torch.no_grad()
+def validation_loss(model: EgoDenoiser, schedule: NoiseSchedule,
+                    batches: Sequence[TrainingBatch], seed: int) -> float:
+    """Mean loss over fixed validation batches with fixed t and noise (comparable across runs)."""
+    was_training = model.training
+    model.eval()
+    gen = torch.Generator(device=batches[0].x_0.device).manual_seed(seed)
+    total = 0.0
+    for batch in batches:
+        loss, _ = diffusion_loss(model, schedule, batch, generator=gen)
+        total += float(loss)
+    model.train(was_training)
+    return total / len(batches)
+
+
+def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConfig | str = "small",
+          config: TrainConfig = TrainConfig(), device: str = "auto", resume: bool = True) -> Path:
+    """Train (or resume) a denoiser on a prepared training set; returns the experiment dir."""
+    from egoallo_ros.motion.dataset import TrainingSet
+
+    ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank = int(os.environ.get("RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if ddp:
+        torch.distributed.init_process_group("nccl" if device == "cuda" else "gloo")
+        if device == "cuda":
+            local = int(os.environ.get("LOCAL_RANK", "0"))
+            torch.cuda.set_device(local)
+            device = f"cuda:{local}"
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if isinstance(model_config, str):
+        model_config = NAMED_CONFIGS[model_config]
+
+    torch.manual_seed(config.seed + rank)
+    model = EgoDenoiser(model_config).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
+                                  weight_decay=config.weight_decay)
+    step = 0
+    if resume and any(out_dir.glob("checkpoints_*")):
+        ckpt = resolve_checkpoint_dir(out_dir)
+        loaded = load_denoiser(ckpt, device)
+        if loaded.config != model_config:
+            raise ValueError(f"{out_dir} holds a different model config; use a new --out")
+        model.load_state_dict(loaded.state_dict())
+        if (ckpt / OPTIMIZER_FILE).is_file():
+            load_optimizer(ckpt / OPTIMIZER_FILE, optimizer, model)
+        step = int(ckpt.name.split("_")[-1])
+    net: torch.nn.Module = model
+    if ddp:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+
+    train_set = TrainingSet(data_path, split="train")
+    val_set = TrainingSet(data_path, split="val")
+    rng = np.random.default_rng(config.seed * 1000 + rank + step)
+    val_rng = np.random.default_rng(12345)
+    val_batches = [
+        windows_to_batch([val_set.sample_window(val_rng, config.subseq_len)
+                          for _ in range(min(config.batch_size, config.val_windows))], device)
+        for _ in range(max(1, config.val_windows // config.batch_size))
+    ]
+    schedule = NoiseSchedule.cosine(model_config.max_t)
+    use_bf16 = str(device).startswith("cuda")
+    log_path = out_dir / "trainlog.csv"
+    new_log = not log_path.exists()
+    log_file = open(log_path, "a", newline="")
+    writer = csv.writer(log_file)
+    if new_log and rank == 0:
+        writer.writerow(["step", "loss", "betas", "body_rotmats", "contacts", "hand_rotmats",
+                         "lr", "val_loss", "elapsed_s"])
+        (out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2,
+                                                              default=str))
+    start = time.time()
+    bar = tqdm(total=config.max_steps, initial=step, disable=rank != 0, desc="train")
+    model.train()
+    try:
+        while step < config.max_steps and (time.time() - start) / 60 < config.max_minutes:
+            windows = [train_set.sample_window(rng, config.subseq_len)
+                       for _ in range(config.batch_size)]
+            batch = windows_to_batch(windows, device)
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step, config)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+                loss, terms = diffusion_loss(net, schedule, batch)  # type: ignore[arg-type]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
+            optimizer.step()
+            step += 1
+            bar.update(1)
+            val = ""
+            if rank == 0 and step % config.val_every == 0:
+                val = f"{validation_loss(model, schedule, val_batches, config.seed):.6f}"
+            if rank == 0 and (step % config.log_every == 0 or val):
+                writer.writerow([step, f"{float(loss):.6f}"]
+                                + [f"{float(terms.get(k, torch.nan)):.6f}" for k in
+                                   ("betas", "body_rotmats", "contacts", "hand_rotmats")]
+                                + [f"{lr_at(step, config):.3g}", val,
+                                   f"{time.time() - start:.1f}"])
+                log_file.flush()
+                bar.set_postfix(loss=f"{float(loss):.4f}")
+            if rank == 0 and step % config.checkpoint_every == 0:
+                _checkpoint(out_dir, step, model, optimizer)
+    finally:
+        if rank == 0:
+            _checkpoint(out_dir, step, model, optimizer)
+        log_file.close()
+        bar.close()
+        if ddp:
+            torch.distributed.destroy_process_group()
+    return out_dir
+
+
+def _checkpoint(out_dir: Path, step: int, model: EgoDenoiser,
+                optimizer: torch.optim.AdamW) -> None:
+    ckpt = save_checkpoint(out_dir, step, model)
+    save_optimizer(ckpt / OPTIMIZER_FILE, optimizer, model, step)
+    # Keep the newest three checkpoints; older ones only cost disk.
+    older = sorted((int(p.name.split("_")[-1]), p) for p in out_dir.glob("checkpoints_*"))
+    for _, p in older[:-3]:
+        for f in p.iterdir():
+            f.unlink()
+        p.rmdir()

@@ -1,0 +1,19 @@
+"""ament's pep257 docstring check over the package, as `ros2 pkg create` sets it up."""
+
+from pathlib import Path
+
+from ament_pep257.main import main
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Noun-phrase summaries ("Unit quaternions (..., 4) from …") read better for math helpers.
+EXTRA_IGNORES = ["D401", "D403"]
+
+
+@pytest.mark.linter
+@pytest.mark.pep257
+def test_pep257() -> None:
+    paths = [str(ROOT / p) for p in ("egoallo_ros", "test", "bench", "tools", "launch", "setup.py")
+             if (ROOT / p).exists()]
+    rc = main(argv=["--add-ignore", *EXTRA_IGNORES, "--", *paths])
+    assert rc == 0, "Found code style errors / warnings"
