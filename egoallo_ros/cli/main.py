@@ -13,6 +13,8 @@ import sys
 #: Modules that contribute subcommands, imported lazily so `egoallo --help` stays fast.
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.body",
+    "egoallo_ros.cli.data",
+    "egoallo_ros.cli.model",
 )
 
 

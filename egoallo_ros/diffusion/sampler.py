@@ -111,8 +111,8 @@ def sample(
         Ts_world_cpf: (N+1, 7) world CPF poses, unshifted.
         floor_z: floor height; subtracted from z for the network's conditioning only.
         x_0_prefix: (S, P, D) packed states already published for the first P frames (streaming):
-            at every step x̂₀ on those frames is blended towards them, fully at frame 0 and
-            fading out across P, so the new window joins the old one without a jump.
+            at every step x̂₀ on those frames is replaced by them (inpainting), so the new frames
+            continue the published ones without a jump.
         progress: called with (step index, number of steps) after each step.
 
     Returns:
@@ -136,21 +136,17 @@ def sample(
     betas = schedule.betas.to(device)
     ts = quadratic_ts(config.steps, schedule.max_t)
 
-    prefix_w: Tensor | None = None
-    if x_0_prefix is not None:
-        P = x_0_prefix.shape[1]
-        if P > N:
-            raise ValueError(f"prefix of {P} frames is longer than the {N}-frame window")
-        prefix_w = (1.0 - torch.arange(P, device=device, dtype=dtype) / max(P, 1))[:, None]
+    if x_0_prefix is not None and x_0_prefix.shape[1] > N:
+        raise ValueError(f"prefix of {x_0_prefix.shape[1]} frames is longer than the "
+                         f"{N}-frame window")
 
     x_t = torch.randn((num_samples, N, D), generator=generator, device=device, dtype=dtype)
     state = DenoiseState.unpack(x_t, include_hands)
     for i in range(len(ts) - 1):
         t, t_next = ts[i], ts[i + 1]
         x_0_hat = denoise_windows(model, x_t, t, shifted, T_rel, config)
-        if x_0_prefix is not None and prefix_w is not None:
-            P = x_0_prefix.shape[1]
-            x_0_hat[:, :P] = prefix_w * x_0_prefix + (1 - prefix_w) * x_0_hat[:, :P]
+        if x_0_prefix is not None:
+            x_0_hat[:, :x_0_prefix.shape[1]] = x_0_prefix
         state = DenoiseState.unpack(x_0_hat, include_hands, project_rotmats=True)
         if guidance is not None and guidance_inner:
             state = guidance(state, "inner")

@@ -1,0 +1,116 @@
+"""`egoallo train`, `egoallo estimate` and `egoallo evaluate`: the motion prior's offline jobs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from egoallo_ros.model.config import NAMED_CONFIGS
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the motion-prior subcommands."""
+    p = subparsers.add_parser("train", help="train the motion prior on a prepared training set")
+    p.add_argument("--data", required=True, help="training set from `egoallo prepare-data`")
+    p.add_argument("--out", required=True, help="experiment dir (resumed if it has checkpoints)")
+    p.add_argument("--config", default="small", choices=sorted(NAMED_CONFIGS))
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup-steps", type=int, default=1000)
+    p.add_argument("--steps", type=int, default=1_000_000, help="stop at this optimizer step")
+    p.add_argument("--minutes", type=float, default=math.inf, help="stop after this long")
+    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--no-resume", action="store_true")
+    p.set_defaults(func=_train)
+
+    p = subparsers.add_parser("estimate", help="estimate bodies for a head trajectory")
+    p.add_argument("input", help="MPS closed_loop_trajectory.csv, a trajectory .npz, or a bag")
+    p.add_argument("--out", required=True, help="output .npz (official keys + joints_world)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: shipped)")
+    p.add_argument("--body-model", default=None, help="SMPL-H-layout npz (default: shipped)")
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--guidance", choices=("off", "post", "inner"), default="off")
+    p.add_argument("--samples", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--floor-z", type=float, default=None, help="override the floor height")
+    p.add_argument("--vrs", default=None, help="VRS file for T_device_cpf (MPS input)")
+    p.set_defaults(func=_estimate)
+
+    p = subparsers.add_parser("evaluate", help="score a prediction against ground truth")
+    p.add_argument("--pred", required=True, help="npz from `egoallo estimate`")
+    p.add_argument("--gt", required=True, help="npz from `egoallo cpf-from-bvh`")
+    p.add_argument("--out", default=None, help="write the JSON here too")
+    p.set_defaults(func=_evaluate)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from egoallo_ros.train import train, TrainConfig
+
+    config = TrainConfig(
+        batch_size=args.batch_size, learning_rate=args.lr, warmup_steps=args.warmup_steps,
+        max_steps=args.steps, max_minutes=args.minutes, checkpoint_every=args.checkpoint_every,
+        val_every=args.val_every, seed=args.seed,
+    )
+    out = train(args.data, args.out, args.config, config, args.device,
+                resume=not args.no_resume)
+    print(f"checkpoints in {out}")
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.diffusion.sampler import SamplerConfig
+    from egoallo_ros.io.inputs import load_trajectory
+    from egoallo_ros.pipeline.estimate import estimate, load_default_denoiser
+
+    trajectory = load_trajectory(args.input, vrs=args.vrs)
+    if args.floor_z is not None:
+        trajectory.floor_z = float(args.floor_z)
+    denoiser = load_default_denoiser(args.checkpoint)
+    body_model = BodyModel.load(args.body_model)
+    guidance = None
+    if args.guidance != "off":
+        from egoallo_ros.guidance.optimizer import make_guidance
+
+        guidance = make_guidance(body_model, trajectory)
+    result = estimate(trajectory, denoiser, body_model, args.samples,
+                      SamplerConfig(steps=args.steps), args.seed, guidance=guidance,
+                      guidance_inner=args.guidance == "inner",
+                      guidance_post=args.guidance in ("inner", "post"))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, **result.to_npz_dict(), floor_z=np.float64(trajectory.floor_z))
+    print(f"{result.Ts_world_root.shape[1]} frames × {args.samples} sample(s) → {out}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from egoallo_ros.pipeline.metrics import body_metrics
+
+    pred = np.load(args.pred)
+    gt = np.load(args.gt)
+    pred_stamps = pred["timestamps_ns"]
+    gt_index = {int(s): i for i, s in enumerate(gt["timestamps_ns"])}
+    missing = [int(s) for s in pred_stamps if int(s) not in gt_index]
+    if missing:
+        raise ValueError(f"{len(missing)} predicted frames have no ground truth "
+                         f"(first stamp {missing[0]})")
+    idx = np.array([gt_index[int(s)] for s in pred_stamps])
+    gt_joints = gt["joints_world"][idx]
+    floor_z = float(gt["floor_z"]) if "floor_z" in gt else 0.0
+    per_sample = [body_metrics(j, gt_joints, floor_z) for j in pred["joints_world"]]
+    summary = {k: float(np.mean([m[k] for m in per_sample])) for k in per_sample[0]}
+    summary["num_frames"] = int(len(idx))
+    summary["num_samples"] = len(per_sample)
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0

@@ -1,0 +1,98 @@
+"""Body metrics as the reference's evaluation defines them (§10), in numpy.
+
+"22 points" are the pelvis plus the 21 body joints of the SMPL-H order. PA-MPJPE is given twice:
+the conventional definition (prediction aligned onto ground truth) and the official variant,
+which aligns ground truth onto the prediction and then measures it against ground truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Foot joints in 52-joint indexing (ankles, then toes) and their contact heights (m).
+FOOT_JOINTS_52 = (7, 8, 10, 11)
+FOOT_HEIGHTS = (0.08, 0.08, 0.04, 0.04)
+HEAD_52 = 15
+
+
+def umeyama(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Similarity (s (...,), R (..., 3, 3), t (..., 3)) minimizing ‖s·R·X + t − Y‖ over points.
+
+    X, Y: (..., P, 3). Reflections are corrected so R is a rotation.
+    """
+    mx, my = X.mean(-2, keepdims=True), Y.mean(-2, keepdims=True)
+    Xc, Yc = X - mx, Y - my
+    var_x = (Xc ** 2).sum((-1, -2)) / X.shape[-2]
+    cov = np.swapaxes(Yc, -1, -2) @ Xc / X.shape[-2]
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.ones(D.shape)
+    S[..., 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    S[S == 0] = 1.0
+    R = U @ (S[..., :, None] * Vt)
+    s = (D * S).sum(-1) / np.maximum(var_x, 1e-12)
+    t = my[..., 0, :] - s[..., None] * (R @ mx[..., 0, :, None])[..., 0]
+    return s, R, t
+
+
+def _apply_similarity(s: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return s[..., None, None] * (X @ np.swapaxes(R, -1, -2)) + t[..., None, :]
+
+
+def mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean over frames and the 22 points of the world-frame error, in mm. Inputs (T, 52, 3)."""
+    return float(np.linalg.norm(pred[:, :22] - gt[:, :22], axis=-1).mean() * 1000.0)
+
+
+def pa_mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Conventional PA-MPJPE: per frame, align the prediction onto ground truth (mm)."""
+    P, G = pred[:, :22], gt[:, :22]
+    s, R, t = umeyama(P, G)
+    return float(np.linalg.norm(_apply_similarity(s, R, t, P) - G, axis=-1).mean() * 1000.0)
+
+
+def pa_mpjpe_official_mm(pred: np.ndarray, gt: np.ndarray) -> float:
+    """The reference's variant: ground truth aligned onto the prediction, compared to itself."""
+    P, G = pred[:, :22], gt[:, :22]
+    s, R, t = umeyama(G, P)
+    return float(np.linalg.norm(_apply_similarity(s, R, t, G) - G, axis=-1).mean() * 1000.0)
+
+
+def head_translation_error_m(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean head-joint position error (m)."""
+    return float(np.linalg.norm(pred[:, HEAD_52] - gt[:, HEAD_52], axis=-1).mean())
+
+
+def ground_contact(pred: np.ndarray, floor_z: float = 0.0) -> float:
+    """GND: 1 if any foot joint is below its contact height at any frame, else 0."""
+    z = pred[:, FOOT_JOINTS_52, 2] - floor_z
+    return float(np.any(z < np.asarray(FOOT_HEIGHTS)))
+
+
+def foot_skate(pred: np.ndarray, threshold: float = 0.04) -> float:
+    """Summed horizontal foot sliding near the ground, weighted by (2 − 2^(z/H)) (EgoEgo).
+
+    The sequence is first shifted down by its lowest point, as the reference does.
+    """
+    feet = pred[:, FOOT_JOINTS_52]
+    feet = feet - np.array([0.0, 0.0, pred[..., 2].min()])
+    z = feet[1:, :, 2]
+    disp = np.abs(feet[1:, :, :2] - feet[:-1, :, :2]).sum(-1)
+    low = z < threshold
+    weight = np.where(low, 2.0 - 2.0 ** np.clip(z / threshold, 0, 1), 0.0)
+    return float((disp * weight).sum())
+
+
+def body_metrics(pred_joints: np.ndarray, gt_joints: np.ndarray,
+                 floor_z: float = 0.0) -> dict[str, float]:
+    """All metrics for one sample: pred and gt joints (T, 52, 3) on the same frames."""
+    if pred_joints.shape != gt_joints.shape:
+        raise ValueError(f"prediction {pred_joints.shape} and ground truth {gt_joints.shape} "
+                         "cover different frames or joints")
+    return {
+        "mpjpe_mm": mpjpe_mm(pred_joints, gt_joints),
+        "pa_mpjpe_mm": pa_mpjpe_mm(pred_joints, gt_joints),
+        "pa_mpjpe_official_mm": pa_mpjpe_official_mm(pred_joints, gt_joints),
+        "t_head_m": head_translation_error_m(pred_joints, gt_joints),
+        "gnd": ground_contact(pred_joints, floor_z),
+        "foot_skate": foot_skate(pred_joints),
+    }

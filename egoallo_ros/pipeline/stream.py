@@ -1,0 +1,166 @@
+"""Streaming estimation: the offline sampler driven over a sliding buffer of 30 Hz CPF poses.
+
+Every `hop` new frames the last `window` frames are sampled again. The frames already emitted in
+that window are pinned (inpainting in the sampler), so new frames continue the published ones
+without a jump; only frames not yet emitted are returned. Nothing here knows about ROS.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.diffusion.sampler import sample, SamplerConfig
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Streaming settings: a window of 128 frames re-sampled every `hop` frames."""
+
+    window: int = 128
+    hop: int = 16
+    steps: int = 10
+    num_samples: int = 1
+    seed: int = 0
+    guidance: str = "off"
+
+    def __post_init__(self) -> None:
+        """Reject settings that cannot stream."""
+        if not 1 <= self.hop <= self.window:
+            raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
+        if self.steps < 1 or self.num_samples < 1:
+            raise ValueError("steps and num_samples must be ≥ 1")
+
+
+@dataclass(frozen=True)
+class FrameEstimate:
+    """One output frame (numpy float64), stamped with the input pose's stamp.
+
+    `local_quats (51, 4)` wxyz: 21 body, 15 left hand, 15 right hand; `Ts_world_joint (51, 7)`;
+    `joints_world (52, 3)` pelvis first; `T_world_root`, `T_world_cpf (7,)`; `betas (16,)`;
+    `contacts (21,)` raw predicted values.
+    """
+
+    timestamp_ns: int
+    T_world_cpf: np.ndarray
+    T_world_root: np.ndarray
+    local_quats: np.ndarray
+    Ts_world_joint: np.ndarray
+    joints_world: np.ndarray
+    betas: np.ndarray
+    contacts: np.ndarray
+    window_index: int
+
+
+class StreamingEstimator:
+    """A sliding buffer of CPF poses and the windowed sampler over it."""
+
+    def __init__(self, denoiser: EgoDenoiser | None = None, body_model: BodyModel | None = None,
+                 config: StreamConfig = StreamConfig()) -> None:
+        """Load the shipped defaults for whatever is not given."""
+        self.config = config
+        self._denoiser = denoiser if denoiser is not None else load_default_denoiser()
+        self._body_model = body_model if body_model is not None else BodyModel.load()
+        self._generator = torch.Generator().manual_seed(config.seed)
+        self._floor_z = 0.0
+        # window + 1 poses give window frames.
+        self._stamps: deque[int] = deque(maxlen=config.window + 1)
+        self._poses: deque[np.ndarray] = deque(maxlen=config.window + 1)
+        self._emitted: dict[int, np.ndarray] = {}  # stamp → packed x₀ (S, D) of emitted frames
+        self._new_frames = 0
+        self._window_index = 0
+
+    @property
+    def body_model(self) -> BodyModel:
+        """The body model the estimates are posed with."""
+        return self._body_model
+
+    @property
+    def buffer_fill(self) -> int:
+        """Poses in the buffer (at most window + 1)."""
+        return len(self._poses)
+
+    def set_floor_z(self, z: float) -> None:
+        """Floor height in the world frame (subtracted for conditioning only)."""
+        if not np.isfinite(z):
+            raise ValueError(f"floor height must be finite, got {z}")
+        self._floor_z = float(z)
+
+    def reset(self) -> None:
+        """Forget the buffer and what was emitted (e.g. after a tracking gap)."""
+        self._stamps.clear()
+        self._poses.clear()
+        self._emitted.clear()
+        self._new_frames = 0
+
+    def push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
+        """Append one 30 Hz CPF pose (7,) wxyz_xyz; stamps must increase."""
+        T = np.asarray(T_world_cpf, dtype=np.float64).reshape(7)
+        if not np.all(np.isfinite(T)):
+            raise ValueError("CPF pose has NaN or Inf")
+        if self._stamps and timestamp_ns <= self._stamps[-1]:
+            raise ValueError(f"stamp {timestamp_ns} does not follow {self._stamps[-1]}")
+        self._stamps.append(int(timestamp_ns))
+        self._poses.append(T)
+        if len(self._poses) >= 2:
+            self._new_frames += 1
+
+    def ready(self) -> bool:
+        """A window is due: `hop` new frames, or the first frames of a fresh buffer."""
+        if len(self._poses) < 2:
+            return False
+        if not self._emitted:
+            return self._new_frames >= min(self.config.hop, self.config.window)
+        return self._new_frames >= self.config.hop
+
+    def run_window(self) -> list[FrameEstimate]:
+        """Sample the buffer's window and return the frames not emitted before, in order."""
+        if len(self._poses) < 2:
+            return []
+        stamps = list(self._stamps)[1:]
+        Ts = torch.as_tensor(np.stack(self._poses), dtype=torch.float32)
+        prefix_rows = []
+        for s in stamps:
+            if s not in self._emitted:
+                break
+            prefix_rows.append(self._emitted[s])
+        prefix = (torch.as_tensor(np.stack(prefix_rows, axis=1), dtype=torch.float32)
+                  if prefix_rows else None)
+        cfg = SamplerConfig(steps=self.config.steps, window=self.config.window,
+                            overlap=min(32, self.config.window - 1))
+        state = sample(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
+                       self._generator, x_0_prefix=prefix)
+        first_new = len(prefix_rows)
+        new = state.apply(lambda x: x[:, first_new:])
+        with torch.inference_mode():
+            posed = pose_bodies(self._body_model, new, Ts[1 + first_new:])
+            Ts_world_root, joints = posed.T_world_root, posed.joints_world()
+            local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
+        packed = state.pack().numpy()
+        for k, s in enumerate(stamps):
+            self._emitted[s] = packed[:, k]
+        # Keep only what a future window can still pin.
+        live = set(stamps)
+        self._emitted = {s: v for s, v in self._emitted.items() if s in live}
+        self._new_frames = 0
+        self._window_index += 1
+        return [
+            FrameEstimate(
+                timestamp_ns=stamps[first_new + k],
+                T_world_cpf=Ts[1 + first_new + k].double().numpy(),
+                T_world_root=Ts_world_root[0, k].double().numpy(),
+                local_quats=local[0, k].double().numpy(),
+                Ts_world_joint=Ts_world_joint[0, k].double().numpy(),
+                joints_world=joints[0, k].double().numpy(),
+                betas=new.betas[0, k].double().numpy(),
+                contacts=new.contacts[0, k].double().numpy(),
+                window_index=self._window_index,
+            )
+            for k in range(len(stamps) - first_new)
+        ]
