@@ -6,8 +6,11 @@ from ament_pep257.main import main
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Noun-phrase summaries ("Unit quaternions (..., 4) from …") read better for math helpers.
-EXTRA_IGNORES = ["D401", "D403"]
+#: Beyond ament's defaults: noun-phrase summaries ("Unit quaternions (..., 4) from …") read
+#: better for math helpers (D401, D403); summaries may start on the first line (D213); and
+#: Google-style "Args:"/"Returns:" sections are used instead of numpy's underlined ones
+#: (D406, D407, D413, D417).
+EXTRA_IGNORES = ["D401", "D403", "D213", "D406", "D407", "D413", "D417"]
 
 
 @pytest.mark.linter
