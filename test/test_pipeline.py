@@ -1,0 +1,80 @@
+"""Offline and streaming estimation end to end on the real body model (random tiny denoiser)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.diffusion.sampler import SamplerConfig
+from egoallo_ros.geometry import quat_multiply, quat_normalize, yaw_quat
+from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.config import TINY
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.pipeline.estimate import estimate, local_quats_of
+from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+
+
+@pytest.fixture(scope="module")
+def body_model() -> BodyModel:
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def denoiser() -> EgoDenoiser:
+    torch.manual_seed(0)
+    return EgoDenoiser(TINY).eval()
+
+
+def _walk(n: int, hz: float = 30.0) -> CpfTrajectory:
+    """A head walking along +X at 1.2 m/s, 1.6 m above a floor at z = 0.3."""
+    t = np.arange(n) / hz
+    yaw = torch.as_tensor(0.2 * np.sin(t), dtype=torch.float32)
+    base = quat_normalize(torch.tensor([0.5, 0.5, 0.5, 0.5]))  # CPF +Z → world +X, +Y → +Z
+    q = quat_multiply(yaw_quat(yaw), base.expand(n, 4)).double().numpy()
+    p = np.stack((1.2 * t, 0.05 * np.sin(3 * t), 1.9 + 0.02 * np.sin(6 * t)), axis=-1)
+    stamps = (1_000_000_000 + np.round(t * 1e9)).astype(np.int64)
+    return CpfTrajectory(stamps, np.concatenate((q, p), axis=-1), floor_z=0.3)
+
+
+def _bone_lengths(joints: np.ndarray, body_model: BodyModel) -> np.ndarray:
+    parents = np.array(body_model.parent_indices) + 1  # into 52-joint indexing
+    return np.linalg.norm(joints[..., 1:, :] - joints[..., parents, :], axis=-1)
+
+
+def test_offline_estimate_aligns_cpf(body_model: BodyModel, denoiser: EgoDenoiser) -> None:
+    traj = _walk(150)
+    est = estimate(traj, denoiser, body_model, num_samples=2, sampler=SamplerConfig(steps=3))
+    out = est.to_npz_dict()
+    assert out["Ts_world_root"].shape == (2, 149, 7)
+    assert out["body_quats"].shape == (2, 149, 21, 4)
+    assert out["left_hand_quats"].shape == (2, 149, 15, 4)
+    assert out["joints_world"].shape == (2, 149, 52, 3)
+    np.testing.assert_array_equal(out["timestamps_ns"], traj.timestamps_ns[1:])
+    # The posed body's CPF is the input CPF pose (Eq. 10), with the per-frame betas.
+    shaped = body_model.with_shape(est.state.betas)
+    posed = shaped.with_pose(torch.as_tensor(est.Ts_world_root), local_quats_of(est.state))
+    cpf = posed.T_world_cpf()[..., 4:].numpy()
+    np.testing.assert_allclose(cpf, np.broadcast_to(traj.T_world_cpf[1:, 4:], cpf.shape),
+                               atol=1e-4)
+
+
+def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDenoiser) -> None:
+    traj = _walk(80)
+    stream = StreamingEstimator(denoiser, body_model, StreamConfig(window=32, hop=8, steps=2))
+    stream.set_floor_z(traj.floor_z)
+    emitted = []
+    for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
+        stream.push(int(stamp), pose)
+        if stream.ready():
+            emitted.extend(stream.run_window())
+    emitted.extend(stream.run_window())
+    stamps = [f.timestamp_ns for f in emitted]
+    assert stamps == list(traj.timestamps_ns[1:])
+    joints = np.stack([f.joints_world for f in emitted])
+    lengths = _bone_lengths(joints, body_model)
+    # Betas vary per frame, so bones may vary a little, never wildly.
+    assert np.all(np.abs(lengths - lengths.mean(0)) < 0.05)
+    with pytest.raises(ValueError, match="does not follow"):
+        stream.push(int(traj.timestamps_ns[-1]), traj.T_world_cpf[-1])
