@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 import torch
 from tqdm import tqdm
 
-from egoallo_ros.diffusion.loss import diffusion_loss, TrainingBatch
+from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, TrainingBatch
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import quat_to_matrix
 from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
@@ -50,6 +50,8 @@ class TrainConfig:
     val_every: int = 500
     val_windows: int = 64
     seed: int = 0
+    #: Train the hand outputs on finger-less mocap too (see LossConfig).
+    hands_from_static_sequences: bool = True
 
 
 def windows_to_batch(windows: Sequence[dict[str, np.ndarray]],
@@ -116,15 +118,16 @@ def load_optimizer(path: Path, optimizer: torch.optim.AdamW, model: torch.nn.Mod
 
 @torch.no_grad()
 def validation_loss(model: EgoDenoiser, schedule: NoiseSchedule,
-                    batches: Sequence[TrainingBatch], seed: int) -> float:
+                    batches: Sequence[TrainingBatch], seed: int,
+                    loss_config: LossConfig = LossConfig()) -> float:
     """Mean loss over fixed validation batches with fixed t and noise (comparable across runs)."""
     was_training = model.training
     model.eval()
     gen = torch.Generator(device=batches[0].x_0.device).manual_seed(seed)
     total = 0.0
     for batch in batches:
-        loss, _ = diffusion_loss(model, schedule, batch, generator=gen)
-        total += float(loss)
+        loss, _ = diffusion_loss(model, schedule, batch, loss_config, generator=gen)
+        total += loss.item()
     model.train(was_training)
     return total / len(batches)
 
@@ -177,6 +180,7 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         for _ in range(max(1, config.val_windows // config.batch_size))
     ]
     schedule = NoiseSchedule.cosine(model_config.max_t)
+    loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
     use_bf16 = str(device).startswith("cuda")
     log_path = out_dir / "trainlog.csv"
     new_log = not log_path.exists()
@@ -198,7 +202,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-                loss, terms = diffusion_loss(net, schedule, batch)  # type: ignore[arg-type]
+                loss, terms = diffusion_loss(net, schedule, batch,  # type: ignore[arg-type]
+                                             loss_config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
@@ -207,15 +212,17 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             bar.update(1)
             val = ""
             if rank == 0 and step % config.val_every == 0:
-                val = f"{validation_loss(model, schedule, val_batches, config.seed):.6f}"
+                val_loss = validation_loss(model, schedule, val_batches, config.seed, loss_config)
+                val = f"{val_loss:.6f}"
             if rank == 0 and (step % config.log_every == 0 or val):
-                writer.writerow([step, f"{float(loss):.6f}"]
-                                + [f"{float(terms.get(k, torch.nan)):.6f}" for k in
+                logged = {k: v.item() for k, v in terms.items()}
+                writer.writerow([step, f"{loss.item():.6f}"]
+                                + [f"{logged.get(k, float('nan')):.6f}" for k in
                                    ("betas", "body_rotmats", "contacts", "hand_rotmats")]
                                 + [f"{lr_at(step, config):.3g}", val,
                                    f"{time.time() - start:.1f}"])
                 log_file.flush()
-                bar.set_postfix(loss=f"{float(loss):.4f}")
+                bar.set_postfix(loss=f"{loss.item():.4f}")
             if rank == 0 and step % config.checkpoint_every == 0:
                 _checkpoint(out_dir, step, model, optimizer)
     finally:

@@ -22,6 +22,10 @@ class LossConfig:
     hand_rotmats: float = 0.01
     #: Lower bound on the hand term's denominator (guards tiny batches and mixed precision).
     hand_min_frames: int = 256
+    #: The reference trains hands only on sequences whose hands move (AMASS often has none).
+    #: Mocap without fingers, retargeted with a neutral hand pose, should still teach that
+    #: pose; otherwise the hand outputs are never trained at all.
+    hands_from_static_sequences: bool = False
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,8 @@ def diffusion_loss(model: EgoDenoiser, schedule: NoiseSchedule, batch: TrainingB
         # Only sequences whose hands move: static (unknown) hands teach nothing.
         hands = gt.hand_rotmats.flatten(-3)
         moving = ((maskf[..., None] * (hands - hands[:, :1]).abs()).sum((1, 2)) > 1e-5)
+        if config.hands_from_static_sequences:
+            moving = torch.ones_like(moving)
         hand_mask = maskf * moving[:, None].to(maskf.dtype)
         hand_denom = hand_mask.sum().clamp_min(float(config.hand_min_frames))
         terms["hand_rotmats"] = masked(
