@@ -15,6 +15,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.body",
     "egoallo_ros.cli.data",
     "egoallo_ros.cli.model",
+    "egoallo_ros.cli.bags",
 )
 
 

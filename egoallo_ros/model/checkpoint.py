@@ -1,4 +1,4 @@
-"""Checkpoints in the official layout: `model_config.yaml` + `checkpoints_<step>/model.safetensors`.
+"""Checkpoints in the official layout: model_config.yaml + checkpoints_<step>/model.safetensors.
 
 The YAML is a PyYAML dump tagged `!!python/object:egoallo.network.EgoDenoiserConfig`. It is read
 with a *safe* loader that knows only that one tag (mapped onto `DenoiserConfig`); nothing is

@@ -1,0 +1,383 @@
+"""Pure converters to ROS 2 messages as rosbags types: no rclpy, no DDS, usable in bag tools.
+
+Why rosbags types and not rclpy's: offline tools (aria-to-bag, process-bag) must run without a
+ROS graph and must serialize with rosbags (rclpy's serializer can append bytes that rosbags'
+readers reject, see ros_facts.md). `frame_messages` mirrors `nodes/estimator_node.py`'s
+`_publish_frames` (topics, types, frames, latching; not /humans/bodies/tracked, whose hri_msgs
+type rosbags lacks), so a processed bag and a live run look the same: keep the two in step, or
+let the node build its messages from these (`OUTPUT_TOPICS` is the table).
+
+Poses are wxyz_xyz 7-vectors; the quaternion order flips only through
+`egoallo_ros.geometry.ros_quat`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import json
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from rosbags.typesys import get_typestore, Stores
+
+from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
+from egoallo_ros.io.aria import se3_compose, se3_inverse
+
+#: The one typestore every bag tool uses (Jazzy definitions, incl. tf2_msgs and Marker.texture).
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+T = TYPESTORE.types
+
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+FLOAT64 = "std_msgs/msg/Float64"
+FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
+STRING = "std_msgs/msg/String"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK = "rosgraph_msgs/msg/Clock"
+
+
+# --- primitives -----------------------------------------------------------------------------
+
+
+def time_msg(stamp_ns: int) -> Any:
+    """builtin_interfaces/Time from integer nanoseconds."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+def stamp_ns(stamp: Any) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def header(stamp: int, frame_id: str) -> Any:
+    """std_msgs/Header."""
+    return T["std_msgs/msg/Header"](stamp=time_msg(stamp), frame_id=frame_id)
+
+
+def _pose(T_wxyz_xyz: np.ndarray) -> Any:
+    (px, py, pz), (qx, qy, qz, qw) = wxyz_xyz_to_pose(T_wxyz_xyz)
+    return T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=px, y=py, z=pz),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw))
+
+
+def pose_stamped(stamp: int, frame_id: str, T_wxyz_xyz: np.ndarray) -> Any:
+    """geometry_msgs/PoseStamped of a wxyz_xyz pose."""
+    return T[POSE_STAMPED](header=header(stamp, frame_id), pose=_pose(T_wxyz_xyz))
+
+
+def transform_stamped(stamp: int, parent: str, child: str, T_parent_child: np.ndarray) -> Any:
+    """geometry_msgs/TransformStamped: `child` expressed in `parent` (tf2's convention)."""
+    (px, py, pz), (qx, qy, qz, qw) = wxyz_xyz_to_pose(T_parent_child)
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=header(stamp, parent), child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=px, y=py, z=pz),
+            rotation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw)))
+
+
+def tf_message(transforms: Sequence[Any]) -> Any:
+    """tf2_msgs/TFMessage."""
+    return T[TF_MESSAGE](transforms=list(transforms))
+
+
+def float64(value: float) -> Any:
+    """std_msgs/Float64."""
+    return T[FLOAT64](data=float(value))
+
+
+def string(text: str) -> Any:
+    """std_msgs/String."""
+    return T[STRING](data=text)
+
+
+def float64_array(values: np.ndarray, label: str) -> Any:
+    """std_msgs/Float64MultiArray, 1-D, its one dimension labelled (documents the content)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    dim = T["std_msgs/msg/MultiArrayDimension"](label=label, size=v.size, stride=v.size)
+    return T[FLOAT64_ARRAY](layout=T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0),
+                            data=v)
+
+
+def clock(stamp: int) -> Any:
+    """rosgraph_msgs/Clock."""
+    return T[CLOCK](clock=time_msg(stamp))
+
+
+def pose_from_msg(pose: Any) -> np.ndarray:
+    """wxyz_xyz 7-vector from a geometry_msgs/Pose (the ROS → ours boundary)."""
+    from egoallo_ros.geometry.ros_quat import pose_to_wxyz_xyz
+
+    p, q = pose.position, pose.orientation
+    return pose_to_wxyz_xyz((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+def transform_from_msg(tf: Any) -> np.ndarray:
+    """wxyz_xyz 7-vector from a geometry_msgs/Transform."""
+    from egoallo_ros.geometry.ros_quat import pose_to_wxyz_xyz
+
+    p, q = tf.translation, tf.rotation
+    return pose_to_wxyz_xyz((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+# --- sensors ------------------------------------------------------------------------------
+
+
+def point_cloud2(stamp: int, frame_id: str, xyz: np.ndarray) -> Any:
+    """sensor_msgs/PointCloud2 with float32 x, y, z fields (unorganised, little endian)."""
+    pts = np.ascontiguousarray(np.asarray(xyz, dtype="<f4").reshape(-1, 3))
+    pf = T["sensor_msgs/msg/PointField"]
+    fields = [pf(name=n, offset=4 * i, datatype=pf.FLOAT32, count=1)
+              for i, n in enumerate("xyz")]
+    return T[POINT_CLOUD2](
+        header=header(stamp, frame_id), height=1, width=pts.shape[0], fields=fields,
+        is_bigendian=False, point_step=12, row_step=12 * pts.shape[0],
+        data=np.frombuffer(pts.tobytes(), dtype=np.uint8), is_dense=True)
+
+
+def points_from_cloud(msg: Any) -> np.ndarray:
+    """(N, 3) float32 from a PointCloud2 written by `point_cloud2`."""
+    return np.frombuffer(bytes(msg.data), dtype="<f4").reshape(-1, 3)
+
+
+def compressed_image(stamp: int, frame_id: str, jpeg: bytes) -> Any:
+    """sensor_msgs/CompressedImage carrying JPEG bytes."""
+    return T[COMPRESSED_IMAGE](header=header(stamp, frame_id), format="jpeg",
+                               data=np.frombuffer(jpeg, dtype=np.uint8))
+
+
+def camera_info(stamp: int, frame_id: str, width: int, height: int, fx: float, fy: float,
+                cx: float, cy: float) -> Any:
+    """sensor_msgs/CameraInfo of an undistorted pinhole camera (plumb_bob, zero distortion)."""
+    return T[CAMERA_INFO](
+        header=header(stamp, frame_id), height=int(height), width=int(width),
+        distortion_model="plumb_bob", d=np.zeros(5),
+        k=np.array([fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]),
+        r=np.eye(3).reshape(-1),
+        p=np.array([fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]),
+        binning_x=0, binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                  do_rectify=False))
+
+
+# --- estimator outputs ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OutputNames:
+    """Topics and frames of the estimator outputs (defaults: REP-155 + the teleop frames)."""
+
+    body_id: str = "wearer"
+    world_frame: str = "world"
+    head_frame: str = "head"
+    left_wrist_frame: str = "left_wrist"
+    right_wrist_frame: str = "right_wrist"
+
+    @property
+    def prefix(self) -> str:
+        """REP-155 per-body namespace."""
+        return f"/humans/bodies/{self.body_id}"
+
+    @property
+    def root_frame(self) -> str:
+        """REP-155 body root frame."""
+        return f"body_{self.body_id}"
+
+    def topics(self) -> dict[str, str]:
+        """Output topic → message type."""
+        p = self.prefix
+        return {
+            f"{p}/joint_states": JOINT_STATE,
+            "/tf": TF_MESSAGE,
+            f"{p}/root_pose": POSE_STAMPED,
+            f"{p}/head_pose": POSE_STAMPED,
+            f"{p}/urdf": STRING,
+            "/teleop/head_pose": POSE_STAMPED,
+            "/teleop/left_wrist_pose": POSE_STAMPED,
+            "/teleop/right_wrist_pose": POSE_STAMPED,
+            f"{p}/markers": MARKER_ARRAY,
+            f"{p}/betas": FLOAT64_ARRAY,
+            f"{p}/height": FLOAT64,
+            f"{p}/foot_contacts": JOINT_STATE,
+            "/diagnostics": DIAGNOSTIC_ARRAY,
+        }
+
+    def latched(self) -> set[str]:
+        """Output topics published transient-local (last value for late subscribers)."""
+        return {f"{self.prefix}/urdf", f"{self.prefix}/betas", f"{self.prefix}/height"}
+
+
+#: The default output table (what `process-bag` writes).
+OUTPUT_TOPICS = OutputNames().topics()
+
+
+def _parents() -> list[int]:
+    from egoallo_ros.nodes.urdf import parent_of
+
+    return [parent_of(j) for j in range(1, 52)]
+
+
+def joint_state(stamp: int, local_quats: np.ndarray, body_id: str) -> Any:
+    """JointState: 3 revolute DOF per joint (x-y-z angles), names and values matching the URDF."""
+    from egoallo_ros.nodes.urdf import dof_names, root_frame, xyz_angles
+
+    angles = xyz_angles(np.asarray(local_quats, dtype=np.float64)).reshape(-1)
+    return T[JOINT_STATE](header=header(stamp, root_frame(body_id)), name=dof_names(body_id),
+                          position=angles, velocity=np.zeros(0), effort=np.zeros(0))
+
+
+def foot_contacts(stamp: int, contacts: np.ndarray, body_id: str) -> Any:
+    """JointState of the 4 foot contact joints (links `<joint>_<id>`), position = contact value."""
+    from egoallo_ros.nodes.urdf import link_name, root_frame
+
+    c = np.asarray(contacts, dtype=np.float64)
+    return T[JOINT_STATE](header=header(stamp, root_frame(body_id)),
+                          name=[link_name(j + 1, body_id) for j in FOOT_JOINTS],
+                          position=c[list(FOOT_JOINTS)], velocity=np.zeros(0),
+                          effort=np.zeros(0))
+
+
+def joint_transforms(stamp: int, names: OutputNames, T_world_root: np.ndarray,
+                     Ts_world_joint: np.ndarray, T_world_cpf: np.ndarray) -> list[Any]:
+    """world → body root → every joint (parent-relative), plus world → head/wrist frames."""
+    bid = names.body_id
+    Ts = np.concatenate([np.asarray(T_world_root)[None], np.asarray(Ts_world_joint)], axis=0)
+    parents = _parents()
+    T_parent_joint = se3_compose(se3_inverse(Ts[parents]), Ts[1:])
+    out = [transform_stamped(stamp, names.world_frame, names.root_frame, T_world_root),
+           transform_stamped(stamp, names.root_frame, f"{JOINT_NAMES[0]}_{bid}",
+                             np.array([1.0, 0, 0, 0, 0, 0, 0]))]
+    for j in range(1, 52):
+        out.append(transform_stamped(stamp, f"{JOINT_NAMES[parents[j - 1]]}_{bid}",
+                                     f"{JOINT_NAMES[j]}_{bid}", T_parent_joint[j - 1]))
+    out.append(transform_stamped(stamp, names.world_frame, names.head_frame, T_world_cpf))
+    out.append(transform_stamped(stamp, names.world_frame, names.left_wrist_frame,
+                                 Ts_world_joint[LEFT_WRIST]))
+    out.append(transform_stamped(stamp, names.world_frame, names.right_wrist_frame,
+                                 Ts_world_joint[RIGHT_WRIST]))
+    return out
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> Any:
+    return T["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a)
+
+
+def _marker(stamp: int, frame: str, ns: str, mid: int, kind: int, scale: float,
+            color: Any, points: np.ndarray) -> Any:
+    M = T["visualization_msgs/msg/Marker"]
+    return M(
+        header=header(stamp, frame), ns=ns, id=mid, type=kind, action=M.ADD,
+        pose=_pose(np.array([1.0, 0, 0, 0, 0, 0, 0])),
+        scale=T["geometry_msgs/msg/Vector3"](x=scale, y=scale, z=scale), color=color,
+        lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False,
+        points=[T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z))
+                for x, y, z in points],
+        colors=[], texture_resource="",
+        texture=T[COMPRESSED_IMAGE](header=header(0, ""), format="", data=np.zeros(0, np.uint8)),
+        uv_coordinates=[], text="", mesh_resource="",
+        mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
+        mesh_use_embedded_materials=False)
+
+
+def skeleton_markers(stamp: int, names: OutputNames, joints_world: np.ndarray,
+                     reset: bool = False) -> Any:
+    """MarkerArray as the node sends it: ns `<id>/body` and `<id>/hands`, SPHERE_LIST + LINE_LIST.
+
+    `reset` prepends a DELETEALL (what the node sends after a stream reset).
+    """
+    M = T["visualization_msgs/msg/Marker"]
+    J = np.asarray(joints_world, dtype=np.float64)
+    parents = _parents()
+    frame = names.world_frame
+    markers = []
+    if reset:
+        markers.append(_marker(stamp, frame, "", 0, M.SPHERE_LIST, 0.0, _color(0, 0, 0, 0),
+                               np.zeros((0, 3))))
+        markers[-1].action = M.DELETEALL
+    for ns, lo, hi, size, rgba in (("body", 0, 22, 0.05, (0.2, 0.6, 0.9, 1.0)),
+                                   ("hands", 22, 52, 0.015, (0.9, 0.5, 0.2, 1.0))):
+        bones = np.array([(parents[j - 1], j) for j in range(max(lo, 1), hi)]).reshape(-1)
+        color = _color(*rgba)
+        markers.append(_marker(stamp, frame, f"{names.body_id}/{ns}", 0, M.SPHERE_LIST, size,
+                               color, J[lo:hi]))
+        markers.append(_marker(stamp, frame, f"{names.body_id}/{ns}", 1, M.LINE_LIST,
+                               size * 0.4, color, J[bones]))
+    return T[MARKER_ARRAY](markers=markers)
+
+
+def diagnostics(stamp: int, name: str, hardware_id: str, level: int, message: str,
+                values: Iterable[tuple[str, Any]]) -> Any:
+    """diagnostic_msgs/DiagnosticArray with one status (values stringified)."""
+    kv = T["diagnostic_msgs/msg/KeyValue"]
+    status = T["diagnostic_msgs/msg/DiagnosticStatus"](
+        level=level, name=name, message=message, hardware_id=hardware_id,
+        values=[kv(key=str(k), value=(f"{v:.6g}" if isinstance(v, float) else str(v)))
+                for k, v in values])
+    return T[DIAGNOSTIC_ARRAY](header=header(stamp, ""), status=[status])
+
+
+def body_urdf(names: OutputNames, T_world_root: np.ndarray, Ts_world_joint: np.ndarray,
+              ) -> tuple[str, float]:
+    """URDF text and the standing-height proxy (m) at one frame's shape."""
+    from egoallo_ros.nodes.urdf import height_proxy, make_urdf, rest_offsets
+
+    offsets = rest_offsets(T_world_root, Ts_world_joint)
+    return make_urdf(names.body_id, offsets), height_proxy(offsets)
+
+
+def frame_messages(frame: Any, names: OutputNames = OutputNames(),
+                   shape: bool = False) -> list[tuple[str, Any]]:
+    """(topic, message) pairs for one `FrameEstimate`, stamped with its input stamp.
+
+    `shape` adds the latched URDF, β and height (the node sends them on the first frame and
+    whenever β moves by more than its `urdf_beta_tolerance`: see `ShapeLatch`).
+    """
+    s = int(frame.timestamp_ns)
+    p = names.prefix
+    out: list[tuple[str, Any]] = []
+    if shape:
+        urdf, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
+        out += [(f"{p}/urdf", string(urdf)), (f"{p}/betas", float64_array(frame.betas, "betas")),
+                (f"{p}/height", float64(height))]
+    teleop = {"head": frame.T_world_cpf, "left_wrist": frame.Ts_world_joint[LEFT_WRIST],
+              "right_wrist": frame.Ts_world_joint[RIGHT_WRIST]}
+    out += [
+        (f"{p}/joint_states", joint_state(s, frame.local_quats, names.body_id)),
+        (f"{p}/root_pose", pose_stamped(s, names.world_frame, frame.T_world_root)),
+        (f"{p}/head_pose", pose_stamped(s, names.world_frame, frame.T_world_cpf)),
+        *((f"/teleop/{k}_pose", pose_stamped(s, names.world_frame, T)) for k, T in teleop.items()),
+        ("/tf", tf_message(joint_transforms(s, names, frame.T_world_root, frame.Ts_world_joint,
+                                            frame.T_world_cpf))),
+        (f"{p}/foot_contacts", foot_contacts(s, frame.contacts, names.body_id)),
+        (f"{p}/markers", skeleton_markers(s, names, frame.joints_world)),
+    ]
+    return out
+
+
+class ShapeLatch:
+    """Decide when the latched shape outputs go out: first frame, then when β moves > tol."""
+
+    def __init__(self, tolerance: float = 0.05) -> None:
+        """`tolerance`: the node's `urdf_beta_tolerance` default."""
+        self.tolerance = tolerance
+        self._betas: np.ndarray | None = None
+
+    def __call__(self, betas: np.ndarray) -> bool:
+        """True if the shape outputs should be sent for a frame with these β."""
+        b = np.asarray(betas, dtype=np.float64)
+        if self._betas is not None and np.max(np.abs(b - self._betas)) <= self.tolerance:
+            return False
+        self._betas = b
+        return True
+
+
+def json_string(obj: Any) -> Any:
+    """std_msgs/String holding compact JSON."""
+    return string(json.dumps(obj, sort_keys=True))
