@@ -29,6 +29,11 @@ setup(
     entry_points={
         "console_scripts": [
             "egoallo = egoallo_ros.cli.main:main",
+            "pose_node = egoallo_ros.nodes.pose_node:main",
+            "estimator_node = egoallo_ros.nodes.estimator_node:main",
+            "image_node = egoallo_ros.nodes.image_node:main",
+            "bag_player = egoallo_ros.nodes.bag_player:main",
+            "egoallo_bringup = egoallo_ros.nodes.bringup:main",
         ],
     },
 )

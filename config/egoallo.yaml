@@ -1,0 +1,56 @@
+# egoallo_ros node parameters (the defaults; every node validates its values at start-up).
+# Floats are written as floats (30.0, not 30): a double parameter given an integer is rejected.
+# Keys use the `/**/<node>` form so they still match under a namespace remap.
+#   egoallo_bringup --ros-args --params-file config/egoallo.yaml
+#   ros2 launch egoallo_ros egoallo.launch.py            (real ROS installs)
+
+/**/egoallo_pose:
+  ros__parameters:
+    input_type: pose_stamped          # pose_stamped | transform_stamped | odometry
+    input_topic: /aria/device_pose
+    input_queue_depth: 1000           # 1 s at 1 kHz (rides out diffusion windows)
+    input_reliability: best_effort    # best_effort | reliable
+    world_frame: world
+    cpf_source: tf_static             # tf_static | parameter | identity
+    device_frame: aria_device         # /tf_static parent ...
+    cpf_frame: aria_cpf               # ... and child
+    device_to_cpf_xyz: [0.0, 0.0, 0.0]        # with cpf_source: parameter
+    device_to_cpf_xyzw: [0.0, 0.0, 0.0, 1.0]  # ROS order x, y, z, w
+    rate_hz: 30.0
+    max_gap_s: 0.5
+    quat_tolerance: 0.01
+    diagnostics_period_s: 1.0
+
+/**/egoallo_estimator:
+  ros__parameters:
+    body_id: wearer
+    world_frame: world
+    cpf_pose_topic: egoallo/cpf_pose
+    floor_topic: /aria/floor_height
+    rate_hz: 30.0
+    window: 128
+    hop: 16
+    steps: 10
+    num_samples: 1
+    seed: 0
+    guidance: "off"                   # quoted: a bare off is a YAML boolean
+    checkpoint: ""                    # "" = shipped default checkpoint
+    body_model: ""                    # "" = shipped default body model
+    teleop_head_frame: head
+    teleop_left_wrist_frame: left_wrist
+    teleop_right_wrist_frame: right_wrist
+    publish_tf: true
+    publish_markers: true
+    urdf_beta_tolerance: 0.05
+    max_queue: 4096
+    worker_period_s: 0.01
+    diagnostics_period_s: 1.0
+
+/**/egoallo_image:
+  ros__parameters:
+    image_transport: compressed       # compressed | raw
+    image_topic: /aria/camera_rgb/image/compressed
+    camera_info_topic: /aria/camera_rgb/camera_info
+    min_score: 0.5
+    worker_period_s: 0.005
+    diagnostics_period_s: 1.0

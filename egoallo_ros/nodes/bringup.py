@@ -1,0 +1,85 @@
+"""`egoallo_bringup`: the pose, estimator and image nodes in one process.
+
+Why: launch and ros2cli are not on PyPI, so this is how the graph runs from a venv; on a real
+install it also saves two processes. The nodes talk over their ordinary topics (same graph as
+under launch). The estimator and image nodes share a MultiThreadedExecutor (their callback
+groups keep a diffusion window from blocking inputs and diagnostics). The pose node, whose
+input may be 1 kHz, spins on its own SingleThreadedExecutor thread: rclpy 7's
+MultiThreadedExecutor loses 15–30 % of a 1 kHz stream here (measured; ros2/rclpy#1452), a
+single-threaded one none. SIGINT and SIGTERM end both spins (rclpy's signal handlers shut the
+context down); every node is then destroyed and the process exits 0.
+
+Parameters go to each node as usual: `--ros-args --params-file config/egoallo.yaml` (the
+file's `/**:` keys reach every node) or `-p egoallo_estimator:body_id:=alice`.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+
+import rclpy
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
+from rclpy.node import Node
+
+from egoallo_ros.nodes.common import ParameterValueError
+from egoallo_ros.nodes.estimator_node import EstimatorNode
+from egoallo_ros.nodes.image_node import ImageNode
+from egoallo_ros.nodes.pose_node import PoseNode
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run all nodes until SIGINT/SIGTERM; 0 on a clean shutdown, 2 on a bad parameter."""
+    rclpy.init(args=args)
+    nodes: list[Node] = []
+    pose_executor = SingleThreadedExecutor()
+    executor = MultiThreadedExecutor(num_threads=3)
+    pose_thread = threading.Thread(target=_spin_quietly, args=(pose_executor,), daemon=True,
+                                   name="egoallo_pose_executor")
+    code = 0
+    try:
+        nodes.append(PoseNode())
+        nodes.append(EstimatorNode())
+        nodes.append(ImageNode())
+        pose_executor.add_node(nodes[0])
+        for node in nodes[1:]:
+            executor.add_node(node)
+        pose_thread.start()
+        nodes[0].get_logger().info("egoallo_bringup: all nodes up, spinning")
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ParameterValueError as exc:
+        print(f"egoallo_bringup: {exc}", file=sys.stderr)
+        code = 2
+    except Exception:  # a signal between two waits: rcl says 'context is not valid'
+        if rclpy.ok():
+            raise
+    finally:
+        rclpy.try_shutdown()  # ends the pose thread's spin too
+        if pose_thread.is_alive():
+            pose_thread.join(timeout=5.0)
+        executor.shutdown()
+        pose_executor.shutdown()
+        for node in reversed(nodes):
+            node.destroy_node()
+    return code
+
+
+def _spin_quietly(executor: SingleThreadedExecutor) -> None:
+    """Spin until the context shuts down (the shutdown exception is the normal end)."""
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # the same shutdown race as in main()
+        if rclpy.ok():
+            raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

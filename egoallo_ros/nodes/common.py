@@ -1,0 +1,144 @@
+"""Shared helpers for the egoallo_ros nodes: parameters, QoS, stamps, diagnostics.
+
+Why one module: every node declares its parameters up front with descriptors and rejects bad
+values with the same kind of message, and every node uses the same QoS profiles, so that the
+topic table in the README is true for all of them.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, Iterable, Sequence
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+#: Per-frame outputs arrive in bursts of `hop` frames per window: deep enough for a burst of
+#: several windows, reliable so a slow subscriber does not lose frames silently.
+BURST_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+#: The TF broadcaster profile (what tf2_ros uses): reliable, volatile, depth 100.
+TF_QOS = BURST_QOS
+#: tf2_ros' static broadcaster/listener profile: reliable, transient local. Depth 100 on the
+#: subscriber side so several static broadcasters are all received.
+TF_STATIC_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                           history=HistoryPolicy.KEEP_LAST)
+#: Latched topics (URDF, floor height, β): a late subscriber gets the last value.
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                         history=HistoryPolicy.KEEP_LAST)
+#: Ordinary outputs (diagnostics, tracked ids).
+DEFAULT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+
+def best_effort_qos(depth: int) -> QoSProfile:
+    """Best-effort input profile (matches reliable and best-effort publishers alike)."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+
+_NAME_TOKEN = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_FRAME_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_/]*$")
+
+
+class ParameterValueError(ValueError):
+    """A parameter value the node cannot run with; the message names node, parameter, value."""
+
+
+def declare(node: Node, name: str, default: Any, description: str, *,
+            float_range: tuple[float, float] | None = None,
+            int_range: tuple[int, int] | None = None,
+            choices: Sequence[str] | None = None,
+            additional_constraints: str = "") -> Any:
+    """Declare a read-only parameter with a descriptor, and return its (checked) value.
+
+    The descriptor's range makes rclpy itself refuse out-of-range overrides; `choices` and
+    `additional_constraints` are checked here, so that every bad value fails at construction
+    with a message that names the parameter and what it accepts.
+    """
+    constraints = additional_constraints
+    if choices is not None:
+        constraints = (f"one of {', '.join(choices)}. " + constraints).strip()
+    descriptor = ParameterDescriptor(name=name, description=description,
+                                     additional_constraints=constraints, read_only=True)
+    if float_range is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
+    if int_range is not None:
+        descriptor.integer_range = [IntegerRange(
+            from_value=int(int_range[0]), to_value=int(int_range[1]), step=0)]
+    try:
+        value = node.declare_parameter(name, default, descriptor).value
+    except Exception as exc:  # rclpy's Invalid/ParameterType exceptions; add what is accepted
+        raise ParameterValueError(
+            f"{node.get_name()}: parameter '{name}' rejected: {exc} "
+            f"(expected {type(default).__name__}"
+            f"{'; ' + constraints if constraints else ''})") from exc
+    if choices is not None and value not in choices:
+        raise ParameterValueError(
+            f"{node.get_name()}: parameter '{name}' must be one of {list(choices)}, "
+            f"got {value!r}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ParameterValueError(
+            f"{node.get_name()}: parameter '{name}' must be finite, got {value!r}")
+    return value
+
+
+def reject(node: Node, name: str, value: Any, why: str) -> None:
+    """Raise the project's parameter error for `name` (for cross-parameter checks)."""
+    raise ParameterValueError(f"{node.get_name()}: parameter '{name}' = {value!r} {why}")
+
+
+def check_name_token(node: Node, name: str, value: str) -> str:
+    """Ids used inside ROS names and frame ids: letters, digits, underscores, letter first."""
+    if not _NAME_TOKEN.match(value):
+        reject(node, name, value, "must be non-empty, start with a letter and contain only "
+               "letters, digits and underscores (it is used in topic and frame names)")
+    return value
+
+
+def check_frame_id(node: Node, name: str, value: str) -> str:
+    """A TF frame id: non-empty, no leading slash (tf2 rejects it), no spaces."""
+    if not _FRAME_ID.match(value) or value.startswith("/"):
+        reject(node, name, value, "must be a non-empty TF frame id (letters, digits, '_', '/', "
+               "no leading '/')")
+    return value
+
+
+def ns_to_stamp(stamp_ns: int) -> Time:
+    """builtin_interfaces/Time from integer nanoseconds."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """Integer nanoseconds from builtin_interfaces/Time."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def diagnostic_status(name: str, hardware_id: str, level: int, message: str,
+                      values: Iterable[tuple[str, Any]]) -> DiagnosticStatus:
+    """A DiagnosticStatus whose values are stringified key/value pairs."""
+    return DiagnosticStatus(
+        level=bytes([level]) if isinstance(level, int) else level, name=name,
+        message=message, hardware_id=hardware_id,
+        values=[KeyValue(key=str(k), value=_fmt(v)) for k, v in values])
+
+
+def diagnostic_array(node: Node, *statuses: DiagnosticStatus) -> DiagnosticArray:
+    """A DiagnosticArray stamped with the node's clock."""
+    msg = DiagnosticArray(status=list(statuses))
+    msg.header.stamp = node.get_clock().now().to_msg()
+    return msg
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)

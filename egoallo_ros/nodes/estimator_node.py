@@ -1,0 +1,457 @@
+"""Estimator node: a sliding buffer of 30 Hz CPF poses in, the full body out, per frame.
+
+Why this shape: a diffusion window takes tens to hundreds of milliseconds, far longer than a
+33 ms frame. Subscriptions only queue (one lock, no model work) in their own callback group;
+a worker timer in a MutuallyExclusiveCallbackGroup drains that queue into the
+`StreamingEstimator` and runs `run_window()` whenever it is `ready()`. Under a
+MultiThreadedExecutor inputs, diagnostics and the window never block each other. All estimator
+calls happen on the worker, so the estimator needs no locking of its own.
+
+Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
+revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
+every joint), root/head/teleop poses, markers, foot contacts; β and height are latched.
+
+A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
+its grid after a gap) first flushes the frames no window has covered yet (one last window), then
+resets the estimator and clears the markers (DELETEALL).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+import threading
+import time
+from typing import Any, Callable
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Point, PoseStamped, TransformStamped
+import numpy as np
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, MultiArrayDimension, String
+import torch
+from visualization_msgs.msg import Marker, MarkerArray
+
+from egoallo_ros.body.joints import FOOT_JOINTS, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.geometry import pose_to_wxyz_xyz, se3_compose, se3_inverse, wxyz_xyz_to_pose
+from egoallo_ros.nodes import urdf
+from egoallo_ros.nodes.common import (
+    BURST_QOS,
+    check_frame_id,
+    check_name_token,
+    declare,
+    DEFAULT_QOS,
+    diagnostic_array,
+    diagnostic_status,
+    LATCHED_QOS,
+    ns_to_stamp,
+    reject,
+    stamp_to_ns,
+    TF_QOS,
+)
+
+try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - only without tf2_msgs
+    TFMessage = None
+try:  # ROS4HRI; optional
+    from hri_msgs.msg import IdsList
+except ImportError:
+    IdsList = None
+
+#: Builds the estimator from the node's settings (tests pass their own).
+EstimatorFactory = Callable[[Any], Any]
+
+_BODY_BONES = [(urdf.parent_of(j), j) for j in range(1, 22)]
+_HAND_BONES = [(urdf.parent_of(j), j) for j in range(22, 52)]
+
+
+def default_estimator_factory(settings: Any) -> Any:
+    """Build a StreamingEstimator from the node's settings.
+
+    `checkpoint`: "" = the shipped default, "random:<config>" = random weights of a named
+    config (tests, smoke runs; meaningless output), else a checkpoint folder.
+    """
+    from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+
+    config = StreamConfig(window=settings.window, hop=settings.hop, steps=settings.steps,
+                          num_samples=settings.num_samples, seed=settings.seed,
+                          guidance=settings.guidance)
+    denoiser = None
+    if settings.checkpoint.startswith("random:"):
+        from egoallo_ros.model.config import NAMED_CONFIGS
+        from egoallo_ros.model.network import EgoDenoiser
+
+        torch.manual_seed(settings.seed)
+        denoiser = EgoDenoiser(NAMED_CONFIGS[settings.checkpoint.split(":", 1)[1]]).eval()
+    elif settings.checkpoint:
+        from egoallo_ros.model.checkpoint import load_denoiser
+
+        denoiser = load_denoiser(settings.checkpoint)
+    body_model = None
+    if settings.body_model:
+        from egoallo_ros.body.model import BodyModel
+
+        body_model = BodyModel.load(settings.body_model)
+    return StreamingEstimator(denoiser, body_model, config)
+
+
+class EstimatorNode(Node):
+    """Run the streaming estimator on CPF poses and publish REP-155 body outputs."""
+
+    def __init__(self, *, node_name: str = "egoallo_estimator",
+                 estimator_factory: EstimatorFactory = default_estimator_factory,
+                 **kwargs: Any) -> None:
+        """Declare and check every parameter, build the estimator, wire topics and timers."""
+        super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self.estimator = estimator_factory(self)
+        bid = self.body_id
+        self.root_frame = urdf.root_frame(bid)
+        self.link_names = [urdf.link_name(j, bid) for j in range(52)]
+        self.dof_names = urdf.dof_names(bid)
+        self.foot_names = [urdf.link_name(j + 1, bid) for j in FOOT_JOINTS]
+        self._period_ns = 1e9 / self.rate_hz
+
+        self._lock = threading.Lock()
+        self._queue: deque[tuple[str, Any]] = deque()
+        self._recv_wall: dict[int, float] = {}
+        self._last_stamp: int | None = None
+        self._urdf_betas: np.ndarray | None = None
+        self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
+                       "dropped_queue_full": 0, "dropped_invalid": 0}
+        self.window_first_stamps: deque[int] = deque(maxlen=1000)
+        self._window_s = deque(maxlen=50)
+        self._latency_s = 0.0
+        self._stamp_latency_s = 0.0
+        self._floor_z: float | None = None
+
+        self._io_group = MutuallyExclusiveCallbackGroup()
+        self._worker_group = MutuallyExclusiveCallbackGroup()
+        ns = f"/humans/bodies/{bid}"
+        self.joint_pub = self.create_publisher(JointState, f"{ns}/joint_states", BURST_QOS)
+        self.tf_pub = (self.create_publisher(TFMessage, "/tf", TF_QOS)
+                       if TFMessage is not None and self.publish_tf else None)
+        self.root_pub = self.create_publisher(PoseStamped, f"{ns}/root_pose", BURST_QOS)
+        self.head_pub = self.create_publisher(PoseStamped, f"{ns}/head_pose", BURST_QOS)
+        self.teleop_pubs = {
+            key: self.create_publisher(PoseStamped, f"teleop/{key}_pose", BURST_QOS)
+            for key in ("head", "left_wrist", "right_wrist")}
+        self.urdf_pub = self.create_publisher(String, f"{ns}/urdf", LATCHED_QOS)
+        self.marker_pub = self.create_publisher(MarkerArray, f"{ns}/markers", BURST_QOS)
+        self.betas_pub = self.create_publisher(Float64MultiArray, f"{ns}/betas", LATCHED_QOS)
+        self.height_pub = self.create_publisher(Float64, f"{ns}/height", LATCHED_QOS)
+        self.contacts_pub = self.create_publisher(JointState, f"{ns}/foot_contacts", BURST_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+        self.tracked_pub = (self.create_publisher(IdsList, "/humans/bodies/tracked", DEFAULT_QOS)
+                            if IdsList is not None else None)
+        self.create_subscription(PoseStamped, self.cpf_pose_topic, self._on_cpf_pose,
+                                 BURST_QOS, callback_group=self._io_group)
+        self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
+                                 callback_group=self._io_group)
+        self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
+        self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
+                          callback_group=self._io_group)
+        self.get_logger().info(
+            f"body '{bid}': {self.cpf_pose_topic} -> {ns}/* (window {self.window}, hop "
+            f"{self.hop}, {self.steps} steps, checkpoint {self.checkpoint or 'default'})")
+
+    def _declare_parameters(self) -> None:
+        self.body_id: str = check_name_token(self, "body_id", declare(
+            self, "body_id", "wearer", "REP-155 body id: topics /humans/bodies/<id>/, frames "
+            "body_<id> and <joint>_<id>."))
+        self.world_frame: str = check_frame_id(self, "world_frame", declare(
+            self, "world_frame", "world", "Fixed frame of the CPF poses and every output."))
+        self.cpf_pose_topic: str = declare(
+            self, "cpf_pose_topic", "egoallo/cpf_pose", "30 Hz CPF poses (from the pose node).")
+        self.floor_topic: str = declare(
+            self, "floor_topic", "/aria/floor_height",
+            "Floor height z in world_frame (std_msgs/Float64, latched).")
+        self.rate_hz: float = declare(
+            self, "rate_hz", 30.0, "Rate of the CPF stream; any other stamp step resets.",
+            float_range=(1.0, 1000.0))
+        self.window: int = declare(self, "window", 128, "Frames per diffusion window.",
+                                   int_range=(2, 4096))
+        self.hop: int = declare(self, "hop", 16, "New frames between windows (<= window).",
+                                int_range=(1, 4096))
+        self.steps: int = declare(self, "steps", 10, "Denoising steps per window.",
+                                  int_range=(1, 1000))
+        self.num_samples: int = declare(self, "num_samples", 1,
+                                        "Samples per window (the first is published).",
+                                        int_range=(1, 64))
+        self.seed: int = declare(self, "seed", 0, "Sampler seed.", int_range=(0, 2**31 - 1))
+        self.guidance: str = declare(self, "guidance", "off",
+                                     "Guidance mode, passed to the stream core.")
+        self.checkpoint: str = declare(
+            self, "checkpoint", "",
+            "Denoiser checkpoint folder; empty = shipped default; random:<tiny|small|official> "
+            "= random weights (tests only).")
+        self.body_model: str = declare(self, "body_model", "",
+                                       "Body model npz; empty = shipped default.")
+        self.teleop_frames: dict[str, str] = {
+            key: check_frame_id(self, f"teleop_{key}_frame", declare(
+                self, f"teleop_{key}_frame", key,
+                f"TF child frame (of world_frame) for the teleop {key} pose."))
+            for key in ("head", "left_wrist", "right_wrist")}
+        self.publish_tf: bool = declare(self, "publish_tf", True,
+                                        "Publish world -> body_<id> -> joints on /tf (turn "
+                                        "off when robot_state_publisher does the joints).")
+        self.publish_markers: bool = declare(self, "publish_markers", True,
+                                             "Publish the skeleton MarkerArray.")
+        self.urdf_beta_tolerance: float = declare(
+            self, "urdf_beta_tolerance", 0.05,
+            "Republish the URDF when any beta moves by more than this.",
+            float_range=(0.0, 100.0))
+        self.max_queue: int = declare(self, "max_queue", 4096,
+                                      "Bound on queued CPF poses (oldest dropped, counted).",
+                                      int_range=(1, 1_000_000))
+        self.worker_period_s: float = declare(self, "worker_period_s", 0.01,
+                                              "Worker poll period, s.", float_range=(1e-4, 1.0))
+        self.diagnostics_period_s: float = declare(
+            self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
+            float_range=(0.01, 3600.0))
+        if self.hop > self.window:
+            reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
+        if not self.cpf_pose_topic:
+            reject(self, "cpf_pose_topic", "", "must not be empty")
+        if self.checkpoint.startswith("random:"):
+            from egoallo_ros.model.config import NAMED_CONFIGS
+
+            if self.checkpoint.split(":", 1)[1] not in NAMED_CONFIGS:
+                reject(self, "checkpoint", self.checkpoint,
+                       f"names no config; use random:{{{','.join(NAMED_CONFIGS)}}}")
+        frames = list(self.teleop_frames.values())
+        if len(set(frames)) != len(frames):
+            reject(self, "teleop_*_frame", frames, "must be distinct")
+        if self.world_frame in frames:
+            reject(self, "teleop_*_frame", frames,
+                   f"must differ from world_frame ({self.world_frame!r})")
+        if TFMessage is None and self.publish_tf:
+            self.get_logger().warn("tf2_msgs is not importable: /tf is not published "
+                                   "(run tools/gen_tf2_msgs.py)")
+
+    # -- inputs (io group): queue only ------------------------------------------------------
+    def _on_cpf_pose(self, msg: PoseStamped) -> None:
+        p, r = msg.pose.position, msg.pose.orientation
+        T = pose_to_wxyz_xyz((p.x, p.y, p.z), (r.x, r.y, r.z, r.w))
+        with self._lock:
+            self.counts["received"] += 1
+            frame = msg.header.frame_id
+            if not np.all(np.isfinite(T)) or (frame and frame != self.world_frame):
+                self.counts["dropped_invalid"] += 1
+                return
+            if len(self._queue) >= self.max_queue:
+                self._queue.popleft()
+                self.counts["dropped_queue_full"] += 1
+            self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
+
+    def _on_floor(self, msg: Float64) -> None:
+        if np.isfinite(msg.data):
+            with self._lock:
+                self._queue.append(("floor", float(msg.data)))
+
+    # -- worker group ------------------------------------------------------------------------
+    def _work(self) -> None:
+        """Feed queued poses to the estimator; run (and publish) every window that is due."""
+        while True:
+            with self._lock:
+                if not self._queue:
+                    return
+                kind, item = self._queue.popleft()
+            if kind == "floor":
+                self._floor_z = item
+                self.estimator.set_floor_z(item)
+                continue
+            stamp, T, recv = item
+            if self._last_stamp is not None:
+                step = stamp - self._last_stamp
+                if step <= 0:
+                    self.counts["dropped_invalid"] += 1
+                    continue
+                if abs(step - self._period_ns) > 0.5 * self._period_ns:
+                    self._flush()
+                    self._reset(f"CPF stream discontinuity ({step * 1e-9:.3f} s step)")
+            self._last_stamp = stamp
+            self._recv_wall[stamp] = recv
+            self.estimator.push(stamp, T)
+            if self.estimator.ready():
+                t0 = time.monotonic()
+                frames = self.estimator.run_window()
+                self._window_s.append(time.monotonic() - t0)
+                if frames:
+                    self._publish_frames(frames)
+
+    def _flush(self) -> None:
+        """Emit the buffered frames no window has covered yet (before a reset loses them)."""
+        if self.estimator.buffer_fill >= 2:
+            t0 = time.monotonic()
+            frames = self.estimator.run_window()
+            self._window_s.append(time.monotonic() - t0)
+            if frames:
+                self._publish_frames(frames)
+
+    def _reset(self, why: str) -> None:
+        self.counts["resets"] += 1
+        self.get_logger().warn(f"resetting the estimator: {why}")
+        self.estimator.reset()
+        self._recv_wall.clear()
+        if self.publish_markers:
+            marker = Marker(action=Marker.DELETEALL)
+            marker.header.frame_id = self.world_frame
+            marker.header.stamp = self.get_clock().now().to_msg()
+            self.marker_pub.publish(MarkerArray(markers=[marker]))
+        self.publish_diagnostics(reset_reason=why)
+
+    # -- outputs -----------------------------------------------------------------------------
+    def _publish_frames(self, frames: list[Any]) -> None:
+        """Publish every output for each frame; latched ones when they change."""
+        self.counts["windows"] += 1
+        self.window_first_stamps.append(frames[0].timestamp_ns)
+        angles = urdf.xyz_angles(np.stack([f.local_quats for f in frames]))
+        self._maybe_publish_shape(frames[-1])
+        for f, ang in zip(frames, angles):
+            stamp = ns_to_stamp(f.timestamp_ns)
+            js = JointState(name=self.dof_names, position=ang.reshape(-1).tolist())
+            js.header.stamp = stamp
+            js.header.frame_id = self.root_frame
+            self.joint_pub.publish(js)
+            self.root_pub.publish(self._pose(stamp, f.T_world_root))
+            self.head_pub.publish(self._pose(stamp, f.T_world_cpf))
+            teleop = {"head": f.T_world_cpf, "left_wrist": f.Ts_world_joint[LEFT_WRIST],
+                      "right_wrist": f.Ts_world_joint[RIGHT_WRIST]}
+            for key, T in teleop.items():
+                self.teleop_pubs[key].publish(self._pose(stamp, T))
+            if self.tf_pub is not None:
+                self.tf_pub.publish(self._tf(stamp, f, teleop))
+            contacts = JointState(name=self.foot_names,
+                                  position=[float(f.contacts[j]) for j in FOOT_JOINTS])
+            contacts.header.stamp = stamp
+            contacts.header.frame_id = self.root_frame
+            self.contacts_pub.publish(contacts)
+            if self.publish_markers:
+                self.marker_pub.publish(self._markers(stamp, f.joints_world))
+            self.counts["frames_published"] += 1
+        newest = frames[-1].timestamp_ns
+        recv = self._recv_wall.get(newest)
+        if recv is not None:
+            self._latency_s = time.monotonic() - recv
+        self._stamp_latency_s = (self.get_clock().now().nanoseconds - newest) * 1e-9
+        for s in [s for s in self._recv_wall if s <= newest]:
+            del self._recv_wall[s]
+        if self.tracked_pub is not None:
+            ids = IdsList(ids=[self.body_id])
+            ids.header.stamp = ns_to_stamp(newest)
+            self.tracked_pub.publish(ids)
+
+    def _pose(self, stamp: Any, T: np.ndarray) -> PoseStamped:
+        msg = PoseStamped()
+        msg.header.stamp = stamp
+        msg.header.frame_id = self.world_frame
+        (msg.pose.position.x, msg.pose.position.y, msg.pose.position.z), (
+            msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
+            msg.pose.orientation.w) = wxyz_xyz_to_pose(T)
+        return msg
+
+    def _tf(self, stamp: Any, f: Any, teleop: dict[str, np.ndarray]) -> "TFMessage":
+        """world → body_<id> (root), body_<id> → pelvis (identity), parent → each joint."""
+        Ts = np.concatenate([f.T_world_root[None], f.Ts_world_joint], axis=0)  # (52, 7)
+        parents = [urdf.parent_of(j) for j in range(1, 52)]
+        T_parent_joint = se3_compose(se3_inverse(torch.as_tensor(Ts[parents])),
+                                     torch.as_tensor(Ts[1:])).numpy()
+        edges = [(self.world_frame, self.root_frame, f.T_world_root),
+                 (self.root_frame, self.link_names[0], np.array([1.0, 0, 0, 0, 0, 0, 0]))]
+        edges += [(self.link_names[p], self.link_names[j], T_parent_joint[j - 1])
+                  for j, p in zip(range(1, 52), parents)]
+        edges += [(self.world_frame, self.teleop_frames[k], T) for k, T in teleop.items()]
+        msg = TFMessage()
+        for parent, child, T in edges:
+            t = TransformStamped()
+            t.header.stamp = stamp
+            t.header.frame_id = parent
+            t.child_frame_id = child
+            (t.transform.translation.x, t.transform.translation.y,
+             t.transform.translation.z), (
+                t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
+                t.transform.rotation.w) = wxyz_xyz_to_pose(T)
+            msg.transforms.append(t)
+        return msg
+
+    def _markers(self, stamp: Any, joints: np.ndarray) -> MarkerArray:
+        """SPHERE_LIST + LINE_LIST for the body (ns body) and for the hands (ns hands)."""
+        pts = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in joints]
+        out = []
+        for ns, idx, bones, size, rgba in (
+                ("body", range(22), _BODY_BONES, 0.05, (0.2, 0.6, 0.9, 1.0)),
+                ("hands", range(22, 52), _HAND_BONES, 0.015, (0.9, 0.5, 0.2, 1.0))):
+            for mid, (mtype, points) in enumerate((
+                    (Marker.SPHERE_LIST, [pts[i] for i in idx]),
+                    (Marker.LINE_LIST, [pts[i] for b in bones for i in b]))):
+                m = Marker(ns=f"{self.body_id}/{ns}", id=mid, type=mtype, action=Marker.ADD,
+                           points=points, color=ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2],
+                                                          a=rgba[3]))
+                m.header.stamp = stamp
+                m.header.frame_id = self.world_frame
+                m.pose.orientation.w = 1.0
+                s = size if mtype == Marker.SPHERE_LIST else size * 0.4
+                m.scale.x = m.scale.y = m.scale.z = s
+                out.append(m)
+        return MarkerArray(markers=out)
+
+    def _maybe_publish_shape(self, f: Any) -> None:
+        """Latched URDF, β and height: on the first frame and whenever β moves."""
+        betas = np.asarray(f.betas, dtype=np.float64)
+        if (self._urdf_betas is not None
+                and np.max(np.abs(betas - self._urdf_betas)) <= self.urdf_beta_tolerance):
+            return
+        self._urdf_betas = betas
+        offsets = urdf.rest_offsets(f.T_world_root, f.Ts_world_joint)
+        self.urdf_pub.publish(String(data=urdf.make_urdf(self.body_id, offsets)))
+        arr = Float64MultiArray(data=betas.tolist())
+        arr.layout.dim = [MultiArrayDimension(label="betas", size=len(betas), stride=len(betas))]
+        self.betas_pub.publish(arr)
+        self.height_pub.publish(Float64(data=urdf.height_proxy(offsets)))
+
+    def publish_diagnostics(self, reset_reason: str = "") -> None:
+        """Latency, buffer fill, drops, time per window on /diagnostics."""
+        with self._lock:
+            counts, queued = dict(self.counts), len(self._queue)
+        win = list(self._window_s)
+        level = DiagnosticStatus.WARN if reset_reason else DiagnosticStatus.OK
+        status = diagnostic_status(
+            f"{self.get_name()}: estimator", self.body_id, level,
+            f"reset: {reset_reason}" if reset_reason else "ok",
+            [*counts.items(), ("queued", queued),
+             ("buffer_fill", self.estimator.buffer_fill), ("window", self.window),
+             ("latency_s", self._latency_s), ("stamp_latency_s", self._stamp_latency_s),
+             ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
+             ("window_time_s_max", float(np.max(win)) if win else 0.0),
+             ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the estimator node alone (console script `estimator_node`)."""
+    rclpy.init(args=args)
+    node = None
+    executor = MultiThreadedExecutor(num_threads=2)
+    try:
+        node = EstimatorNode()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # a signal between two waits: rcl says 'context is not valid'
+        if rclpy.ok():
+            raise
+    finally:
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""Image node: RGB frames in, per-side 3D hand observations out (PoseArray + markers).
+
+Why it drops frames: hand detection is slower than the camera. The subscription (sensor-data
+QoS) only parks the newest frame in a one-slot mailbox; a worker in its own
+MutuallyExclusiveCallbackGroup takes it. A frame that arrives while one is still waiting
+replaces it and is counted as `dropped_busy`, so the node always works on the newest image and
+never builds a backlog.
+
+The detector is a constructor argument (`HandDetector`), so the node has no hard dependency on
+the hands extra: with `detector=None` it tries `egoallo_ros.hands.detector.make_detector()`;
+if that is missing (the hands extra, `pip install egoallo_ros[hands]`, is not installed) the
+node still runs, says so once, counts frames as `skipped_no_detector` and publishes nothing.
+
+Outputs, in the image's (optical) frame, stamped with the image stamp:
+`egoallo/hands/left` and `egoallo/hands/right` (geometry_msgs/PoseArray: 21 keypoints in MANO
+order — wrist, thumb 1–4, index 1–4, middle 1–4, ring 1–4, pinky 1–4 — pose 0 carries the
+wrist orientation, the others identity) and `egoallo/hands/markers` (MarkerArray).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+import cv2
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Point, Pose, PoseArray
+import numpy as np
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from egoallo_ros.geometry import wxyz_to_xyzw
+from egoallo_ros.nodes.common import (
+    BURST_QOS,
+    declare,
+    DEFAULT_QOS,
+    diagnostic_array,
+    diagnostic_status,
+)
+
+SIDES = ("left", "right")
+#: MANO/OpenPose 21-keypoint bones: each finger is a chain of 4 from the wrist (0).
+HAND_BONES = [(0 if k == 0 else 1 + 4 * f + k - 1, 1 + 4 * f + k)
+              for f in range(5) for k in range(4)]
+_CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True),
+             "mono8": (1, False)}
+
+
+@dataclass(frozen=True)
+class HandObservation:
+    """One detected hand in the camera (optical) frame.
+
+    keypoints (21, 3) metres, MANO order; wrist_quat (4,) wxyz, camera ← wrist; score in [0, 1].
+    """
+
+    side: str
+    keypoints: np.ndarray
+    wrist_quat: np.ndarray
+    score: float
+
+
+#: detector(rgb (H, W, 3) uint8, K (3, 3) pinhole intrinsics) -> hands found in the image.
+HandDetector = Callable[[np.ndarray, np.ndarray], Sequence[HandObservation]]
+
+
+def load_default_detector() -> tuple[HandDetector | None, str]:
+    """The hands extra's detector, or None and why not."""
+    try:
+        from egoallo_ros.hands.detector import make_detector  # a later issue provides this
+    except ImportError as exc:
+        return None, (f"hands extra not installed ({exc}); install it with "
+                      "`pip install egoallo_ros[hands]`: no hand observations are published")
+    return make_detector(), ""
+
+
+def decode_image(msg: Image | CompressedImage) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from a raw or compressed image; raises ValueError if unreadable."""
+    if isinstance(msg, CompressedImage):
+        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"cannot decode {msg.format!r} image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if msg.encoding not in _CHANNELS:
+        raise ValueError(f"unsupported encoding {msg.encoding!r}")
+    ch, bgr_order = _CHANNELS[msg.encoding]
+    row = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+    img = row[:, : msg.width * ch].reshape(msg.height, msg.width, ch)
+    if ch == 1:
+        return np.repeat(img, 3, axis=2)
+    img = img[..., :3]
+    return np.ascontiguousarray(img[..., ::-1] if bgr_order else img)
+
+
+class ImageNode(Node):
+    """Detect hands in the newest camera frame; publish per-side observations."""
+
+    def __init__(self, *, node_name: str = "egoallo_image", detector: HandDetector | None = None,
+                 **kwargs: Any) -> None:
+        """Declare and check parameters; wire the image/camera-info inputs and outputs."""
+        super().__init__(node_name, **kwargs)
+        self.image_transport: str = declare(
+            self, "image_transport", "compressed",
+            "Input type: sensor_msgs/CompressedImage or sensor_msgs/Image.",
+            choices=("compressed", "raw"))
+        self.image_topic: str = declare(
+            self, "image_topic", "/aria/camera_rgb/image/compressed", "RGB image input topic.")
+        self.camera_info_topic: str = declare(
+            self, "camera_info_topic", "/aria/camera_rgb/camera_info",
+            "Pinhole CameraInfo of the (rectified) image.")
+        self.min_score: float = declare(self, "min_score", 0.5,
+                                        "Hands scoring lower are not published.",
+                                        float_range=(0.0, 1.0))
+        self.worker_period_s: float = declare(self, "worker_period_s", 0.005,
+                                              "Worker poll period, s.", float_range=(1e-4, 1.0))
+        self.diagnostics_period_s: float = declare(
+            self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
+            float_range=(0.01, 3600.0))
+        if not self.image_topic or not self.camera_info_topic:
+            raise ValueError(f"{self.get_name()}: image_topic and camera_info_topic must not be "
+                             "empty")
+        self.detector_note = ""
+        if detector is None:
+            detector, self.detector_note = load_default_detector()
+            if detector is None:
+                self.get_logger().warn(self.detector_note)
+        self.detector = detector
+        self._lock = threading.Lock()
+        self._slot: Any = None
+        self._K: np.ndarray | None = None
+        self.counts = {"received": 0, "processed": 0, "dropped_busy": 0,
+                       "skipped_no_detector": 0, "skipped_no_camera_info": 0,
+                       "decode_errors": 0, "detector_errors": 0, "left": 0, "right": 0}
+        self._proc_s = 0.0
+        self._io_group = MutuallyExclusiveCallbackGroup()
+        self._worker_group = MutuallyExclusiveCallbackGroup()
+        self.hand_pubs = {side: self.create_publisher(PoseArray, f"egoallo/hands/{side}",
+                                                      BURST_QOS) for side in SIDES}
+        self.marker_pub = self.create_publisher(MarkerArray, "egoallo/hands/markers", BURST_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+        msg_type = CompressedImage if self.image_transport == "compressed" else Image
+        self.create_subscription(msg_type, self.image_topic, self._on_image,
+                                 qos_profile_sensor_data, callback_group=self._io_group)
+        self.create_subscription(CameraInfo, self.camera_info_topic, self._on_info,
+                                 qos_profile_sensor_data, callback_group=self._io_group)
+        self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
+        self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
+                          callback_group=self._io_group)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+        if np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0:
+            self._K = K
+
+    def _on_image(self, msg: Image | CompressedImage) -> None:
+        with self._lock:
+            self.counts["received"] += 1
+            if self._slot is not None:
+                self.counts["dropped_busy"] += 1
+            self._slot = msg
+
+    def _work(self) -> None:
+        with self._lock:
+            msg, self._slot = self._slot, None
+        if msg is None:
+            return
+        if self.detector is None:
+            self.counts["skipped_no_detector"] += 1
+            return
+        K = self._K
+        if K is None:
+            self.counts["skipped_no_camera_info"] += 1
+            self.get_logger().warn(f"no CameraInfo on {self.camera_info_topic} yet",
+                                   throttle_duration_sec=5.0)
+            return
+        t0 = time.monotonic()
+        try:
+            rgb = decode_image(msg)
+        except ValueError as exc:
+            self.counts["decode_errors"] += 1
+            self.get_logger().warn(f"dropping image: {exc}", throttle_duration_sec=5.0)
+            return
+        try:
+            hands = [h for h in self.detector(rgb, K) if h.score >= self.min_score]
+        except Exception as exc:  # a detector bug must not take the node down
+            self.counts["detector_errors"] += 1
+            self.get_logger().error(f"hand detector failed: {exc!r}", throttle_duration_sec=5.0)
+            return
+        self.counts["processed"] += 1
+        markers = []
+        for h in hands:
+            if h.side not in SIDES or np.shape(h.keypoints) != (21, 3):
+                continue
+            self.counts[h.side] += 1
+            arr = PoseArray(poses=[self._pose(p) for p in np.asarray(h.keypoints, float)])
+            arr.header = msg.header
+            x, y, z, w = (float(v) for v in wxyz_to_xyzw(np.asarray(h.wrist_quat, float)))
+            arr.poses[0].orientation.x, arr.poses[0].orientation.y = x, y
+            arr.poses[0].orientation.z, arr.poses[0].orientation.w = z, w
+            self.hand_pubs[h.side].publish(arr)
+            markers += self._markers(msg.header, h)
+        if markers:
+            self.marker_pub.publish(MarkerArray(markers=markers))
+        self._proc_s = time.monotonic() - t0
+
+    @staticmethod
+    def _pose(p: np.ndarray) -> Pose:
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+        pose.orientation.w = 1.0
+        return pose
+
+    @staticmethod
+    def _markers(header: Any, h: HandObservation) -> list[Marker]:
+        pts = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in h.keypoints]
+        color = ColorRGBA(r=0.9, g=0.3, b=0.3, a=1.0) if h.side == "left" else ColorRGBA(
+            r=0.3, g=0.9, b=0.3, a=1.0)
+        out = []
+        for mid, (mtype, points, scale) in enumerate((
+                (Marker.SPHERE_LIST, pts, 0.012),
+                (Marker.LINE_LIST, [pts[i] for b in HAND_BONES for i in b], 0.005))):
+            m = Marker(ns=f"hands/{h.side}", id=mid, type=mtype, action=Marker.ADD,
+                       points=points, color=color)
+            m.header = header
+            m.pose.orientation.w = 1.0
+            m.scale.x = m.scale.y = m.scale.z = scale
+            m.lifetime.nanosec = 200_000_000  # hands vanish when no longer detected
+            out.append(m)
+        return out
+
+    def publish_diagnostics(self) -> None:
+        """Frame counts (received, processed, dropped), detections, processing time."""
+        with self._lock:
+            counts = dict(self.counts)
+        if self.detector is None:
+            level, text = DiagnosticStatus.WARN, self.detector_note
+        elif self._K is None:
+            level, text = DiagnosticStatus.WARN, "waiting for CameraInfo"
+        else:
+            level, text = DiagnosticStatus.OK, "ok"
+        status = diagnostic_status(f"{self.get_name()}: hands", self.image_topic, level, text,
+                                   [*counts.items(), ("processing_s", self._proc_s)])
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the image node alone (console script `image_node`)."""
+    rclpy.init(args=args)
+    node = None
+    executor = MultiThreadedExecutor(num_threads=2)
+    try:
+        node = ImageNode()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # a signal between two waits: rcl says 'context is not valid'
+        if rclpy.ok():
+            raise
+    finally:
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,343 @@
+"""Pose node: device (or CPF) poses in, a clean 30 Hz CPF pose stream out.
+
+Why a separate node: the estimator needs an evenly spaced, gap-free CPF stream; real inputs come
+at any rate (Aria closed-loop poses at 1 kHz, a VIO at 10–200 Hz), sometimes with NaNs, repeats or
+reordering. This node owns all of that: it validates each message (dropping and counting bad ones),
+applies `T_device_cpf` (from `/tf_static` or a parameter), and resamples to `rate_hz` on a grid
+anchored at the first good stamp (slerp for rotation, lerp for position, of the *device* pose, then
+the rigid CPF offset). A gap longer than `max_gap_s` restarts the grid (a reset diagnostic);
+shorter gaps are bridged by interpolation, so the output has either exact grid spacing or a jump
+larger than `max_gap_s`, which is how the estimator recognises a reset.
+
+Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 100).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import threading
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
+from nav_msgs.msg import Odometry
+import numpy as np
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import ReliabilityPolicy
+import torch
+
+from egoallo_ros.geometry import (
+    pose_to_wxyz_xyz,
+    se3_compose,
+    se3_inverse,
+    slerp,
+    wxyz_xyz_to_pose,
+)
+from egoallo_ros.nodes.common import (
+    best_effort_qos,
+    BURST_QOS,
+    check_frame_id,
+    declare,
+    DEFAULT_QOS,
+    diagnostic_array,
+    diagnostic_status,
+    ns_to_stamp,
+    reject,
+    stamp_to_ns,
+    TF_STATIC_QOS,
+)
+
+try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - only without tf2_msgs
+    TFMessage = None
+
+INPUT_TYPES = {"pose_stamped": PoseStamped, "transform_stamped": TransformStamped,
+               "odometry": Odometry}
+CPF_SOURCES = ("tf_static", "parameter", "identity")
+DROP_REASONS = ("non_finite", "non_unit_quaternion", "stamp_backwards", "duplicate_stamp",
+                "wrong_frame", "waiting_for_tf_static")
+
+
+def _as_tensor(T: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(T, dtype=np.float64))
+
+
+@dataclass
+class Resampler:
+    """Resample a pose stream onto a fixed-rate grid; pure Python, so it is testable alone.
+
+    `add` takes strictly increasing stamps (the node filters the rest) and returns the grid
+    samples that became computable, plus whether the grid restarted (gap > max_gap_ns).
+    """
+
+    rate_hz: float
+    max_gap_ns: int
+    _anchor: int | None = None
+    _k: int = 0
+    _prev: tuple[int, np.ndarray] | None = field(default=None, repr=False)
+
+    def grid(self, k: int) -> int:
+        """Stamp (ns) of grid sample k."""
+        assert self._anchor is not None
+        return self._anchor + round(k * 1e9 / self.rate_hz)
+
+    def reset(self) -> None:
+        """Forget the grid and the last sample."""
+        self._anchor, self._k, self._prev = None, 0, None
+
+    def add(self, stamp_ns: int, T: np.ndarray) -> tuple[list[tuple[int, np.ndarray]], bool]:
+        """Grid samples (stamp_ns, T (7,)) up to `stamp_ns`, and whether the grid restarted."""
+        restarted = False
+        if self._prev is not None and stamp_ns - self._prev[0] > self.max_gap_ns:
+            self.reset()
+            restarted = True
+        if self._prev is None:
+            self._anchor, self._k, self._prev = stamp_ns, 1, (stamp_ns, T)
+            return [(stamp_ns, T)], restarted
+        s0, T0 = self._prev
+        out: list[tuple[int, np.ndarray]] = []
+        while self.grid(self._k) <= stamp_ns:
+            g = self.grid(self._k)
+            alpha = (g - s0) / (stamp_ns - s0)
+            out.append((g, interpolate(T0, T, alpha)))
+            self._k += 1
+        self._prev = (stamp_ns, T)
+        return out, restarted
+
+
+def interpolate(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
+    """wxyz_xyz pose at fraction alpha between T0 and T1 (slerp + lerp)."""
+    if alpha <= 0.0:
+        return T0
+    if alpha >= 1.0:
+        return T1
+    q = slerp(_as_tensor(T0[:4]), _as_tensor(T1[:4]), float(alpha)).numpy()
+    return np.concatenate([q, (1.0 - alpha) * T0[4:] + alpha * T1[4:]])
+
+
+class PoseNode(Node):
+    """Validate, transform to CPF and resample head poses for the estimator."""
+
+    def __init__(self, *, node_name: str = "egoallo_pose",
+                 on_cpf_pose: Callable[[int, np.ndarray], None] | None = None,
+                 **kwargs: object) -> None:
+        """Declare and check every parameter, then wire the input and outputs.
+
+        `on_cpf_pose(stamp_ns, T_world_cpf)` is an optional in-process hook (tests, tools); the
+        estimator itself always subscribes to the topic, so the graph is the same in bringup
+        and under launch.
+        """
+        super().__init__(node_name, **kwargs)
+        self.input_type: str = declare(
+            self, "input_type", "pose_stamped", "Message type of the input pose topic.",
+            choices=tuple(INPUT_TYPES))
+        self.input_topic: str = declare(
+            self, "input_topic", "/aria/device_pose", "Device (or CPF) pose input topic.")
+        self.input_queue_depth: int = declare(
+            self, "input_queue_depth", 1000,
+            "Input queue depth (1 kHz input: 1 s of poses, to ride out diffusion windows).",
+            int_range=(1, 100000))
+        self.input_reliability: str = declare(
+            self, "input_reliability", "best_effort",
+            "Input QoS reliability: best_effort matches every publisher (a lost pose is "
+            "interpolated over); reliable loses none but needs reliable publishers.",
+            choices=("best_effort", "reliable"))
+        self.world_frame: str = check_frame_id(self, "world_frame", declare(
+            self, "world_frame", "world",
+            "Frame the input poses are in (REP-105 world/map); other frame ids are dropped. "
+            "Also the output frame."))
+        self.cpf_source: str = declare(
+            self, "cpf_source", "tf_static",
+            "Where T_device_cpf comes from: /tf_static (device_frame -> cpf_frame), the "
+            "device_to_cpf_* parameters, or identity (the input already is the CPF pose).",
+            choices=CPF_SOURCES)
+        self.device_frame: str = check_frame_id(self, "device_frame", declare(
+            self, "device_frame", "aria_device", "Device frame in /tf_static (parent)."))
+        self.cpf_frame: str = check_frame_id(self, "cpf_frame", declare(
+            self, "cpf_frame", "aria_cpf", "CPF frame in /tf_static (child)."))
+        xyz = declare(self, "device_to_cpf_xyz", [0.0, 0.0, 0.0],
+                      "T_device_cpf translation x, y, z (m), with cpf_source = parameter.")
+        xyzw = declare(self, "device_to_cpf_xyzw", [0.0, 0.0, 0.0, 1.0],
+                       "T_device_cpf rotation as ROS x, y, z, w, with cpf_source = parameter.")
+        self.rate_hz: float = declare(self, "rate_hz", 30.0, "Output (resampling) rate, Hz.",
+                                      float_range=(1.0, 1000.0))
+        self.max_gap_s: float = declare(
+            self, "max_gap_s", 0.5,
+            "An input gap longer than this resets the stream (diagnostic, estimator reset); "
+            "shorter gaps are interpolated.", float_range=(0.001, 60.0))
+        self.quat_tolerance: float = declare(
+            self, "quat_tolerance", 0.01,
+            "Drop poses whose quaternion norm differs from 1 by more than this.",
+            float_range=(1e-9, 0.5))
+        self.diagnostics_period_s: float = declare(
+            self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
+            float_range=(0.01, 3600.0))
+        if len(xyz) != 3:
+            reject(self, "device_to_cpf_xyz", list(xyz), "must have 3 elements")
+        if len(xyzw) != 4:
+            reject(self, "device_to_cpf_xyzw", list(xyzw), "must have 4 elements (x, y, z, w)")
+        T_param = pose_to_wxyz_xyz(tuple(xyz), tuple(xyzw))
+        if not np.all(np.isfinite(T_param)) or abs(np.linalg.norm(T_param[:4]) - 1.0) > 1e-3:
+            reject(self, "device_to_cpf_xyzw", list(xyzw), "must be a finite unit quaternion")
+        if 1.0 / self.rate_hz > self.max_gap_s:
+            reject(self, "max_gap_s", self.max_gap_s,
+                   f"must be at least one output period (1/rate_hz = {1.0 / self.rate_hz} s)")
+
+        self._T_device_cpf: np.ndarray | None = {
+            "parameter": T_param / np.r_[np.linalg.norm(T_param[:4]), 1, 1, 1, 1, 1, 1],
+            "identity": np.array([1.0, 0, 0, 0, 0, 0, 0]),
+            "tf_static": None}[self.cpf_source]
+        self._on_cpf_pose = on_cpf_pose
+        self._lock = threading.Lock()
+        self._resampler = Resampler(self.rate_hz, int(round(self.max_gap_s * 1e9)))
+        self._last_stamp: int | None = None
+        self.drop_counts: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self.received = 0
+        self.published = 0
+        self.resets = 0
+        self._last_reset_gap_s = 0.0
+
+        self._group = MutuallyExclusiveCallbackGroup()
+        self.cpf_pub = self.create_publisher(PoseStamped, "egoallo/cpf_pose", BURST_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+        input_qos = best_effort_qos(self.input_queue_depth)
+        if self.input_reliability == "reliable":
+            input_qos.reliability = ReliabilityPolicy.RELIABLE
+        self.create_subscription(INPUT_TYPES[self.input_type], self.input_topic, self._on_input,
+                                 input_qos,
+                                 callback_group=self._group)
+        if self.cpf_source == "tf_static":
+            if TFMessage is None:
+                reject(self, "cpf_source", "tf_static", "needs tf2_msgs, which is not importable "
+                       "(run tools/gen_tf2_msgs.py, or set cpf_source:=parameter)")
+            self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, TF_STATIC_QOS,
+                                     callback_group=self._group)
+        self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
+                          callback_group=self._group)
+        self.get_logger().info(
+            f"{self.input_type} on {self.input_topic} -> egoallo/cpf_pose at {self.rate_hz} Hz "
+            f"(T_device_cpf from {self.cpf_source})")
+
+    # -- input -------------------------------------------------------------------------------
+    def _on_tf_static(self, msg: "TFMessage") -> None:
+        """Take T_device_cpf from the first matching static transform (either direction)."""
+        for t in msg.transforms:
+            parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
+            tr, r = t.transform.translation, t.transform.rotation
+            T = pose_to_wxyz_xyz((tr.x, tr.y, tr.z), (r.x, r.y, r.z, r.w))
+            if (parent, child) == (self.device_frame, self.cpf_frame):
+                pass
+            elif (parent, child) == (self.cpf_frame, self.device_frame):
+                T = se3_inverse(_as_tensor(T)).numpy()
+            else:
+                continue
+            if self._T_device_cpf is None:
+                self.get_logger().info(f"T_device_cpf from /tf_static: {T.round(4).tolist()}")
+            self._T_device_cpf = T
+            return
+
+    def _extract(self, msg: object) -> tuple[int, str, np.ndarray]:
+        if isinstance(msg, TransformStamped):
+            tr, r = msg.transform.translation, msg.transform.rotation
+            p = (tr.x, tr.y, tr.z)
+        else:
+            pose: Pose = msg.pose.pose if isinstance(msg, Odometry) else msg.pose
+            p = (pose.position.x, pose.position.y, pose.position.z)
+            r = pose.orientation
+        T = pose_to_wxyz_xyz(p, (r.x, r.y, r.z, r.w))
+        return stamp_to_ns(msg.header.stamp), msg.header.frame_id.lstrip("/"), T
+
+    def _drop(self, reason: str) -> None:
+        self.drop_counts[reason] += 1
+        self.get_logger().warn(f"dropping input pose: {reason}", throttle_duration_sec=2.0)
+
+    def _on_input(self, msg: object) -> None:
+        """Validate one pose; feed the resampler; publish the grid samples it yields."""
+        self.received += 1
+        stamp, frame, T = self._extract(msg)
+        if not np.all(np.isfinite(T)):
+            return self._drop("non_finite")
+        norm = float(np.linalg.norm(T[:4]))
+        if abs(norm - 1.0) > self.quat_tolerance:
+            return self._drop("non_unit_quaternion")
+        if frame and frame != self.world_frame:
+            return self._drop("wrong_frame")
+        if self._last_stamp is not None:
+            if stamp == self._last_stamp:
+                return self._drop("duplicate_stamp")
+            if stamp < self._last_stamp:
+                return self._drop("stamp_backwards")
+        if self._T_device_cpf is None:
+            return self._drop("waiting_for_tf_static")
+        T = T.copy()
+        T[:4] /= norm
+        gap_s = 0.0 if self._last_stamp is None else (stamp - self._last_stamp) * 1e-9
+        self._last_stamp = stamp
+        samples, restarted = self._resampler.add(stamp, T)
+        if restarted:
+            self.resets += 1
+            self._last_reset_gap_s = gap_s
+            self.get_logger().warn(f"input gap of {gap_s:.3f} s > max_gap_s = {self.max_gap_s}: "
+                                   "resetting the stream")
+            self.publish_diagnostics()
+        if not samples:
+            return None
+        T_dev = torch.as_tensor(np.stack([s[1] for s in samples]))
+        T_cpf = se3_compose(T_dev, _as_tensor(self._T_device_cpf)[None]).numpy()
+        for (g, _), T_world_cpf in zip(samples, T_cpf):
+            out = PoseStamped()
+            out.header.stamp = ns_to_stamp(g)
+            out.header.frame_id = self.world_frame
+            (out.pose.position.x, out.pose.position.y, out.pose.position.z), (
+                out.pose.orientation.x, out.pose.orientation.y, out.pose.orientation.z,
+                out.pose.orientation.w) = wxyz_xyz_to_pose(T_world_cpf)
+            self.cpf_pub.publish(out)
+            self.published += 1
+            if self._on_cpf_pose is not None:
+                self._on_cpf_pose(g, T_world_cpf)
+        return None
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def publish_diagnostics(self) -> None:
+        """Publish drop counts, resets and rates on /diagnostics."""
+        dropped = sum(self.drop_counts.values())
+        if self._T_device_cpf is None:
+            level, text = DiagnosticStatus.WARN, (
+                f"waiting for {self.device_frame} -> {self.cpf_frame} on /tf_static")
+        elif dropped:
+            level, text = DiagnosticStatus.WARN, f"{dropped} input poses dropped"
+        else:
+            level, text = DiagnosticStatus.OK, "ok"
+        status = diagnostic_status(
+            f"{self.get_name()}: pose input", self.input_topic, level, text,
+            [("received", self.received), ("published", self.published),
+             ("dropped", dropped), *((f"dropped_{k}", v) for k, v in self.drop_counts.items()),
+             ("resets", self.resets), ("last_reset_gap_s", self._last_reset_gap_s),
+             ("rate_hz", self.rate_hz)])
+        self.diag_pub.publish(diagnostic_array(self, status))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the pose node alone (console script `pose_node`)."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PoseNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # a signal between two waits: rcl says 'context is not valid'
+        if rclpy.ok():
+            raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

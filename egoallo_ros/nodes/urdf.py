@@ -1,0 +1,189 @@
+"""A minimal per-body URDF and the matching joint-state convention (REP-155 names).
+
+Why here: `/humans/bodies/<id>/joint_states` is only useful if its joint values drive a URDF to
+exactly the pose the estimator computed (ROS4HRI's open issue is that they do not). So the URDF
+and the JointState angles are defined together: each SMPL-H ball joint is three revolute joints
+`<joint>_<id>_rx`, `_ry`, `_rz` (about the parent's x, then y, then z: R = Rx(a)·Ry(b)·Rz(c)),
+with massless intermediate links `<joint>_<id>_rx_link`, `_ry_link`, ending in the link
+`<joint>_<id>`. The root link is `body_<id>`; `pelvis_<id>` hangs from it by a fixed joint.
+
+The rest offsets come from the estimator's own forward kinematics (parent-frame offset of each
+joint, identical for every frame of one shape), so the URDF is the body model at the current β
+by construction. `egoallo_ros/viz/urdf.py` (a later issue) replaces the geometry with meshes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import torch
+
+from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
+from egoallo_ros.geometry import quat_apply, quat_inverse, quat_to_matrix
+
+AXES = ("rx", "ry", "rz")
+_HEAD = JOINT_NAMES.index("head")
+_FEET = (JOINT_NAMES.index("left_foot"), JOINT_NAMES.index("right_foot"))
+
+
+def parent_of(joint: int) -> int:
+    """SMPL-H parent (52-joint indexing) of joint 1..51."""
+    return SMPLH_PARENT_INDICES[joint - 1] + 1
+
+
+def link_name(joint: int, body_id: str) -> str:
+    """REP-155 link/frame name of SMPL-H joint `joint` (0..51)."""
+    return f"{JOINT_NAMES[joint]}_{body_id}"
+
+
+def root_frame(body_id: str) -> str:
+    """REP-155 body root frame."""
+    return f"body_{body_id}"
+
+
+def dof_names(body_id: str) -> list[str]:
+    """The 153 revolute joint names, in JointState order (joint 1..51, then rx, ry, rz)."""
+    return [f"{JOINT_NAMES[j]}_{body_id}_{a}" for j in range(1, 52) for a in AXES]
+
+
+def xyz_angles(local_quats: np.ndarray) -> np.ndarray:
+    """Angles (..., 51, 3) with R = Rx(a)·Ry(b)·Rz(c) from local wxyz quaternions (..., 51, 4).
+
+    b is in [-π/2, π/2]; near b = ±π/2 (gimbal lock) a + c is what matters, and any split that
+    reproduces R is returned.
+    """
+    R = quat_to_matrix(torch.as_tensor(np.asarray(local_quats, dtype=np.float64))).numpy()
+    b = np.arcsin(np.clip(R[..., 0, 2], -1.0, 1.0))
+    a = np.arctan2(-R[..., 1, 2], R[..., 2, 2])
+    c = np.arctan2(-R[..., 0, 1], R[..., 0, 0])
+    lock = np.abs(R[..., 0, 2]) > 1.0 - 1e-9
+    if np.any(lock):  # a free; put all of it in c with a = 0
+        a = np.where(lock, 0.0, a)
+        c = np.where(lock, np.arctan2(R[..., 1, 0], R[..., 1, 1]), c)
+    return np.stack([a, b, c], axis=-1)
+
+
+def matrix_from_xyz_angles(angles: np.ndarray) -> np.ndarray:
+    """Rx(a)·Ry(b)·Rz(c) (..., 3, 3) from angles (..., 3): the inverse of `xyz_angles`."""
+    a, b, c = (angles[..., k] for k in range(3))
+    one, zero = np.ones_like(a), np.zeros_like(a)
+
+    def rot(rows: Sequence[Sequence[np.ndarray]]) -> np.ndarray:
+        return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+    rx = rot([[one, zero, zero], [zero, np.cos(a), -np.sin(a)], [zero, np.sin(a), np.cos(a)]])
+    ry = rot([[np.cos(b), zero, np.sin(b)], [zero, one, zero], [-np.sin(b), zero, np.cos(b)]])
+    rz = rot([[np.cos(c), -np.sin(c), zero], [np.sin(c), np.cos(c), zero], [zero, zero, one]])
+    return rx @ ry @ rz
+
+
+def rest_offsets(T_world_root: np.ndarray, Ts_world_joint: np.ndarray) -> np.ndarray:
+    """Offsets (51, 3) of joints 1..51 in their parent's frame, from one posed frame.
+
+    In the body model's FK `p_j = p_parent + R_world_parent · t_j`, so
+    `t_j = R_world_parentᵀ (p_j − p_parent)`: the rest skeleton at the frame's β.
+    """
+    Ts = np.concatenate([np.asarray(T_world_root)[None], np.asarray(Ts_world_joint)], axis=0)
+    Ts_t = torch.as_tensor(Ts, dtype=torch.float64)
+    parents = torch.tensor([parent_of(j) for j in range(1, 52)])
+    Tp = Ts_t[parents]
+    d = Ts_t[1:, 4:] - Tp[:, 4:]
+    return quat_apply(quat_inverse(Tp[:, :4]), d).numpy()
+
+
+def rest_joints(offsets: np.ndarray) -> np.ndarray:
+    """Rest joint positions (52, 3) in the root frame from parent offsets (51, 3)."""
+    J = np.zeros((52, 3))
+    for j in range(1, 52):
+        J[j] = J[parent_of(j)] + offsets[j - 1]
+    return J
+
+
+def height_proxy(offsets: np.ndarray) -> float:
+    """Standing height (m) from the rest skeleton (SMPL rest frame, +Y up).
+
+    Head joint to the lower toe joint plus 0.20 m of skull and sole: a joint-only proxy (the
+    node has no mesh), the same one the training-data tools use.
+    """
+    J = rest_joints(offsets)
+    return float(J[_HEAD, 1] - min(J[_FEET[0], 1], J[_FEET[1], 1]) + 0.20)
+
+
+def _rpy_z_to(direction: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw that turns +z onto `direction` (for a cylinder along a bone)."""
+    d = direction / max(np.linalg.norm(direction), 1e-12)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, d)
+    s, c = np.linalg.norm(v), float(np.dot(z, d))
+    if s < 1e-9:
+        R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = v / s
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + s * K + (1 - c) * K @ K
+    pitch = math.asin(-max(-1.0, min(1.0, R[2, 0])))
+    roll = math.atan2(R[2, 1], R[2, 2])
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    return roll, pitch, yaw
+
+
+_MATERIAL = "egoallo_body"
+
+
+def _attrs(**attrs: str) -> str:
+    """XML attributes, each value quoted and escaped."""
+    return "".join(f" {k}={quoteattr(str(v))}" for k, v in attrs.items())
+
+
+def _v(xs: Sequence[float]) -> str:
+    return " ".join(f"{x:.6f}" for x in xs)
+
+
+def make_urdf(body_id: str, offsets: np.ndarray) -> str:
+    """URDF text for one body: root `body_<id>`, 3 revolute DOF per joint, cylinder bones."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    children: dict[int, list[int]] = {j: [] for j in range(52)}
+    for j in range(1, 52):
+        children[parent_of(j)].append(j)
+    out = ["<?xml version='1.0'?>", f"<robot{_attrs(name=root_frame(body_id))}>",
+           f"  <material{_attrs(name=_MATERIAL)}><color{_attrs(rgba='0.2 0.6 0.9 1.0')}/>"
+           "</material>",
+           f"  <link{_attrs(name=root_frame(body_id))}/>"]
+    material = f"<material{_attrs(name=_MATERIAL)}/>"
+    for j in range(52):
+        radius = 0.025 if j <= 21 else 0.008
+        visuals = [f"    <visual><geometry><sphere{_attrs(radius=f'{radius * 1.3:.4f}')}/>"
+                   f"</geometry>{material}</visual>"]
+        for c in children[j]:
+            off = offsets[c - 1]
+            length = float(np.linalg.norm(off))
+            if length < 1e-6:
+                continue
+            visuals.append(
+                f"    <visual><origin{_attrs(xyz=_v(off / 2), rpy=_v(_rpy_z_to(off)))}/>"
+                f"<geometry><cylinder{_attrs(radius=f'{radius:.4f}', length=f'{length:.6f}')}/>"
+                f"</geometry>{material}</visual>")
+        out.append(f"  <link{_attrs(name=link_name(j, body_id))}>")
+        out.extend(visuals)
+        out.append("  </link>")
+    out.append(f"  <joint{_attrs(name=f'pelvis_{body_id}_fixed', type='fixed')}>"
+               f"<parent{_attrs(link=root_frame(body_id))}/>"
+               f"<child{_attrs(link=link_name(0, body_id))}/></joint>")
+    limit = _attrs(lower=f"{-math.pi:.6f}", upper=f"{math.pi:.6f}", effort="0",
+                   velocity="100")
+    for j in range(1, 52):
+        name = link_name(j, body_id)
+        chain = [link_name(parent_of(j), body_id), f"{name}_rx_link", f"{name}_ry_link", name]
+        out.append(f"  <link{_attrs(name=chain[1])}/>\n  <link{_attrs(name=chain[2])}/>")
+        for k, axis in enumerate(AXES):
+            origin = offsets[j - 1] if k == 0 else np.zeros(3)
+            out.append(
+                f"  <joint{_attrs(name=f'{name}_{axis}', type='revolute')}>"
+                f"<parent{_attrs(link=chain[k])}/><child{_attrs(link=chain[k + 1])}/>"
+                f"<origin{_attrs(xyz=_v(origin), rpy='0 0 0')}/>"
+                f"<axis{_attrs(xyz=_v(np.eye(3)[k]))}/><limit{limit}/></joint>")
+    out.append("</robot>\n")
+    return "\n".join(out)

@@ -1,0 +1,551 @@
+"""The ROS node suite over real DDS on loopback: pose → estimator → outputs, image, bringup.
+
+Everything runs in-process with rclpy (the conftest forces the loopback-only DDS environment and
+gives one rclpy Context per test), except the signal tests, which run `egoallo_bringup` as a
+subprocess. The denoiser is a random tiny one and the body model a small synthetic SMPL-H-layout
+npz, so the suite needs no checkpoint and runs in well under a minute on 2 cores.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable, Iterator
+import xml.etree.ElementTree as ET
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+tf2_msgs_msg = pytest.importorskip(
+    "tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
+from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
+import numpy as np  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, JointState  # noqa: E402
+from std_msgs.msg import Float64, String  # noqa: E402
+import torch  # noqa: E402
+from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
+
+from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES  # noqa: E402
+from egoallo_ros.geometry import (  # noqa: E402
+    pose_to_wxyz_xyz,
+    quat_to_matrix,
+    se3_compose,
+    xyzw_to_wxyz,
+)
+from egoallo_ros.nodes import urdf  # noqa: E402
+from egoallo_ros.nodes.common import (  # noqa: E402
+    best_effort_qos,
+    BURST_QOS,
+    DEFAULT_QOS,
+    LATCHED_QOS,
+    ns_to_stamp,
+    ParameterValueError,
+    stamp_to_ns,
+)
+from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
+from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
+from egoallo_ros.nodes.pose_node import PoseNode, Resampler  # noqa: E402
+
+TFMessage = tf2_msgs_msg.TFMessage
+REPO = Path(__file__).resolve().parents[1]
+BASE_NS = 1_000 * 1_000_000_000  # stamps start at t = 1000 s
+PERIOD_NS = 1e9 / 30.0
+XYZ_DEVICE_CPF = [0.01, -0.05, 0.02]
+XYZW_DEVICE_CPF = [math.sin(0.2), 0.0, 0.0, math.cos(0.2)]  # 0.4 rad about x
+
+
+# -- fixtures ---------------------------------------------------------------------------------
+def _rest_joints() -> np.ndarray:
+    """A plausible SMPL-H rest skeleton (52, 3), +Y up, metres (synthetic, for tests)."""
+    body = np.array([
+        [0, 0, 0], [0.06, -0.09, -0.01], [-0.06, -0.09, -0.01], [0, 0.11, -0.02],
+        [0.10, -0.47, 0.0], [-0.10, -0.47, 0.0], [0, 0.24, 0.0], [0.09, -0.87, -0.04],
+        [-0.09, -0.87, -0.04], [0, 0.30, 0.02], [0.12, -0.93, 0.08], [-0.12, -0.93, 0.08],
+        [0, 0.51, -0.01], [0.07, 0.42, 0.0], [-0.07, 0.42, 0.0], [0, 0.58, 0.04],
+        [0.17, 0.45, -0.01], [-0.17, 0.45, -0.01], [0.43, 0.43, -0.03], [-0.43, 0.43, -0.03],
+        [0.68, 0.43, -0.02], [-0.68, 0.43, -0.02]])
+    out = [*body]
+    for side, wrist in ((1, 20), (-1, 21)):
+        for f in range(5):
+            base = body[wrist] + np.array([0.08, -0.01, 0.03 - 0.017 * f]) * [side, 1, 1]
+            for k in range(3):
+                out.append(base + k * np.array([0.028 * side, 0.0, 0.0]))
+    return np.array(out)
+
+
+@pytest.fixture(scope="session")
+def body_npz(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny SMPL-H-layout body model file: one vertex per joint plus four CPF vertices."""
+    J = _rest_joints()
+    cpf = J[15] + np.array([[0.03, 0.08, 0.1], [0.03, 0.08, 0.1], [-0.03, 0.08, 0.1],
+                            [-0.03, 0.08, 0.1]])
+    v = np.concatenate([J, cpf])
+    V = len(v)
+    shapedirs = np.zeros((V, 3, 16))
+    shapedirs[:, :, 0] = 0.05 * v
+    J_reg = np.zeros((52, V))
+    J_reg[:, :52] = np.eye(52)
+    weights = np.zeros((V, 52))
+    weights[:52, :52] = np.eye(52)
+    weights[52:, 15] = 1.0
+    kintree = np.stack([[-1] + [p + 1 for p in SMPLH_PARENT_INDICES], np.arange(52)])
+    path = tmp_path_factory.mktemp("body") / "body_model.npz"
+    np.savez(path, v_template=v, shapedirs=shapedirs, posedirs=np.zeros((V, 3, 459)),
+             J_regressor=J_reg, weights=weights, f=np.array([[0, 1, 2]]),
+             kintree_table=kintree, cpf_vertex_ids=np.array([52, 53, 54, 55]))
+    return path
+
+
+class Graph:
+    """The nodes as bringup runs them, plus a probe node.
+
+    As in `egoallo_bringup`: the high-rate pose node on a SingleThreadedExecutor thread (rclpy's
+    MultiThreadedExecutor loses part of a 1 kHz stream), the estimator and image nodes on a
+    MultiThreadedExecutor. The probe (which collects outputs) shares the single-threaded one.
+    """
+
+    def __init__(self, context: Any) -> None:
+        self.context = context
+        self.single = SingleThreadedExecutor(context=context)
+        self.multi = MultiThreadedExecutor(num_threads=3, context=context)
+        self.probe = Node("test_probe", context=context)
+        self.nodes: list[Node] = [self.probe]
+        self.single.add_node(self.probe)
+        self._threads = [threading.Thread(target=ex.spin, daemon=True)
+                         for ex in (self.single, self.multi)]
+        for t in self._threads:
+            t.start()
+
+    def add(self, node: Node, single: bool = False) -> Node:
+        self.nodes.append(node)
+        (self.single if single else self.multi).add_node(node)
+        return node
+
+    def collect(self, msg_type: Any, topic: str, qos: Any = BURST_QOS) -> list[Any]:
+        msgs: list[Any] = []
+        self.probe.create_subscription(msg_type, topic, msgs.append, qos)
+        return msgs
+
+    def close(self) -> None:
+        for ex in (self.single, self.multi):
+            ex.shutdown(timeout_sec=5.0)
+        for node in self.nodes:
+            node.destroy_node()
+
+
+@pytest.fixture
+def graph(ros_context: Any) -> Iterator[Graph]:
+    """A spinning graph for one test."""
+    g = Graph(ros_context)
+    try:
+        yield g
+    finally:
+        g.close()
+
+
+def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    """Poll `pred` until true; fail naming `what` after `timeout` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def T_world_device(t: float) -> np.ndarray:
+    """A walking head: a 1.5 m circle at ~0.75 m/s, a 2 Hz bob, a little pitch."""
+    yaw = 0.5 * t
+    pitch = 0.1 * math.sin(2.0 * math.pi * 0.5 * t)
+    cz, sz, cy, sy = math.cos(yaw / 2), math.sin(yaw / 2), math.cos(pitch / 2), math.sin(
+        pitch / 2)
+    q = np.array([cz * cy, -sz * sy, cz * sy, sz * cy])  # yaw about z ⊗ pitch about y
+    q /= np.linalg.norm(q)
+    p = [1.5 * math.cos(yaw), 1.5 * math.sin(yaw), 1.6 + 0.02 * math.sin(2 * math.pi * 2 * t)]
+    return np.concatenate([q, p])
+
+
+def pose_msg(stamp_ns: int, T: np.ndarray, frame: str = "world") -> PoseStamped:
+    """A PoseStamped from a wxyz_xyz pose (the test's own boundary conversion)."""
+    msg = PoseStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in T[4:])
+    (msg.pose.orientation.w, msg.pose.orientation.x, msg.pose.orientation.y,
+     msg.pose.orientation.z) = (float(v) for v in T[:4])
+    return msg
+
+
+def play(pub: Any, stamps_ns: list[int], extra: dict[int, list[PoseStamped]] | None = None,
+         speed: float = 1.0) -> None:
+    """Publish the trajectory at its stamps' rate (1 kHz) in real time, plus extra messages."""
+    extra = extra or {}
+    start, t0 = time.monotonic(), stamps_ns[0]
+    for i, s in enumerate(stamps_ns):
+        due = start + (s - t0) * 1e-9 / speed
+        delay = due - time.monotonic()
+        if delay > 0.002:
+            time.sleep(delay)
+        pub.publish(pose_msg(s, T_world_device((s - BASE_NS) * 1e-9)))
+        for bad in extra.get(i, []):
+            pub.publish(bad)
+
+
+def make_pipeline(graph: Graph, body_npz: Path, **estimator: Any) -> tuple[PoseNode, Any]:
+    """Pose node (T_device_cpf by parameter) + estimator (random tiny denoiser)."""
+    pose = graph.add(PoseNode(context=graph.context, parameter_overrides=[
+        Parameter("cpf_source", value="parameter"),
+        Parameter("device_to_cpf_xyz", value=XYZ_DEVICE_CPF),
+        Parameter("device_to_cpf_xyzw", value=XYZW_DEVICE_CPF),
+        Parameter("input_queue_depth", value=5000),
+        Parameter("input_reliability", value="reliable"),
+        Parameter("diagnostics_period_s", value=0.2)]), single=True)
+    params = {"checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
+              "diagnostics_period_s": 0.2, **estimator}
+    est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in params.items()]))
+    return pose, est
+
+
+def input_publisher(graph: Graph) -> Any:
+    pub = graph.probe.create_publisher(PoseStamped, "/aria/device_pose", QoSProfile(
+        depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+    wait_for(lambda: pub.get_subscription_count() >= 1, 10, "pose node to subscribe")
+    return pub
+
+
+def diag_values(msgs: list[DiagnosticArray], name_part: str) -> list[dict[str, str]]:
+    """Key/value dicts of every status whose name contains `name_part`, in order."""
+    return [{kv.key: kv.value for kv in s.values} | {"_message": s.message}
+            for m in list(msgs) for s in m.status if name_part in s.name]
+
+
+# -- pure helpers -----------------------------------------------------------------------------
+def test_resampler_grid_interpolation_and_restart() -> None:
+    """1 kHz in → exact 30 Hz grid out, linear in between; a long gap restarts the grid."""
+    r = Resampler(30.0, int(0.5e9))
+    out = []
+    for i in range(1001):
+        T = np.array([1.0, 0, 0, 0, i * 1e-3, 0, 0])  # x = t
+        samples, restarted = r.add(BASE_NS + i * 1_000_000, T)
+        assert not restarted
+        out += samples
+    stamps = [s for s, _ in out]
+    assert stamps == [BASE_NS + round(k * 1e9 / 30) for k in range(31)]
+    assert np.allclose([T[4] for _, T in out], [(s - BASE_NS) * 1e-9 for s in stamps])
+    samples, restarted = r.add(BASE_NS + 2_000_000_000, np.array([1.0, 0, 0, 0, 2, 0, 0]))
+    assert restarted and [s for s, _ in samples] == [BASE_NS + 2_000_000_000]
+
+
+def test_joint_angles_match_rotations_and_urdf() -> None:
+    """JointState angles rebuild the local rotations; the URDF's revolute joints are the names."""
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(5, 51, 4, generator=g, dtype=torch.float64),
+                                      dim=-1)
+    ang = urdf.xyz_angles(q.numpy())
+    assert np.allclose(urdf.matrix_from_xyz_angles(ang), quat_to_matrix(q).numpy(), atol=1e-9)
+    offsets = _rest_joints()[1:] - _rest_joints()[[urdf.parent_of(j) for j in range(1, 52)]]
+    root = ET.fromstring(urdf.make_urdf("wearer", offsets))
+    revolute = [j.get("name") for j in root.iter("joint") if j.get("type") == "revolute"]
+    assert revolute == urdf.dof_names("wearer") and len(revolute) == 153
+    links = {link.get("name") for link in root.iter("link")}
+    assert {"body_wearer", *(f"{n}_wearer" for n in JOINT_NAMES)} <= links
+    assert 1.5 < urdf.height_proxy(offsets) < 2.0
+
+
+# -- the pipeline ---------------------------------------------------------------------------
+def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
+                                                               body_npz: Path) -> None:
+    """1 kHz device poses → 30 Hz CPF → per-frame outputs with matching stamps; bad input counted.
+
+    Also: TF and JointState agree (joint values drive the URDF to the published pose), the head
+    pose equals the input CPF pose, the URDF is latched, and window boundaries are continuous.
+    """
+    pose, est = make_pipeline(graph, body_npz)
+    cpf = graph.collect(PoseStamped, "egoallo/cpf_pose")
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    tfs = graph.collect(TFMessage, "/tf")
+    heads = graph.collect(PoseStamped, "/humans/bodies/wearer/head_pose")
+    markers = graph.collect(MarkerArray, "/humans/bodies/wearer/markers")
+    contacts = graph.collect(JointState, "/humans/bodies/wearer/foot_contacts")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    floor_pub = graph.probe.create_publisher(Float64, "/aria/floor_height", LATCHED_QOS)
+    floor_pub.publish(Float64(data=0.0))
+    pub = input_publisher(graph)
+
+    stamps = [BASE_NS + i * 1_000_000 for i in range(2500)]  # 2.5 s at 1 kHz
+    play(pub, stamps[:1200])
+    # Bad messages, spaced out (a best-effort burst could lose one, and this checks counts).
+    s0 = stamps[1199]
+    nan_T = T_world_device(1.2)
+    nan_T[5] = float("nan")
+    long_T = T_world_device(1.2)
+    long_T[:4] *= 1.5
+    for bad in (pose_msg(s0 + 100_000, nan_T), pose_msg(s0 + 200_000, long_T),
+                pose_msg(s0, T_world_device(1.199)),                     # duplicate
+                pose_msg(stamps[1100], T_world_device(1.1)),             # backwards
+                pose_msg(s0 + 300_000, T_world_device(1.2), "odom")):    # wrong frame
+        time.sleep(0.02)
+        pub.publish(bad)
+    time.sleep(0.02)
+    play(pub, stamps[1200:])
+
+    n_cpf = 75  # grid stamps k = 0..74 lie within 2.499 s
+    wait_for(lambda: len(cpf) >= n_cpf, 10, "75 CPF poses")
+    expected = (n_cpf - 1) // 16 * 16  # the first pose only anchors; windows every 16 frames
+    wait_for(lambda: len(joints) >= expected, 60, f"{expected} joint states")
+    time.sleep(0.3)
+    cpf_stamps = [stamp_to_ns(m.header.stamp) for m in cpf]
+    assert cpf_stamps == [BASE_NS + round(k * PERIOD_NS) for k in range(n_cpf)]
+    assert all(m.header.frame_id == "world" for m in cpf)
+    # CPF = device ∘ T_device_cpf, interpolated exactly enough at 1 kHz.
+    T_dc = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+    for m, s in zip(cpf[::10], cpf_stamps[::10]):
+        want = se3_compose(torch.as_tensor(T_world_device((s - BASE_NS) * 1e-9)),
+                           torch.as_tensor(T_dc)).numpy()
+        p, o = m.pose.position, m.pose.orientation
+        got = pose_to_wxyz_xyz((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+        assert np.allclose(got[4:], want[4:], atol=1e-3)
+        assert abs(abs(np.dot(got[:4], want[:4])) - 1) < 1e-6
+
+    # Joint states: 30 Hz, stamped with the CPF stamps, REP-155 names, finite.
+    js_stamps = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert len(js_stamps) == expected
+    assert js_stamps == cpf_stamps[1:1 + expected]
+    assert all(list(m.name) == urdf.dof_names("wearer") for m in joints)
+    assert np.all(np.isfinite([m.position for m in joints]))
+    assert [stamp_to_ns(m.header.stamp) for m in heads] == js_stamps
+    assert [stamp_to_ns(m.header.stamp) for m in contacts] == js_stamps
+    assert len(contacts[0].name) == 4 and contacts[0].name[0] == "left_ankle_wearer"
+
+    # The head output is the input CPF pose (the body is aligned to it).
+    by_stamp = {stamp_to_ns(m.header.stamp): m for m in cpf}
+    for h in heads[::7]:
+        c = by_stamp[stamp_to_ns(h.header.stamp)]
+        assert abs(h.pose.position.x - c.pose.position.x) < 1e-5
+        assert abs(h.pose.position.z - c.pose.position.z) < 1e-5
+
+    # TF: world → body_wearer → every joint, same stamps; joint values = TF rotations.
+    body_tfs = [m for m in tfs if any(t.child_frame_id == "body_wearer" for t in m.transforms)]
+    assert [stamp_to_ns(m.transforms[0].header.stamp) for m in body_tfs] == js_stamps
+    tf0 = {t.child_frame_id: t for t in body_tfs[-1].transforms}
+    assert tf0["body_wearer"].header.frame_id == "world"
+    assert {f"{n}_wearer" for n in JOINT_NAMES} | {"head", "left_wrist", "right_wrist"} <= set(
+        tf0)
+    assert tf0["left_knee_wearer"].header.frame_id == "left_hip_wearer"
+    ang = np.asarray(joints[-1].position).reshape(51, 3)
+    for j in (4, 16, 20, 30):  # knee, shoulder, wrist, a finger
+        r = tf0[f"{JOINT_NAMES[j]}_wearer"].transform.rotation
+        R_tf = quat_to_matrix(torch.as_tensor(xyzw_to_wxyz(np.array([r.x, r.y, r.z, r.w])))
+                              ).numpy()
+        assert np.allclose(urdf.matrix_from_xyz_angles(ang[j - 1]), R_tf, atol=1e-5)
+
+    # Latched URDF (a late subscriber gets it) with exactly the JointState names.
+    urdfs = graph.collect(String, "/humans/bodies/wearer/urdf", LATCHED_QOS)
+    wait_for(lambda: len(urdfs) >= 1, 5, "the latched URDF")
+    root = ET.fromstring(urdfs[0].data)
+    assert [j.get("name") for j in root.iter("joint") if j.get("type") == "revolute"] == list(
+        joints[0].name)
+
+    # Bad input: each kind dropped and counted, the stream went on (stamps after them above).
+    assert pose.drop_counts["non_finite"] == 1, (pose.drop_counts, pose.received)
+    assert pose.drop_counts["non_unit_quaternion"] == 1, (pose.drop_counts, pose.received)
+    assert pose.drop_counts["duplicate_stamp"] == 1
+    assert pose.drop_counts["stamp_backwards"] == 1
+    assert pose.drop_counts["wrong_frame"] == 1
+    assert pose.resets == 0 and est.counts["resets"] == 0
+    wait_for(lambda: any(d.get("dropped") == "5" for d in diag_values(diags, "pose input")),
+             5, "the drop counts on /diagnostics")
+    d = [d for d in diag_values(diags, "pose input") if d.get("dropped") == "5"][-1]
+    assert d["dropped_non_finite"] == "1" and d["dropped_stamp_backwards"] == "1"
+    est_diag = diag_values(diags, "estimator")[-1]
+    assert {"latency_s", "buffer_fill", "window_time_s_mean", "dropped_queue_full"} <= set(
+        est_diag)
+    assert est_diag["floor_z"] == "0"
+
+    # Window boundaries are continuous: the step into a new window's first frame is no bigger
+    # than the steps inside windows.
+    body = {stamp_to_ns(m.markers[0].header.stamp): np.array(
+        [[p.x, p.y, p.z] for p in m.markers[0].points]) for m in markers
+        if m.markers and m.markers[0].action == Marker.ADD and m.markers[0].ns.endswith("body")}
+    seq = [body[s] for s in js_stamps]
+    steps = [float(np.max(np.linalg.norm(b - a, axis=-1))) for a, b in zip(seq, seq[1:])]
+    first = set(est.window_first_stamps)
+    boundary = [st for st, s in zip(steps, js_stamps[1:]) if s in first]
+    inside = [st for st, s in zip(steps, js_stamps[1:]) if s not in first]
+    assert len(boundary) == expected // 16 - 1
+    assert max(boundary) <= 2.0 * max(inside) + 0.01, (boundary, max(inside))
+
+
+def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> None:
+    """A gap > max_gap_s: one reset in each node, DELETEALL, no frame lost before the gap."""
+    pose, est = make_pipeline(graph, body_npz)
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    markers = graph.collect(MarkerArray, "/humans/bodies/wearer/markers")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    pub = input_publisher(graph)
+    first = [BASE_NS + i * 1_000_000 for i in range(1000)]
+    second = [BASE_NS + 2_000_000_000 + i * 1_000_000 for i in range(1000)]
+    play(pub, first)
+    time.sleep(0.3)
+    play(pub, second)
+    # 30 poses per segment: the first anchors, 29 frames; the gap flushes the 29 pre-gap
+    # frames, the second segment gives one window of 16.
+    wait_for(lambda: len(joints) >= 29 + 16, 30,
+             f"45 joint states ({len(joints)}, {est.counts}, {pose.resets})")
+    time.sleep(0.3)
+    assert pose.resets == 1 and est.counts["resets"] == 1
+    js = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert js == ([BASE_NS + round(k * PERIOD_NS) for k in range(1, 30)]
+                  + [BASE_NS + 2_000_000_000 + round(k * PERIOD_NS) for k in range(1, 17)])
+    deletes = [i for i, m in enumerate(markers) if m.markers[0].action == Marker.DELETEALL]
+    assert len(deletes) == 1
+    wait_for(lambda: any(d["_message"].startswith("reset") for d in diag_values(
+        diags, "estimator")), 5, "a reset diagnostic")
+    assert any(d.get("resets") == "1" for d in diag_values(diags, "pose input"))
+
+
+# -- parameters -------------------------------------------------------------------------------
+@pytest.mark.parametrize("cls, params, match", [
+    (PoseNode, {"input_type": "pose"}, r"'input_type' must be one of \['pose_stamped'"),
+    (PoseNode, {"rate_hz": 0.0}, r"'rate_hz' rejected"),
+    (PoseNode, {"rate_hz": 30}, r"'rate_hz' rejected.*expected float"),
+    (PoseNode, {"device_to_cpf_xyzw": [0.0, 0.0, 0.0, 2.0]}, r"finite unit quaternion"),
+    (PoseNode, {"world_frame": "/world"}, r"'world_frame'.*TF frame id"),
+    (EstimatorNode, {"teleop_left_wrist_frame": "head"}, r"teleop_\*_frame.*distinct"),
+    (EstimatorNode, {"teleop_head_frame": ""}, r"'teleop_head_frame'.*non-empty"),
+    (EstimatorNode, {"body_id": "we-arer"}, r"'body_id'.*letters, digits and underscores"),
+    (EstimatorNode, {"hop": 200}, r"'hop' = 200 must not exceed window"),
+    (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
+    (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
+])
+def test_bad_parameters_rejected(ros_context: Any, cls: type, params: dict, match: str) -> None:
+    """Bad values fail at construction with a message naming the parameter."""
+    kwargs: dict[str, Any] = {"estimator_factory": lambda node: None} if (
+        cls is EstimatorNode) else {}
+    with pytest.raises(ParameterValueError, match=match):
+        cls(context=ros_context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in params.items()], **kwargs)
+
+
+def test_params_file_loads_and_parameters_are_read_only(ros_context: Any) -> None:
+    """config/egoallo.yaml matches every node (floats as floats); runtime changes are refused."""
+    args = ["--ros-args", "--params-file", str(REPO / "config" / "egoallo.yaml")]
+    pose = PoseNode(context=ros_context, cli_args=args)
+    est = EstimatorNode(context=ros_context, cli_args=args, estimator_factory=lambda n: None)
+    img = ImageNode(context=ros_context, cli_args=args, detector=lambda rgb, K: [])
+    assert pose.rate_hz == 30.0 and pose.input_topic == "/aria/device_pose"
+    assert est.body_id == "wearer" and est.guidance == "off" and est.window == 128
+    assert img.image_topic == "/aria/camera_rgb/image/compressed"
+    result = pose.set_parameters([Parameter("rate_hz", value=10.0)])[0]
+    assert not result.successful and "read-only" in result.reason
+    for node in (pose, est, img):
+        node.destroy_node()
+
+
+# -- image node -------------------------------------------------------------------------------
+def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
+    """Compressed images at 100 Hz into a 40 ms detector: newest frames processed, rest counted."""
+    def detector(rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:
+        assert rgb.shape == (48, 64, 3) and K[0, 0] == 50.0
+        time.sleep(0.04)
+        kp = np.array([[0.1 + 0.01 * k, 0.05, 0.4] for k in range(21)])
+        return [HandObservation("left", kp, np.array([0.0, 1.0, 0.0, 0.0]), 0.9),
+                HandObservation("right", kp, np.array([1.0, 0.0, 0.0, 0.0]), 0.1)]
+
+    node = graph.add(ImageNode(context=graph.context, detector=detector))
+    left = graph.collect(PoseArray, "egoallo/hands/left")
+    right = graph.collect(PoseArray, "egoallo/hands/right")
+    hand_markers = graph.collect(MarkerArray, "egoallo/hands/markers")
+    sensor = best_effort_qos(5)
+    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
+                                           sensor)
+    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
+    wait_for(lambda: img_pub.get_subscription_count() and info_pub.get_subscription_count(),
+             10, "image node subscriptions")
+    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
+    info.header.frame_id = "camera_rgb_optical"
+    import cv2
+
+    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
+    for _ in range(3):
+        info_pub.publish(info)
+        time.sleep(0.05)
+    for i in range(40):
+        msg = CompressedImage(format="jpeg", data=jpeg)
+        msg.header.stamp = ns_to_stamp(BASE_NS + i * 10_000_000)
+        msg.header.frame_id = "camera_rgb_optical"
+        img_pub.publish(msg)
+        time.sleep(0.01)
+    wait_for(lambda: node.counts["received"] >= 30 and node._slot is None, 5, "images handled")
+    time.sleep(0.1)
+    c = node.counts
+    assert c["processed"] >= 3 and c["dropped_busy"] >= 5
+    assert c["received"] == c["processed"] + c["dropped_busy"] + c["skipped_no_camera_info"]
+    assert len(left) == c["processed"] and not right  # low-score right hand filtered out
+    arr = left[-1]
+    assert arr.header.frame_id == "camera_rgb_optical" and len(arr.poses) == 21
+    o = arr.poses[0].orientation
+    assert (o.x, o.y, o.z, o.w) == (1.0, 0.0, 0.0, 0.0)  # wxyz (0, 1, 0, 0) → xyzw
+    assert abs(arr.poses[20].position.x - 0.3) < 1e-9
+    kinds = {m.type for m in hand_markers[-1].markers}
+    assert kinds == {Marker.SPHERE_LIST, Marker.LINE_LIST}
+
+
+def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:
+    """No detector and no hands extra: a clear note, frames counted, nothing published."""
+    node = ImageNode(context=ros_context)
+    try:
+        if node.detector is not None:
+            pytest.skip("the hands extra is installed here")
+        assert "hands extra not installed" in node.detector_note
+        node._on_image(CompressedImage())
+        node._work()
+        assert node.counts["skipped_no_detector"] == 1
+    finally:
+        node.destroy_node()
+
+
+# -- bringup ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
+    """`egoallo_bringup` (all nodes, one process) exits 0 without a traceback on SIGINT/SIGTERM."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    cmd = [sys.executable, "-m", "egoallo_ros.nodes.bringup", "--ros-args",
+           "--params-file", str(REPO / "config" / "egoallo.yaml"),
+           "-p", "egoallo_estimator:checkpoint:=random:tiny",
+           "-p", f"egoallo_estimator:body_model:={body_npz}",
+           "-p", "egoallo_pose:cpf_source:=identity"]
+    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
+                 60, "bringup to start")
+        assert proc.poll() is None, "".join(lines)
+        time.sleep(0.5)
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=5)
+    out = "".join(lines)
+    assert rc == 0, out
+    assert "Traceback" not in out, out
