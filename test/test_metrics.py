@@ -1,0 +1,73 @@
+"""Evaluation metrics on constructed cases with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from egoallo_ros.pipeline.metrics import (
+    body_metrics,
+    foot_skate,
+    ground_contact,
+    pa_mpjpe_mm,
+    pa_mpjpe_official_mm,
+    umeyama,
+)
+
+
+def _joints(T: int = 20, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    j = rng.normal(scale=0.3, size=(T, 52, 3))
+    j[..., 2] += 1.0
+    return j
+
+
+def test_identical_is_zero() -> None:
+    j = _joints()
+    m = body_metrics(j, j)
+    for key in ("mpjpe_mm", "pa_mpjpe_mm", "pa_mpjpe_official_mm", "t_head_m"):
+        assert m[key] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_known_offset() -> None:
+    j = _joints()
+    shifted = j + np.array([0.03, -0.04, 0.0])  # 5 cm everywhere
+    m = body_metrics(shifted, j)
+    assert m["mpjpe_mm"] == pytest.approx(50.0)
+    assert m["t_head_m"] == pytest.approx(0.05)
+    assert m["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)  # a translation is aligned away
+
+
+def test_similarity_is_aligned_away_and_variants_differ() -> None:
+    j = _joints()
+    R = Rotation.from_rotvec([0.2, -0.1, 0.4]).as_matrix()
+    moved = 1.1 * j @ R.T + np.array([0.5, 0.0, -0.2])
+    assert pa_mpjpe_mm(moved, j) == pytest.approx(0.0, abs=1e-6)
+    noisy = j + np.random.default_rng(1).normal(scale=0.02, size=j.shape)
+    conventional, official = pa_mpjpe_mm(noisy, j), pa_mpjpe_official_mm(noisy, j)
+    assert conventional > 1.0 and official > 1.0 and conventional != pytest.approx(official)
+
+
+def test_umeyama_recovers_similarity() -> None:
+    X = np.random.default_rng(2).normal(size=(30, 3))
+    R = Rotation.from_rotvec([0.3, 0.5, -0.2]).as_matrix()
+    s, R_hat, t = umeyama(X, 0.8 * X @ R.T + np.array([1.0, 2.0, 3.0]))
+    assert s == pytest.approx(0.8)
+    np.testing.assert_allclose(R_hat, R, atol=1e-9)
+    np.testing.assert_allclose(t, [1.0, 2.0, 3.0], atol=1e-9)
+
+
+def test_ground_contact_and_skate() -> None:
+    j = _joints()
+    j[:, [7, 8, 10, 11], 2] = 0.5
+    assert ground_contact(j) == 0.0
+    j[5, 10, 2] = 0.01
+    assert ground_contact(j) == 1.0
+    still = np.zeros((10, 52, 3))
+    still[..., 2] = 1.0
+    still[:, [7, 8, 10, 11], 2] = 0.0
+    assert foot_skate(still) == 0.0
+    sliding = still.copy()
+    sliding[:, 7, 0] = np.arange(10) * 0.01  # one ankle slides 1 cm per frame on the floor
+    assert foot_skate(sliding) == pytest.approx(9 * 0.01)
