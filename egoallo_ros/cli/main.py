@@ -16,6 +16,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.data",
     "egoallo_ros.cli.model",
     "egoallo_ros.cli.bags",
+    "egoallo_ros.cli.viz",
 )
 
 

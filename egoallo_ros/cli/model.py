@@ -47,6 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pred", required=True, help="npz from `egoallo estimate`")
     p.add_argument("--gt", required=True, help="npz from `egoallo cpf-from-bvh`")
     p.add_argument("--out", default=None, help="write the JSON here too")
+    p.add_argument("--plot", default=None, help="PNG of the per-joint error over time")
     p.set_defaults(func=_evaluate)
 
 
@@ -113,4 +114,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
+    if args.plot:
+        from egoallo_ros.viz.plots import plot_joint_errors
+
+        plot_joint_errors(pred["joints_world"][0], gt_joints, args.plot)
     return 0
