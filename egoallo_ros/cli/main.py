@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.model",
     "egoallo_ros.cli.bags",
     "egoallo_ros.cli.viz",
+    "egoallo_ros.cli.hands",
 )
 
 

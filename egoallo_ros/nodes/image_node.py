@@ -19,7 +19,6 @@ wrist orientation, the others identity) and `egoallo/hands/markers` (MarkerArray
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import threading
 import time
 from typing import Any, Callable, Sequence
@@ -38,6 +37,8 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from egoallo_ros.geometry import wxyz_to_xyzw
+from egoallo_ros.hands.detector import HandObservation, make_detector
+from egoallo_ros.hands.fitting import MANO_BONES
 from egoallo_ros.nodes.common import (
     BURST_QOS,
     declare,
@@ -47,24 +48,8 @@ from egoallo_ros.nodes.common import (
 )
 
 SIDES = ("left", "right")
-#: MANO/OpenPose 21-keypoint bones: each finger is a chain of 4 from the wrist (0).
-HAND_BONES = [(0 if k == 0 else 1 + 4 * f + k - 1, 1 + 4 * f + k)
-              for f in range(5) for k in range(4)]
 _CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True),
              "mono8": (1, False)}
-
-
-@dataclass(frozen=True)
-class HandObservation:
-    """One detected hand in the camera (optical) frame.
-
-    keypoints (21, 3) metres, MANO order; wrist_quat (4,) wxyz, camera ← wrist; score in [0, 1].
-    """
-
-    side: str
-    keypoints: np.ndarray
-    wrist_quat: np.ndarray
-    score: float
 
 
 #: detector(rgb (H, W, 3) uint8, K (3, 3) pinhole intrinsics) -> hands found in the image.
@@ -74,11 +59,10 @@ HandDetector = Callable[[np.ndarray, np.ndarray], Sequence[HandObservation]]
 def load_default_detector() -> tuple[HandDetector | None, str]:
     """The hands extra's detector, or None and why not."""
     try:
-        from egoallo_ros.hands.detector import make_detector  # a later issue provides this
+        return make_detector(), ""
     except ImportError as exc:
         return None, (f"hands extra not installed ({exc}); install it with "
                       "`pip install egoallo_ros[hands]`: no hand observations are published")
-    return make_detector(), ""
 
 
 def decode_image(msg: Image | CompressedImage) -> np.ndarray:
@@ -225,7 +209,7 @@ class ImageNode(Node):
         out = []
         for mid, (mtype, points, scale) in enumerate((
                 (Marker.SPHERE_LIST, pts, 0.012),
-                (Marker.LINE_LIST, [pts[i] for b in HAND_BONES for i in b], 0.005))):
+                (Marker.LINE_LIST, [pts[i] for b in MANO_BONES for i in b], 0.005))):
             m = Marker(ns=f"hands/{h.side}", id=mid, type=mtype, action=Marker.ADD,
                        points=points, color=color)
             m.header = header
