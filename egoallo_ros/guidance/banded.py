@@ -1,0 +1,192 @@
+"""Symmetric block-banded matrices over time and their Cholesky solve, batched.
+
+Every guidance residual touches at most three consecutive frames, so JᵀJ has nonzero blocks
+only at (t, t), (t±1, t) and (t±2, t). Grouping K ≥ bandwidth consecutive frames into one
+"super-frame" turns that into a block-tridiagonal matrix, which a sequential block Cholesky
+factors in O(T) time and memory (vs O(T³) / O(T²) dense). Larger groups mean fewer, larger
+batched kernels, which pays off for tiny blocks (3×3 hand-joint chains).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class BlockBanded:
+    """Lower band of a symmetric block-banded matrix, batched over B.
+
+    diag (B, T, n, n) holds H[t, t]; off1 (B, T-1, n, n) holds H[t+1, t]; off2 (B, T-2, n, n)
+    holds H[t+2, t] (None = bandwidth 1). Upper blocks are the transposes.
+    """
+
+    diag: Tensor
+    off1: Tensor | None
+    off2: Tensor | None = None
+
+    @property
+    def bandwidth(self) -> int:
+        """Number of nonzero sub-diagonal block bands (0, 1 or 2)."""
+        return 2 if self.off2 is not None else (1 if self.off1 is not None else 0)
+
+    def bands(self) -> list[Tensor | None]:
+        return [self.diag, self.off1, self.off2][: self.bandwidth + 1]
+
+    def matvec(self, x: Tensor) -> Tensor:
+        """H @ x for x (B, T, n) -> (B, T, n)."""
+        y = (self.diag @ x[..., None])[..., 0]
+        for d, band in enumerate(self.bands()[1:], start=1):
+            if band is None or band.shape[1] == 0:
+                continue
+            lower = (band @ x[:, :-d, :, None])[..., 0]
+            upper = (band.transpose(-1, -2) @ x[:, d:, :, None])[..., 0]
+            y = y + torch.nn.functional.pad(lower, (0, 0, d, 0))
+            y = y + torch.nn.functional.pad(upper, (0, 0, 0, d))
+        return y
+
+    def to_dense(self) -> Tensor:
+        """The full symmetric matrix (B, T·n, T·n); only for references and small T."""
+        B, T, n, _ = self.diag.shape
+        H = self.diag.new_zeros(B, T, n, T, n)
+        t = torch.arange(T, device=self.diag.device)
+        H[:, t, :, t, :] = self.diag.transpose(0, 1)
+        for d, band in enumerate(self.bands()[1:], start=1):
+            if band is None or band.shape[1] == 0:
+                continue
+            H[:, t[d:], :, t[:-d], :] = band.transpose(0, 1)
+            H[:, t[:-d], :, t[d:], :] = band.transpose(-1, -2).transpose(0, 1)
+        return H.reshape(B, T * n, T * n)
+
+    def solve(self, rhs: Tensor, damping: Tensor | float = 0.0,
+              group: int | None = None) -> Tensor:
+        """x (B, T, n) with (H + damping·I) x = rhs (B, T, n); damping is (B,) or scalar.
+
+        Group K = bandwidth frames per super-frame (a block-tridiagonal matrix) and factor it:
+        tiny blocks (≤ 16, the 3×3 joint chains) by block cyclic reduction, larger ones by the
+        sequential block Cholesky; an explicit `group` forces the sequential path with K frames.
+        A block that is not positive definite yields NaNs (the LM then rejects the step) rather
+        than raising.
+        """
+        B, T, n, _ = self.diag.shape
+        bw = self.bandwidth
+        reduce = group is None and n * max(bw, 1) <= 16
+        if group is None:
+            group = max(bw, 1) if reduce else bw
+        K = max(group, bw, 1)
+        M = -(-T // K)
+        pad = M * K - T
+        damping = torch.as_tensor(damping, dtype=self.diag.dtype, device=self.diag.device)
+        eye = torch.eye(n, dtype=self.diag.dtype, device=self.diag.device)
+        diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
+        bands = [diag] + list(self.bands()[1:])
+        if pad:  # padded frames get identity diagonals and no coupling, so their x is 0
+            bands[0] = torch.cat((bands[0], eye.expand(B, pad, n, n)), dim=1)
+            rhs = torch.nn.functional.pad(rhs, (0, 0, 0, pad))
+        Tp = M * K
+        # full[d][t] = H[t, t - d] for t in [0, Tp) (zero where t - d < 0).
+        full = [bands[0]]
+        for d, b in enumerate(bands[1:], start=1):
+            f = diag.new_zeros(B, Tp, n, n)
+            keep = max(min(b.shape[1], Tp - d), 0)
+            f[:, d:d + keep] = b[:, :keep]
+            full.append(f)
+        D = diag.new_zeros(B, M, K, n, K, n)
+        C = diag.new_zeros(B, M, K, n, K, n)  # C[:, i] = H[super i, super i-1] (i ≥ 1)
+        for a in range(K):
+            for b in range(K):
+                d = a - b
+                if 0 <= d <= bw:
+                    blk = full[d][:, a::K]  # rows t = iK + a
+                    D[:, :, a, :, b, :] = blk
+                    if d > 0:
+                        D[:, :, b, :, a, :] = blk.transpose(-1, -2)
+                d_prev = K + a - b  # distance to frame (i-1)K + b
+                if d_prev <= bw:
+                    C[:, :, a, :, b, :] = full[d_prev][:, a::K]
+        size = K * n
+        D = D.reshape(B, M, size, size)
+        C = C.reshape(B, M, size, size)
+        solver = block_cyclic_reduction_solve if reduce else block_tridiagonal_solve
+        x = solver(D, C[:, 1:], rhs.reshape(B, M, size))
+        return x.reshape(B, Tp, n)[:, :T]
+
+
+def block_tridiagonal_solve(D: Tensor, C: Tensor, rhs: Tensor) -> Tensor:
+    """Solve a symmetric positive definite block-tridiagonal system by block Cholesky.
+
+    D (B, M, b, b) diagonal blocks, C (B, M-1, b, b) with C[i] = H[i+1, i], rhs (B, M, b).
+    Factor H = L Lᵀ with L[i, i] = chol(D[i] − W[i] W[i]ᵀ), W[i] = C[i-1] L[i-1, i-1]⁻ᵀ,
+    then forward and back substitution; O(M·b³) work, one short loop over M.
+    """
+    solve_tri = torch.linalg.solve_triangular
+    Ds = D.unbind(1)
+    Cs = C.unbind(1)
+    rs = rhs[..., None].unbind(1)
+    Ls: list[Tensor] = []
+    Ws: list[Tensor] = []
+    ys: list[Tensor] = []
+    L, _ = torch.linalg.cholesky_ex(Ds[0])
+    Ls.append(L)
+    ys.append(solve_tri(L, rs[0], upper=False))
+    for i in range(1, len(Ds)):
+        W = solve_tri(Ls[-1].transpose(-1, -2), Cs[i - 1], upper=True, left=False)
+        L, _ = torch.linalg.cholesky_ex(torch.baddbmm(Ds[i], W, W.transpose(-1, -2),
+                                                      alpha=-1.0))
+        y = solve_tri(L, torch.baddbmm(rs[i], W, ys[-1], alpha=-1.0), upper=False)
+        Ls.append(L)
+        Ws.append(W)
+        ys.append(y)
+    xs = [solve_tri(Ls[-1].transpose(-1, -2), ys[-1], upper=True)]
+    for i in range(len(Ds) - 2, -1, -1):
+        r = torch.baddbmm(ys[i], Ws[i].transpose(-1, -2), xs[-1], alpha=-1.0)
+        xs.append(solve_tri(Ls[i].transpose(-1, -2), r, upper=True))
+    return torch.stack(xs[::-1], dim=1)[..., 0]
+
+
+def _pad_frames(x: Tensor, front: int, back: int) -> Tensor:
+    """Zero-pad dim 1 of a (B, M, b, k) tensor."""
+    return torch.nn.functional.pad(x, (0, 0, 0, 0, front, back))
+
+
+def block_cyclic_reduction_solve(D: Tensor, C: Tensor, rhs: Tensor) -> Tensor:
+    """Same system as `block_tridiagonal_solve`, by block cyclic reduction.
+
+    Eliminating every odd block in parallel leaves a block-tridiagonal system on the even
+    blocks, half the size; recursing gives log₂M levels of batched kernels instead of M
+    sequential steps. It does ~4× the flops of the sequential factorization, which is the right
+    trade for tiny blocks (3×3 joint chains), where per-kernel overhead dominates.
+    """
+    return _bcr(D, C, rhs[..., None])[..., 0]
+
+
+def _bcr(D: Tensor, C: Tensor, r: Tensor) -> Tensor:
+    B, M, b, _ = D.shape
+    if M == 1:
+        L, _ = torch.linalg.cholesky_ex(D[:, 0])
+        return torch.cholesky_solve(r[:, 0], L)[:, None]
+    mo, me = M // 2, (M + 1) // 2
+    # Odd block o couples to o−1 through C[o−1] and to o+1 through C[o]ᵀ (absent for o = M−1).
+    Cl = C[:, 0::2][:, :mo]
+    Cr = C[:, 1::2]
+    if Cr.shape[1] < mo:
+        Cr = _pad_frames(Cr, 0, mo - Cr.shape[1])
+    L, _ = torch.linalg.cholesky_ex(D[:, 1::2])
+    X = torch.cholesky_solve(torch.cat((Cl, Cr.transpose(-1, -2), r[:, 1::2]), dim=-1), L)
+    P, Q, s = X[..., :b], X[..., b:2 * b], X[..., 2 * b:]
+    # Schur complement onto the even blocks: odd slot k feeds even slots k (via Cl) and k+1.
+    U = Cl.transpose(-1, -2) @ torch.cat((P, s), dim=-1)  # into even slot k
+    V = Cr @ torch.cat((P, Q, s), dim=-1)  # into even slot k+1
+    D_even = D[:, 0::2] - _pad_frames(U[..., :b], 0, me - mo) \
+        - _pad_frames(V[:, :me - 1, :, b:2 * b], 1, 0)
+    r_even = r[:, 0::2] - _pad_frames(U[..., b:], 0, me - mo) \
+        - _pad_frames(V[:, :me - 1, :, 2 * b:], 1, 0)
+    x_even = _bcr(D_even, -V[:, :me - 1, :, :b], r_even)
+    x_next = _pad_frames(x_even[:, 1:], 0, mo - (me - 1))
+    x_odd = s - P @ x_even[:, :mo] - Q @ x_next
+    x = torch.empty(B, M, b, r.shape[-1], dtype=D.dtype, device=D.device)
+    x[:, 0::2] = x_even
+    x[:, 1::2] = x_odd
+    return x

@@ -1,0 +1,84 @@
+"""Entry point: the sampler's guidance hook (`make_guidance`) and a one-shot `guide`.
+
+The hook gets x̂₀ (inner phase, every denoising step) or the final sample (post phase) and returns
+it with body (and, in hand modes, hand) rotations replaced by the LM optimum; betas and contacts
+pass through untouched, as in the reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.geometry import quat_to_matrix
+from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
+from egoallo_ros.guidance.params import GuidanceParams, MODE_ALIASES, MODES
+from egoallo_ros.guidance.problem import GuidanceProblem, NUM_BODY
+from egoallo_ros.guidance.solver import LMResult, solve_lm
+from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.state import DenoiseState
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def build_problem(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
+                  params: GuidanceParams, hands: HandObservations | None = None,
+                  aria: AriaWristObservations | None = None) -> GuidanceProblem:
+    """The LM problem for a state (S, T, …) and the T output frames' world CPF poses (T, 7)."""
+    return GuidanceProblem(
+        body_model, T_world_cpf, state.betas, state.body_rotmats, state.contacts,
+        state.hand_rotmats, params, hands=hands, aria=aria, dtype=_DTYPES[params.dtype])
+
+
+def guide(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
+          params: GuidanceParams, hands: HandObservations | None = None,
+          aria: AriaWristObservations | None = None) -> tuple[DenoiseState, LMResult]:
+    """Run the LM on `state` and return the guided state (input dtype) and the LM history."""
+    with torch.no_grad():
+        problem = build_problem(body_model, T_world_cpf, state, params, hands, aria)
+        result = solve_lm(problem)
+        R = quat_to_matrix(result.quats).to(state.body_rotmats.dtype)
+        hand_rotmats = state.hand_rotmats
+        if problem.optimize_hands:
+            hand_rotmats = R[:, :, NUM_BODY:]
+        guided = DenoiseState(state.betas, R[:, :, :NUM_BODY], state.contacts, hand_rotmats)
+    return guided, result
+
+
+def make_guidance(body_model: BodyModel, trajectory: CpfTrajectory, mode: str = "no_hands",
+                  hands: HandObservations | None = None,
+                  params: GuidanceParams | dict[str, GuidanceParams] | None = None,
+                  aria: AriaWristObservations | None = None):
+    """The sampler hook for a trajectory of N+1 CPF poses: frame i is aligned to pose i+1.
+
+    `params` overrides the mode's defaults: one GuidanceParams for both phases (its max_iters is
+    replaced per phase: 5 inner, 20 post) or a dict {"inner": ..., "post": ...}.
+    """
+    mode = MODE_ALIASES.get(mode, mode)
+    if mode not in MODES:
+        raise ValueError(f"unknown guidance mode {mode!r}; expected one of {MODES}")
+    T_world_cpf = torch.from_numpy(np.asarray(trajectory.T_world_cpf, dtype=np.float64)[1:])
+
+    def phase_params(phase: Literal["inner", "post"]) -> GuidanceParams:
+        if params is None:
+            return GuidanceParams.defaults(mode, phase)
+        if isinstance(params, dict):
+            return params[phase]
+        return replace(params, max_iters=GuidanceParams.defaults(mode, phase).max_iters)
+
+    by_phase = {phase: phase_params(phase) for phase in ("inner", "post")}
+
+    def guidance(state: DenoiseState, phase: Literal["inner", "post"]) -> DenoiseState:
+        if state.body_rotmats.shape[1] != T_world_cpf.shape[0]:
+            raise ValueError(f"state has {state.body_rotmats.shape[1]} frames, the trajectory "
+                             f"gives {T_world_cpf.shape[0]} output frames")
+        guided, _ = guide(body_model, T_world_cpf.to(state.body_rotmats.device), state,
+                          by_phase[phase], hands=hands, aria=aria)
+        return guided
+
+    return guidance

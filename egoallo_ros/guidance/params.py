@@ -1,0 +1,79 @@
+"""Guidance weights, flags and LM settings, with the reference's per-mode/phase defaults (§6.1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+GuidanceMode = Literal["no_hands", "aria_wrist_only", "aria_hamer", "hamer_wrist",
+                       "hamer_reproj2"]
+Phase = Literal["inner", "post"]
+
+#: Friendly names for the three modes the CLI documents.
+MODE_ALIASES: dict[str, str] = {
+    "body": "no_hands", "body_only": "no_hands", "hands_wrist": "hamer_wrist",
+    "hands_reproj": "hamer_reproj2", "hands_reprojection": "hamer_reproj2",
+}
+MODES: tuple[str, ...] = ("no_hands", "aria_wrist_only", "aria_hamer", "hamer_wrist",
+                          "hamer_reproj2")
+
+
+@dataclass(frozen=True)
+class GuidanceParams:
+    """Everything the optimizer needs besides data; cost = Σ (weight · residual)²."""
+
+    # Body terms.
+    prior_quat_weight: float = 1.0
+    prior_pos_weight: float = 5.0
+    body_quat_delta_smoothness_weight: float = 10.0
+    body_quat_smoothness_weight: float = 1.0
+    body_quat_vel_smoothness_weight: float = 5.0
+    skate_weight: float = 30.0
+    # Hand terms (hand variables exist only when hand_quat_priors is on and detections exist).
+    hand_quat_priors: bool = True
+    hand_quat_prior_weight: float = 0.1
+    hand_quat_smoothness_weight: float = 1.0
+    hamer_local_pose: bool = True
+    hand_quat_weight: float = 5.0
+    hamer_wrist_pose: bool = True
+    hamer_abspos_weight: float = 20.0
+    hamer_ori_weight: float = 5.0
+    hamer_reproj: bool = False
+    hand_reproj_weight: float = 1.0
+    aria_wrists: bool = False
+    aria_wrist_pos_weight: float = 50.0
+    aria_wrist_ori_weight: float = 10.0
+    aria_min_confidence: float = 0.7
+    # LM (jaxls defaults at the reference's pin).
+    max_iters: int = 20
+    lambda_initial: float = 0.1
+    lambda_factor: float = 2.0
+    lambda_min: float = 1e-5
+    lambda_max: float = 1e10
+    step_quality_min: float = 1e-3
+    cost_tolerance: float = 1e-5
+    gradient_tolerance: float = 1e-4
+    gradient_tolerance_start_step: int = 10
+    parameter_tolerance: float = 1e-6
+    #: Working precision of the optimizer ("float32" or "float64"); outputs keep the input's.
+    dtype: str = "float32"
+
+    @staticmethod
+    def defaults(mode: str = "no_hands", phase: Phase = "post") -> GuidanceParams:
+        """The reference's settings for a mode and phase (inner: 5 iterations, post: 20)."""
+        mode = MODE_ALIASES.get(mode, mode)
+        if mode not in MODES:
+            raise ValueError(f"unknown guidance mode {mode!r}; expected one of {MODES}")
+        if phase not in ("inner", "post"):
+            raise ValueError(f"unknown guidance phase {phase!r}")
+        p = GuidanceParams(max_iters=5 if phase == "inner" else 20)
+        if mode == "no_hands":
+            return replace(p, hand_quat_priors=False, hamer_local_pose=False,
+                           hamer_wrist_pose=False, hamer_reproj=False, aria_wrists=False)
+        return replace(
+            p,
+            hamer_local_pose=mode != "aria_wrist_only",
+            hamer_wrist_pose=mode in ("hamer_wrist", "hamer_reproj2"),
+            hamer_reproj=mode == "hamer_reproj2" and phase == "post",
+            aria_wrists=mode in ("aria_wrist_only", "aria_hamer"),
+        )

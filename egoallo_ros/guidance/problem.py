@@ -1,0 +1,602 @@
+"""The guidance least-squares problem: residuals (§6.1) and their analytic, per-frame Jacobians.
+
+Variables are the local joint rotations of every frame, 21 body joints (+ 30 hand joints when a
+hand mode has detections), retracted on the right: q ← q ⊗ exp(δ). The root is not a variable:
+it follows from aligning the body's CPF to the input CPF pose (Eq. 10), so the head frame is
+fixed in the world and a rotation of a head-chain joint (spine1..head) swings the rest of the
+body around that joint instead of the head. With that, the derivative of a joint's world
+position / orientation with respect to δ_j is a signed 3×3 block (see `_sign_matrix`), and every
+Jacobian here is closed-form; `dense.py` checks them against autograd.
+
+Residual terms touch one, two or three consecutive frames, so JᵀJ is block-banded with
+bandwidth 2; `linearize` assembles it directly in banded form (never as a T×T matrix).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from egoallo_ros.body.joints import FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.geometry import (
+    matrix_to_quat,
+    quat_normalize,
+    quat_to_matrix,
+    se3_log,
+    so3_exp,
+    so3_log,
+)
+from egoallo_ros.guidance.banded import BlockBanded
+from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, skew, so3_jr_inv
+from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
+from egoallo_ros.guidance.params import GuidanceParams
+
+NUM_BODY = 21
+TORSO_JOINTS: tuple[int, ...] = (0, 1, 2, 5, 8)  # hips, spine1..3 (21-joint indexing)
+WRISTS: tuple[int, int] = (LEFT_WRIST, RIGHT_WRIST)
+#: Reprojected joints per side: the wrist, then its 15 SMPL-H hand joints (= MANO 0..15).
+REPROJ_JOINTS: tuple[tuple[int, ...], tuple[int, ...]] = (
+    (LEFT_WRIST, *range(21, 36)), (RIGHT_WRIST, *range(36, 51)))
+
+
+def _ancestors(parents: tuple[int, ...], j: int) -> list[int]:
+    """j and its ancestors (51-joint indexing, root excluded)."""
+    out = []
+    while j >= 0:
+        out.append(j)
+        j = parents[j]
+    return out
+
+
+def _sign_matrix(parents: tuple[int, ...], num: int) -> np.ndarray:
+    """A (num, num): how δ_j (world axis ω_j = R_j δ_j) moves joint k under CPF alignment.
+
+    Without alignment, rotating joint j rotates its subtree about p_j by ω_j (A = +1 where j is
+    k or an ancestor of k). The head is pinned to the CPF, so for j on the head chain the
+    subtree of j (which holds the head) stays put and everything else rotates by −ω_j
+    (A = −1 where k is not in j's subtree). Then dp_k/dδ_j = A·[p_j − p_k]×·R_j and
+    dω_k/dδ_j = A·R_j.
+    """
+    head_chain = set(_ancestors(parents, HEAD))
+    A = np.zeros((num, num))
+    for k in range(num):
+        anc = set(_ancestors(parents, k))
+        for j in range(num):
+            if j in head_chain:
+                A[k, j] = 0.0 if j in anc else -1.0
+            elif j in anc:
+                A[k, j] = 1.0
+    return A
+
+
+def _levels(parents: tuple[int, ...], num: int) -> list[list[int]]:
+    """Joints grouped by depth, so FK runs one batched step per tree level."""
+    depth: list[int] = []
+    for j in range(num):
+        depth.append(0 if parents[j] < 0 else depth[parents[j]] + 1)
+    return [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
+
+
+def _log_of_matrix(R: Tensor) -> Tensor:
+    return so3_log(matrix_to_quat(R))
+
+
+def _embed_blockdiag(blocks: Tensor) -> Tensor:
+    """(..., J, 3, 3) per-joint blocks -> (..., 3J, 3J) block-diagonal matrix."""
+    J = blocks.shape[-3]
+    out = blocks.new_zeros(blocks.shape[:-3] + (J, 3, J, 3))
+    out.diagonal(dim1=-4, dim2=-2).copy_(blocks.movedim(-3, -1))
+    return out.reshape(blocks.shape[:-3] + (3 * J, 3 * J))
+
+
+def _tt(a: Tensor, b: Tensor) -> Tensor:
+    """aᵀ b over the last two dims."""
+    return a.transpose(-1, -2) @ b
+
+
+@dataclass
+class Evaluation:
+    """Residuals at one point, plus what the linearization reuses.
+
+    quats (S, T, J, 4); R (S, T, J, 3, 3) and p (S, T, J, 3) world joint frames; terms maps a
+    cost term to its weighted residual tensor; aux holds unweighted logs and rotations the
+    Jacobians need; cost (S,) = Σ over terms of the squared weighted residuals.
+    """
+
+    quats: Tensor
+    R: Tensor
+    p: Tensor
+    terms: dict[str, Tensor]
+    aux: dict[str, Tensor] = field(default_factory=dict)
+
+    @property
+    def cost(self) -> Tensor:
+        S = self.quats.shape[0]
+        total = self.quats.new_zeros(S)
+        for r in self.terms.values():
+            total = total + r.reshape(S, -1).square().sum(-1)
+        return total
+
+    def residual_vector(self) -> Tensor:
+        """All weighted residuals flattened, (S, m) (for the dense reference)."""
+        S = self.quats.shape[0]
+        return torch.cat([r.reshape(S, -1) for r in self.terms.values()], dim=-1)
+
+
+@dataclass
+class LinearSystem:
+    """JᵀJ and g = Jᵀr at one point, split by structure.
+
+    Only the joints that a kinematic term (torso, feet, wrists, reprojected joints) depends on
+    are coupled within a frame; they form one banded system `coupled` (S, T, 3C) with bandwidth
+    2. Every other joint has rotation terms only, so it is an independent chain of 3×3 blocks:
+    `chains` (S·F, T, 3). g is (S, T, J, 3); coupled / free list the joints of each part.
+    """
+
+    coupled: BlockBanded | None
+    chains: BlockBanded | None
+    coupled_joints: list[int]
+    free_joints: list[int]
+    g: Tensor
+
+    def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        S, T, _, _ = x.shape
+        xc = x[:, :, self.coupled_joints].reshape(S, T, -1)
+        xf = x[:, :, self.free_joints].permute(0, 2, 1, 3).reshape(-1, T, 3)
+        return xc, xf
+
+    def _merge(self, xc: Tensor, xf: Tensor) -> Tensor:
+        S, T, J, _ = self.g.shape
+        out = self.g.new_zeros(S, T, J, 3)
+        if self.coupled_joints:
+            out[:, :, self.coupled_joints] = xc.reshape(S, T, -1, 3)
+        if self.free_joints:
+            out[:, :, self.free_joints] = xf.reshape(S, -1, T, 3).permute(0, 2, 1, 3)
+        return out
+
+    def solve(self, damping: Tensor) -> Tensor:
+        """δ (S, T, J, 3) solving (JᵀJ + λI) δ = −g, λ (S,)."""
+        bc, bf = self._split(-self.g)
+        xc, xf = bc, bf
+        if self.coupled is not None:
+            xc = self.coupled.solve(bc, damping)
+        if self.chains is not None:
+            xf = self.chains.solve(bf, damping.repeat_interleave(len(self.free_joints)))
+        return self._merge(xc, xf)
+
+    def quadratic(self, x: Tensor) -> Tensor:
+        """xᵀ(JᵀJ)x per sample, (S,)."""
+        S = x.shape[0]
+        xc, xf = self._split(x)
+        out = x.new_zeros(S)
+        if self.coupled is not None:
+            out = out + (xc * self.coupled.matvec(xc)).reshape(S, -1).sum(-1)
+        if self.chains is not None:
+            out = out + (xf * self.chains.matvec(xf)).reshape(S, -1).sum(-1)
+        return out
+
+    def to_dense(self) -> Tensor:
+        """JᵀJ (S, T·J·3, T·J·3) in (frame, joint, axis) order; small T only."""
+        S, T, J, _ = self.g.shape
+        H = self.g.new_zeros(S, T, J, 3, T, J, 3)
+        c = self.coupled_joints
+        if self.coupled is not None:
+            Hc = self.coupled.to_dense().reshape(S, T, len(c), 3, T, len(c), 3)
+            for a, ja in enumerate(c):
+                for b, jb in enumerate(c):
+                    H[:, :, ja, :, :, jb, :] = Hc[:, :, a, :, :, b, :]
+        if self.chains is not None:
+            Hf = self.chains.to_dense().reshape(S, -1, T, 3, T, 3)
+            for k, j in enumerate(self.free_joints):
+                H[:, :, j, :, :, j, :] = Hf[:, k]
+        return H.reshape(S, T * J * 3, T * J * 3)
+
+
+class GuidanceProblem:
+    """One guidance solve: fixed data (CPF poses, shape, contacts, observations) + init pose.
+
+    Args:
+        body_model: the SMPL-H-layout model.
+        T_world_cpf: (T, 7) world CPF poses of the output frames (unshifted).
+        betas: (S, T, 16); the mean over time is the fixed shape.
+        body_rotmats: (S, T, 21, 3, 3) initial body rotations (x̂₀).
+        contacts: (S, T, 21) raw predicted contacts (not thresholded).
+        hand_rotmats: (S, T, 30, 3, 3) initial hand rotations (may be non-orthogonal) or None.
+        hands / aria: observations for the hand terms, or None.
+        dtype: working precision.
+    """
+
+    def __init__(self, body_model: BodyModel, T_world_cpf: Tensor, betas: Tensor,
+                 body_rotmats: Tensor, contacts: Tensor, hand_rotmats: Tensor | None,
+                 params: GuidanceParams, hands: HandObservations | None = None,
+                 aria: AriaWristObservations | None = None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        device = body_rotmats.device
+        self.params = params
+        self.dtype = dtype
+        S, T = body_rotmats.shape[:2]
+        self.S, self.T = S, T
+        if T_world_cpf.shape != (T, 7):
+            raise ValueError(f"T_world_cpf must be ({T}, 7) for {T} frames, "
+                             f"got {tuple(T_world_cpf.shape)}")
+        for name, obs in (("hands", hands), ("aria", aria)):
+            if obs is not None and obs.num_frames != T:
+                raise ValueError(f"{name} observations cover {obs.num_frames} frames, "
+                                 f"the state has {T}")
+        self.optimize_hands = bool(params.hand_quat_priors and hands is not None
+                                   and hand_rotmats is not None)
+        self.use_hamer_pose = self.optimize_hands and params.hamer_local_pose
+        self.use_hamer_wrist = self.optimize_hands and params.hamer_wrist_pose
+        self.use_reproj = self.optimize_hands and params.hamer_reproj
+        self.use_aria = bool(params.aria_wrists and aria is not None)
+        J = 51 if self.optimize_hands else NUM_BODY
+        self.J = J
+
+        parents = body_model.parent_indices
+        self.parents = parents[:J]
+        self.levels = _levels(parents, J)
+        self.head_chain = _ancestors(parents, HEAD)[::-1]
+        self.sign = torch.as_tensor(_sign_matrix(parents, J), dtype=dtype, device=device)
+        targets = list(TORSO_JOINTS) + list(FOOT_JOINTS)
+        if self.use_hamer_wrist or self.use_aria:
+            targets += list(WRISTS)
+        if self.use_reproj:
+            targets += [j for side in REPROJ_JOINTS for j in side]
+        touched = np.abs(_sign_matrix(parents, J)[targets]).sum(0) > 0
+        self.coupled_joints = [j for j in range(J) if touched[j]]
+        self.free_joints = [j for j in range(J) if not touched[j]]
+        self._sign_cache: dict[tuple, Tensor] = {}
+
+        shaped = body_model.with_shape(betas.to(device=device, dtype=torch.float32)
+                                       .mean(dim=1, keepdim=True))
+        self.t_parent = shaped.t_parent_joint[..., :J, :].to(dtype)  # (S, 1, J, 3)
+        self.cpf_offset = shaped.T_head_cpf()[..., 4:].to(dtype)  # (S, 1, 3) p_cpf − p_head
+        T_world_cpf = T_world_cpf.to(device=device, dtype=dtype)
+        self.R_world_cpf = quat_to_matrix(T_world_cpf[:, :4])  # (T, 3, 3)
+        self.p_world_cpf = T_world_cpf[:, 4:]
+
+        q0 = matrix_to_quat(body_rotmats.to(dtype))
+        if self.optimize_hands:
+            q0 = torch.cat((q0, matrix_to_quat(hand_rotmats.to(dtype))), dim=2)
+        self.q_init = q0  # (S, T, J, 4)
+        w_prior = [params.prior_quat_weight] * NUM_BODY + \
+            [params.hand_quat_prior_weight] * (J - NUM_BODY)
+        w_smooth = [params.body_quat_smoothness_weight] * NUM_BODY + \
+            [params.hand_quat_smoothness_weight] * (J - NUM_BODY)
+        self.w_prior = torch.tensor(w_prior, dtype=dtype, device=device)
+        self.w_smooth = torch.tensor(w_smooth, dtype=dtype, device=device)
+        feet = list(FOOT_JOINTS)
+        c = contacts.to(device=device, dtype=dtype)[..., feet]
+        self.contact_pair = 0.5 * (c[:, :-1] + c[:, 1:])  # (S, T-1, 4)
+        _, p0 = self.forward_kinematics(q0)
+        self.p_torso_init = p0[:, :, list(TORSO_JOINTS)]
+
+        if hands is not None and (self.use_hamer_pose or self.use_hamer_wrist
+                                  or self.use_reproj):
+            h = hands.to(dtype, device)
+            T_cam_cpf = h.T_camera_cpf
+            R_cam_cpf = quat_to_matrix(T_cam_cpf[:4])
+            # T_cam_world(t) = T_cam_cpf · T_world_cpf(t)⁻¹.
+            self.R_cam_world = R_cam_cpf @ self.R_world_cpf.transpose(-1, -2)  # (T, 3, 3)
+            self.t_cam_world = T_cam_cpf[4:] - (self.R_cam_world @ self.p_world_cpf[..., None]
+                                                )[..., 0]
+            det = h.detected.to(dtype)  # (T, 2)
+            self.mask_hamer = det
+            self.hamer_quats = h.hand_quats.reshape(T, 30, 4)  # left 15 then right 15
+            self.R_obs_wrist = quat_to_matrix(h.T_camera_wrist[..., :4])  # (T, 2, 3, 3)
+            self.t_obs_wrist = h.T_camera_wrist[..., 4:]
+            kp = h.keypoints[:, :, :16]
+            self.uv_obs = kp[..., :2] / kp[..., 2:].clamp_min(1e-6)  # (T, 2, 16, 2)
+            self.mask_reproj = (h.detected & h.has_keypoints).to(dtype)
+        if self.use_aria:
+            a = aria.to(dtype, device)
+            self.aria_R = a.target_rotations()  # (T, 2, 3, 3)
+            self.aria_p = a.wrist
+            ok = a.valid & (a.confidence > params.aria_min_confidence)
+            self.aria_conf = torch.where(ok, a.confidence, torch.zeros_like(a.confidence))
+
+    # ----------------------------------------------------------------------------------------
+    # Kinematics
+
+    def forward_kinematics(self, quats: Tensor) -> tuple[Tensor, Tensor]:
+        """World rotations (S, T, J, 3, 3) and positions (S, T, J, 3) under CPF alignment.
+
+        FK with the root at identity, one batched step per tree level; then Eq. 10: the root is
+        the pose that puts T_root_head · T_head_cpf onto T_world_cpf.
+        """
+        R_loc = q2m(quats)
+        t = self.t_parent
+        Rs: list[Tensor | None] = [None] * self.J
+        ps: list[Tensor | None] = [None] * self.J
+        batch = quats.shape[:2]
+        for level in self.levels:
+            par = [self.parents[j] for j in level]
+            R_l = R_loc[:, :, level]
+            t_l = t[:, :, level].expand(batch + (len(level), 3))
+            if par[0] < 0:  # children of the root (all of a level share root-ness here)
+                R_new, p_new = R_l, t_l
+            else:
+                R_p = torch.stack([Rs[p] for p in par], dim=2)
+                p_p = torch.stack([ps[p] for p in par], dim=2)
+                R_new = R_p @ R_l
+                p_new = p_p + (R_p @ t_l[..., None])[..., 0]
+            for k, j in enumerate(level):
+                Rs[j] = R_new[:, :, k]
+                ps[j] = p_new[:, :, k]
+        R_rj = torch.stack(Rs, dim=2)
+        p_rj = torch.stack(ps, dim=2)
+        R_wh = self.R_world_cpf  # the CPF frame has the head's orientation
+        p_wh = self.p_world_cpf - (R_wh @ self.cpf_offset[..., None])[..., 0]  # (S, T, 3)
+        R_wr = R_wh @ R_rj[:, :, HEAD].transpose(-1, -2)
+        p_wr = p_wh - (R_wr @ p_rj[:, :, HEAD, :, None])[..., 0]
+        R_w = R_wr[:, :, None] @ R_rj
+        p_w = (R_wr[:, :, None] @ p_rj[..., None])[..., 0] + p_wr[:, :, None]
+        return R_w, p_w
+
+    def retract(self, quats: Tensor, delta: Tensor) -> Tensor:
+        """q ⊗ exp(δ), normalized; quats (S, T, J, 4), delta (S, T, J, 3)."""
+        return quat_normalize(qmul(quats, so3_exp(delta)))
+
+    # ----------------------------------------------------------------------------------------
+    # Residuals
+
+    def evaluate(self, quats: Tensor) -> Evaluation:
+        """All weighted residuals at `quats` (S, T, J, 4).
+
+        The rotation residuals' quaternions are logged in one batched call (op count, not
+        flops, bounds this at T ≤ 1024); rotation matrices the Jacobians need are left to
+        `linearize`, so rejected LM steps never pay for them.
+        """
+        P = self.params
+        R, p = self.forward_kinematics(quats)
+        terms: dict[str, Tensor] = {}
+        aux: dict[str, Tensor] = {}
+        nb = NUM_BODY
+
+        qi = qconj(quats)
+        d = qmul(qi, self.q_init)  # prior: log(q⁻¹ ⊗ q_init)
+        rel = qmul(qi[:, :-1], quats[:, 1:])  # smoothness: log(q_t⁻¹ q_{t+1})
+        db = d[:, :, :nb]
+        dd = qmul(qconj(db[:, :-1]), db[:, 1:])  # delta smoothness: log(d_t⁻¹ d_{t+1})
+        va, vb = rel[:, :-1, :nb], rel[:, 1:, :nb]
+        vM = qmul(qconj(va), vb)  # velocity smoothness: log((q_t⁻¹q_{t+1})⁻¹ (q_{t+1}⁻¹q_{t+2}))
+        parts = {"prior": d, "smooth": rel, "delta": dd, "vel": vM}
+        if self.use_hamer_pose:
+            parts["hamer_pose"] = qmul(qi[:, :, nb:], self.hamer_quats)
+        flat = torch.cat([v.reshape(-1, 4) for v in parts.values()])
+        logs = so3_log(flat)
+        aux["logs"] = logs
+        offset = 0
+        for name, v in parts.items():
+            size = v[..., 0].numel()
+            aux[name] = logs[offset:offset + size].reshape(v.shape[:-1] + (3,))
+            offset += size
+        aux["delta_next"] = db[:, 1:]
+        aux["vel_b"] = vb
+        aux["vel_M"] = vM
+
+        terms["prior_quat"] = self.w_prior[:, None] * aux["prior"]
+        terms["prior_pos"] = P.prior_pos_weight * (p[:, :, list(TORSO_JOINTS)]
+                                                   - self.p_torso_init)
+        terms["smooth"] = self.w_smooth[:, None] * aux["smooth"]
+        terms["delta_smooth"] = P.body_quat_delta_smoothness_weight * aux["delta"]
+        terms["vel_smooth"] = P.body_quat_vel_smoothness_weight * aux["vel"]
+        # Foot skating, weighted by the mean raw contact of the two frames.
+        pf = p[:, :, list(FOOT_JOINTS)]
+        terms["skate"] = P.skate_weight * self.contact_pair[..., None] * (pf[:, :-1] - pf[:, 1:])
+
+        if self.use_hamer_pose:
+            w = P.hand_quat_weight * self.mask_hamer.repeat_interleave(15, dim=1)  # (T, 30)
+            terms["hamer_pose"] = w[..., None] * aux["hamer_pose"]
+        if self.use_hamer_wrist:
+            Rw, pw = R[:, :, list(WRISTS)], p[:, :, list(WRISTS)]  # (S, T, 2, ...)
+            Rcw = self.R_cam_world[:, None]
+            R_pred = Rcw @ Rw
+            t_pred = (Rcw @ pw[..., None])[..., 0] + self.t_cam_world[:, None]
+            R_E = R_pred.transpose(-1, -2) @ self.R_obs_wrist
+            t_E = (R_pred.transpose(-1, -2) @ (self.t_obs_wrist - t_pred)[..., None])[..., 0]
+            e = se3_log(torch.cat((matrix_to_quat(R_E), t_E), dim=-1))
+            aux["wrist_se3"] = e
+            scale = e.new_tensor([P.hamer_abspos_weight] * 3 + [P.hamer_ori_weight] * 3)
+            terms["hamer_wrist"] = self.mask_hamer[..., None] * scale * e
+        if self.use_reproj:
+            idx = [j for side in REPROJ_JOINTS for j in side]
+            pc = (self.R_cam_world[:, None] @ p[:, :, idx, :, None])[..., 0] \
+                + self.t_cam_world[:, None]
+            pc = pc.reshape(pc.shape[:2] + (2, 16, 3))
+            aux["reproj_pc"] = pc
+            uv = pc[..., :2] / pc[..., 2:].clamp_min(1e-6)
+            w = P.hand_reproj_weight * self.mask_reproj  # (T, 2)
+            terms["reproj"] = w[..., None, None] * (uv - self.uv_obs)
+        if self.use_aria:
+            Rw, pw = R[:, :, list(WRISTS)], p[:, :, list(WRISTS)]
+            r_rot = _log_of_matrix(self.aria_R.transpose(-1, -2) @ Rw)
+            aux["aria_rot"] = r_rot
+            c = self.aria_conf[..., None]
+            terms["aria_wrist"] = torch.cat(
+                (c * P.aria_wrist_pos_weight * (pw - self.aria_p),
+                 c * P.aria_wrist_ori_weight * r_rot), dim=-1)
+        return Evaluation(quats, R, p, terms, aux)
+
+    # ----------------------------------------------------------------------------------------
+    # Linearization
+
+    def _signs(self, targets: list[int], variables: list[int]) -> Tensor:
+        """sign[k, j] expanded over the variable axes, (K, 1, 3V); cached."""
+        key = (tuple(targets), tuple(variables))
+        if key not in self._sign_cache:
+            sg = self.sign[targets][:, variables]
+            self._sign_cache[key] = sg[:, None, :, None].expand(
+                len(targets), 1, len(variables), 3).reshape(len(targets), 1, -1)
+        return self._sign_cache[key]
+
+    def _position_jacobian(self, ev: Evaluation, targets: list[int],
+                           variables: list[int]) -> Tensor:
+        """d p_k / d δ_j (S, T, K, 3, 3V) for target joints k and variable joints j.
+
+        Block (k, j) = sign·[p_j − p_k]×·R_j = sign·([p_j]× R_j − [p_k]× R_j); the second term
+        for all (k, j) is one (3K × 3)·(3 × 3V) product per frame.
+        """
+        S, T = ev.p.shape[:2]
+        K, V = len(targets), len(variables)
+        Rv = ev.R[:, :, variables]  # (S, T, V, 3, 3)
+        Rv_row = Rv.permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
+        X = (skew(ev.p[:, :, variables]) @ Rv).permute(0, 1, 3, 2, 4).reshape(S, T, 1, 3, 3 * V)
+        Y = (skew(ev.p[:, :, targets]).reshape(S, T, 3 * K, 3) @ Rv_row).reshape(
+            S, T, K, 3, 3 * V)
+        return (X - Y) * self._signs(targets, variables)
+
+    def _rotation_jacobian(self, ev: Evaluation, targets: list[int],
+                           variables: list[int]) -> Tensor:
+        """d ω_k (world axis) / d δ_j (S, T, K, 3, 3V): sign·R_j."""
+        S, T = ev.p.shape[:2]
+        Rv_row = ev.R[:, :, variables].permute(0, 1, 3, 2, 4).reshape(S, T, 1, 3, -1)
+        return Rv_row * self._signs(targets, variables)
+
+    def linearize(self, ev: Evaluation) -> LinearSystem:
+        """JᵀJ (banded) and g = Jᵀr at `ev`."""
+        P = self.params
+        S, T, J = self.S, self.T, self.J
+        nb = NUM_BODY
+        dt = self.dtype
+        dev = ev.quats.device
+        # Per-joint 3×3 blocks of the rotation terms: (t, t), (t+1, t), (t+2, t).
+        jd = torch.zeros(S, T, J, 3, 3, dtype=dt, device=dev)
+        j1 = torch.zeros(S, max(T - 1, 0), J, 3, 3, dtype=dt, device=dev)
+        j2 = torch.zeros(S, max(T - 2, 0), J, 3, 3, dtype=dt, device=dev)
+        g = torch.zeros(S, T, J, 3, dtype=dt, device=dev)
+
+        def unary(Jm: Tensor, r: Tensor, sl: slice) -> None:
+            jd[:, :, sl] += _tt(Jm, Jm)
+            g[:, :, sl] += (_tt(Jm, r[..., None]))[..., 0]
+
+        # One batched Jr⁻¹ for every rotation log (Jl⁻¹(φ) = Jr⁻¹(φ)ᵀ), one batch of matrices.
+        jr_all = so3_jr_inv(ev.aux["logs"])
+        jr: dict[str, Tensor] = {}
+        offset = 0
+        for name in ("prior", "smooth", "delta", "vel", "hamer_pose"):
+            if name in ev.aux:
+                shape = ev.aux[name].shape[:-1]
+                size = ev.aux[name][..., 0].numel()
+                jr[name] = jr_all[offset:offset + size].reshape(shape + (3, 3))
+                offset += size
+        mats_in = (ev.aux["delta_next"], ev.aux["vel_b"], ev.aux["vel_M"])
+        mats = q2m(torch.cat([m.reshape(-1, 4) for m in mats_in]))
+        sizes = [m[..., 0].numel() for m in mats_in]
+        R_dnext, R_b, R_M = (m.reshape(x.shape[:-1] + (3, 3)) for m, x in
+                             zip(torch.split(mats, sizes), mats_in))
+
+        # Priors: r = log(q⁻¹ q0), dr/dδ = −Jl⁻¹(r).
+        Jp = -self.w_prior[:, None, None] * jr["prior"].transpose(-1, -2)
+        unary(Jp, ev.terms["prior_quat"], slice(None))
+        if self.use_hamer_pose:
+            w = P.hand_quat_weight * self.mask_hamer.repeat_interleave(15, dim=1)
+            Jh = -w[..., None, None] * jr["hamer_pose"].transpose(-1, -2)
+            unary(Jh, ev.terms["hamer_pose"], slice(nb, None))
+        if T >= 2:
+            # Smoothness: ∂/∂δ_t = −Jl⁻¹(r), ∂/∂δ_{t+1} = Jr⁻¹(r).
+            w = self.w_smooth[:, None, None]
+            Jb = w * jr["smooth"]
+            self._pair(jd, j1, g, -Jb.transpose(-1, -2), Jb, ev.terms["smooth"], slice(None))
+            # Delta smoothness: ±Jr⁻¹(r)·R(d_{t+1})ᵀ.
+            Ja = P.body_quat_delta_smoothness_weight * jr["delta"] @ R_dnext.transpose(-1, -2)
+            self._pair(jd, j1, g, Ja, -Ja, ev.terms["delta_smooth"], slice(0, nb))
+        if T >= 3:
+            # Velocity smoothness: Jr⁻¹R(b)ᵀ, −Jr⁻¹(R(M)ᵀ + R(b)ᵀ), Jr⁻¹.
+            r = ev.terms["vel_smooth"]
+            Jc = P.body_quat_vel_smoothness_weight * jr["vel"]
+            RbT = R_b.transpose(-1, -2)
+            Ja = Jc @ RbT
+            Jb = -Jc @ (R_M.transpose(-1, -2) + RbT)
+            sl = slice(0, nb)
+            jd[:, :-2, sl] += _tt(Ja, Ja)
+            jd[:, 1:-1, sl] += _tt(Jb, Jb)
+            jd[:, 2:, sl] += _tt(Jc, Jc)
+            j1[:, :-1, sl] += _tt(Jb, Ja)
+            j1[:, 1:, sl] += _tt(Jc, Jb)
+            j2[:, :, sl] += _tt(Jc, Ja)
+            g[:, :-2, sl] += _tt(Ja, r[..., None])[..., 0]
+            g[:, 1:-1, sl] += _tt(Jb, r[..., None])[..., 0]
+            g[:, 2:, sl] += _tt(Jc, r[..., None])[..., 0]
+
+        # Dense per-frame blocks from kinematic terms, over the coupled joints' tangents.
+        cj = self.coupled_joints
+        n = 3 * len(cj)
+        Dk = torch.zeros(S, T, n, n, dtype=dt, device=dev)
+        B1k = torch.zeros(S, max(T - 1, 0), n, n, dtype=dt, device=dev)
+        gk = torch.zeros(S, T, n, dtype=dt, device=dev)
+        rows: list[tuple[Tensor, Tensor]] = []  # unary (J (S,T,m,n), r (S,T,m))
+
+        Jt = self._position_jacobian(ev, list(TORSO_JOINTS), cj).reshape(S, T, -1, n)
+        rows.append((P.prior_pos_weight * Jt, ev.terms["prior_pos"].reshape(S, T, -1)))
+        if T >= 2:
+            Jf = self._position_jacobian(ev, list(FOOT_JOINTS), cj)  # (S, T, 4, 3, n)
+            c = P.skate_weight * self.contact_pair  # (S, T-1, 4)
+            Ja = (c[..., None, None] * Jf[:, :-1]).reshape(S, T - 1, -1, n)
+            Jb = -(c[..., None, None] * Jf[:, 1:]).reshape(S, T - 1, -1, n)
+            r = ev.terms["skate"].reshape(S, T - 1, -1)
+            Dk[:, :-1] += _tt(Ja, Ja)
+            Dk[:, 1:] += _tt(Jb, Jb)
+            B1k += _tt(Jb, Ja)
+            gk[:, :-1] += _tt(Ja, r[..., None])[..., 0]
+            gk[:, 1:] += _tt(Jb, r[..., None])[..., 0]
+        if self.use_hamer_wrist or self.use_aria:
+            Jpw = self._position_jacobian(ev, list(WRISTS), cj).reshape(S, T, 2, 3, n)
+            Jrw = self._rotation_jacobian(ev, list(WRISTS), cj).reshape(S, T, 2, 3, n)
+            RwT = ev.R[:, :, list(WRISTS)].transpose(-1, -2)  # (S, T, 2, 3, 3)
+            # Right-tangent perturbation of the wrist frame: ξ = (Rᵀ dp, Rᵀ ω).
+            xi = torch.cat((RwT @ Jpw, RwT @ Jrw), dim=-2)  # (S, T, 2, 6, n)
+        if self.use_hamer_wrist:
+            scale = xi.new_tensor([P.hamer_abspos_weight] * 3 + [P.hamer_ori_weight] * 3)
+            w = self.mask_hamer[..., None] * scale  # (T, 2, 6)
+            Je = -w[..., None] * (se3_jl_inv(ev.aux["wrist_se3"]) @ xi)
+            rows.append((Je.reshape(S, T, -1, n), ev.terms["hamer_wrist"].reshape(S, T, -1)))
+        if self.use_aria:
+            c = self.aria_conf[..., None, None]  # (T, 2, 1, 1)
+            Jpos = c * P.aria_wrist_pos_weight * Jpw
+            Jrot = c * P.aria_wrist_ori_weight * (so3_jr_inv(ev.aux["aria_rot"]) @ xi[..., 3:, :])
+            Ja = torch.cat((Jpos, Jrot), dim=-2)
+            rows.append((Ja.reshape(S, T, -1, n), ev.terms["aria_wrist"].reshape(S, T, -1)))
+        if self.use_reproj:
+            w = P.hand_reproj_weight * self.mask_reproj  # (T, 2)
+            idx = [j for side in REPROJ_JOINTS for j in side]
+            Jpos = self._position_jacobian(ev, idx, cj).reshape(S, T, 2, 16, 3, n)
+            pc = ev.aux["reproj_pc"]  # (S, T, 2, 16, 3)
+            z = pc[..., 2].clamp_min(1e-6)
+            zero = torch.zeros_like(z)
+            Pi = torch.stack((1 / z, zero, -pc[..., 0] / (z * z),
+                              zero, 1 / z, -pc[..., 1] / (z * z)), dim=-1)
+            Pi = Pi.reshape(pc.shape[:-1] + (2, 3)) @ self.R_cam_world[:, None, None]
+            Jrep = w[..., None, None, None] * (Pi @ Jpos)  # (S, T, 2, 16, 2, n)
+            rows.append((Jrep.reshape(S, T, -1, n), ev.terms["reproj"].reshape(S, T, -1)))
+        Jrows = torch.cat([j for j, _ in rows], dim=2)
+        rrows = torch.cat([r for _, r in rows], dim=2)
+        Dk += _tt(Jrows, Jrows)
+        gk += _tt(Jrows, rrows[..., None])[..., 0]
+        g[:, :, cj] += gk.reshape(S, T, len(cj), 3)
+
+        coupled = BlockBanded(_embed_blockdiag(jd[:, :, cj]) + Dk,
+                              _embed_blockdiag(j1[:, :, cj]) + B1k,
+                              _embed_blockdiag(j2[:, :, cj]))
+        chains = None
+        fj = self.free_joints
+        if fj:
+            def chain(x: Tensor) -> Tensor:
+                return x[:, :, fj].permute(0, 2, 1, 3, 4).reshape(-1, x.shape[1], 3, 3)
+            has_vel = any(j < nb for j in fj)
+            chains = BlockBanded(chain(jd), chain(j1), chain(j2) if has_vel else None)
+        return LinearSystem(coupled, chains, cj, fj, g)
+
+    @staticmethod
+    def _pair(jd: Tensor, j1: Tensor, g: Tensor, Ja: Tensor, Jb: Tensor, r: Tensor,
+              sl: slice) -> None:
+        """Accumulate a (t, t+1) rotation term's per-joint blocks."""
+        jd[:, :-1, sl] += _tt(Ja, Ja)
+        jd[:, 1:, sl] += _tt(Jb, Jb)
+        j1[:, :, sl] += _tt(Jb, Ja)
+        g[:, :-1, sl] += _tt(Ja, r[..., None])[..., 0]
+        g[:, 1:, sl] += _tt(Jb, r[..., None])[..., 0]

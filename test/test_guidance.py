@@ -1,0 +1,301 @@
+"""Guidance optimizer: analytic Jacobians, the banded solver, LM behaviour, and the sampler hook.
+
+Uses the shipped body model when it exists, else a synthetic SMPL-H-layout npz written here.
+Everything runs on one CPU thread in well under a minute.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
+from egoallo_ros.geometry import (
+    matrix_to_quat,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+    se3_compose,
+    se3_exp,
+    se3_log,
+    so3_exp,
+    so3_log,
+)
+from egoallo_ros.guidance.banded import BlockBanded
+from egoallo_ros.guidance.dense import autograd_system, solve_lm_dense
+from egoallo_ros.guidance.lie import q2m, qmul, se3_jl_inv, so3_jl_inv, so3_jr_inv
+from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
+from egoallo_ros.guidance.optimizer import build_problem, guide, make_guidance
+from egoallo_ros.guidance.params import GuidanceParams
+from egoallo_ros.guidance.solver import solve_lm
+from egoallo_ros.guidance.synthetic import (
+    Clip,
+    clip_hand_observations,
+    load_body_model,
+    make_clip,
+    write_synthetic_body_model,
+)
+from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.state import DenoiseState
+
+FEET = [6, 7, 9, 10]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> BodyModel:
+    return load_body_model(tmp_path_factory.mktemp("body"))
+
+
+def _aria(T: int, seed: int = 1) -> AriaWristObservations:
+    g = torch.Generator().manual_seed(seed)
+    return AriaWristObservations(
+        torch.rand(T, 2, generator=g) > 0.2, 0.6 + 0.4 * torch.rand(T, 2, generator=g),
+        0.3 * torch.randn(T, 2, 3, generator=g), 0.3 * torch.randn(T, 2, 3, generator=g),
+        torch.randn(T, 2, 3, generator=g))
+
+
+def _hands_with_gaps(model: BodyModel, clip: Clip) -> HandObservations:
+    hands = clip_hand_observations(model, clip)
+    hands.detected[2, 0] = False  # a missed left hand
+    hands.has_keypoints[3, 1] = False  # a detection without keypoints
+    return hands
+
+
+def _skate(problem, quats: torch.Tensor) -> torch.Tensor:
+    """Mean per-frame foot displacement (S,) — the clips' feet are in contact throughout."""
+    _, p = problem.forward_kinematics(quats)
+    pf = p[:, :, FEET]
+    return (pf[:, 1:] - pf[:, :-1]).norm(dim=-1).mean((1, 2))
+
+
+def _mpjpe(problem, quats: torch.Tensor, gt_quats: torch.Tensor) -> torch.Tensor:
+    _, p = problem.forward_kinematics(quats)
+    _, pg = problem.forward_kinematics(gt_quats)
+    return (p - pg).norm(dim=-1).mean((1, 2))
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def test_lie_jacobians_match_autograd() -> None:
+    torch.manual_seed(0)
+    for scale in (1e-5, 0.4, 2.0):
+        phi = torch.randn(3, dtype=torch.float64)
+        phi = phi / phi.norm() * scale
+        right = torch.func.jacfwd(lambda e: so3_log(quat_multiply(so3_exp(phi), so3_exp(e))))
+        left = torch.func.jacfwd(lambda e: so3_log(quat_multiply(so3_exp(e), so3_exp(phi))))
+        zero = torch.zeros(3, dtype=torch.float64)
+        torch.testing.assert_close(right(zero), so3_jr_inv(phi))
+        torch.testing.assert_close(left(zero), so3_jl_inv(phi))
+        xi = torch.cat((torch.randn(3, dtype=torch.float64), phi))
+        se3 = torch.func.jacfwd(lambda e: se3_log(se3_compose(se3_exp(e), se3_exp(xi))))
+        torch.testing.assert_close(se3(torch.zeros(6, dtype=torch.float64)), se3_jl_inv(xi))
+    a = quat_normalize(torch.randn(6, 4, dtype=torch.float64))
+    b = quat_normalize(torch.randn(6, 4, dtype=torch.float64))
+    torch.testing.assert_close(qmul(a, b), quat_multiply(a, b))
+    torch.testing.assert_close(q2m(a), quat_to_matrix(a))
+
+
+@pytest.mark.parametrize("T,n,bandwidth,group", [
+    (9, 5, 2, None), (10, 3, 1, None), (7, 4, 2, 3), (1, 3, 2, None), (2, 6, 2, None),
+    (13, 3, 1, 4)])
+def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int | None) -> None:
+    torch.manual_seed(T * n)
+    B = 2
+    N = T * n
+    # A random SPD matrix with the band structure: Σ over windows of (w frames) of JᵀJ.
+    H = torch.zeros(B, N, N, dtype=torch.float64)
+    for t in range(T):
+        w = min(bandwidth + 1, T - t)
+        Jw = torch.randn(B, n + 2, w * n, dtype=torch.float64)
+        H[:, t * n:(t + w) * n, t * n:(t + w) * n] += Jw.mT @ Jw
+    H4 = H.reshape(B, T, n, T, n)
+    t = torch.arange(T)
+    band = BlockBanded(H4[:, t, :, t].transpose(0, 1),
+                       H4[:, t[1:], :, t[:-1]].transpose(0, 1),
+                       H4[:, t[2:], :, t[:-2]].transpose(0, 1) if bandwidth == 2 else None)
+    torch.testing.assert_close(band.to_dense(), H)
+    x = torch.randn(B, T, n, dtype=torch.float64)
+    torch.testing.assert_close(band.matvec(x).reshape(B, N), (H @ x.reshape(B, N, 1))[..., 0])
+    lam = torch.tensor([1e-3, 0.5], dtype=torch.float64)
+    rhs = torch.randn(B, T, n, dtype=torch.float64)
+    ref = torch.linalg.solve(H + lam[:, None, None] * torch.eye(N, dtype=torch.float64),
+                             rhs.reshape(B, N, 1))[..., 0]
+    torch.testing.assert_close(band.solve(rhs, lam, group=group).reshape(B, N), ref)
+
+
+def test_forward_kinematics_matches_body_model(model: BodyModel) -> None:
+    clip = make_clip(model, 6, S=2, hand_noise=0.2)
+    hands = clip_hand_observations(model, clip)
+    problem = build_problem(model, clip.T_world_cpf, clip.init,
+                            GuidanceParams.defaults("hamer_wrist"), hands=hands)
+    q = problem.q_init
+    R, p = problem.forward_kinematics(q)
+    shaped = model.with_shape(clip.init.betas.mean(1, keepdim=True))
+    root = T_world_root_from_cpf(shaped, q, clip.T_world_cpf.float().expand(2, 6, 7))
+    posed = shaped.with_pose(root, q)
+    torch.testing.assert_close(p, posed.Ts_world_joint[..., 4:], atol=2e-5, rtol=0)
+    torch.testing.assert_close(matrix_to_quat(R), quat_normalize(posed.Ts_world_joint[..., :4]),
+                               atol=2e-5, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# The structured linearization and solve against a dense autograd reference
+
+
+@pytest.mark.parametrize("mode", ["no_hands", "hamer_wrist", "hamer_reproj2", "aria_hamer"])
+def test_dense_reference_takes_the_same_steps(model: BodyModel, mode: str) -> None:
+    # Forward-mode autograd over all T·J·3 directions is the slow part: keep the hand modes
+    # (153 variables per frame) to one sample and 4 frames; body-only checks the batching.
+    T, S, iters = (6, 2, 3) if mode == "no_hands" else (4, 1, 2)
+    clip = make_clip(model, T, S=S, arm_noise=0.2, hand_noise=0.2)
+    hands = _hands_with_gaps(model, clip)
+    params = replace(GuidanceParams.defaults(mode, "post"), dtype="float64")
+    problem = build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands,
+                            aria=_aria(T))
+    # JᵀJ and Jᵀr: analytic banded blocks vs forward-mode autograd of the residual vector.
+    ev = problem.evaluate(problem.q_init)
+    system = problem.linearize(ev)
+    dense = autograd_system(problem, problem.q_init)
+    scale = dense.H.abs().max()
+    torch.testing.assert_close(system.to_dense() / scale, dense.H / scale, atol=1e-10, rtol=0)
+    torch.testing.assert_close(system.g, dense.g, atol=1e-9 * dense.g.abs().max(), rtol=0)
+    lam = torch.tensor([0.1, 1e-4], dtype=torch.float64)[:S]
+    torch.testing.assert_close(system.solve(lam), dense.solve(lam), atol=1e-9, rtol=1e-9)
+    # Whole LM runs agree step for step.
+    ours = solve_lm(problem, max_iters=iters)
+    ref = solve_lm_dense(problem, "autograd", max_iters=iters)
+    assert torch.equal(ours.accepted, ref.accepted)
+    torch.testing.assert_close(ours.costs, ref.costs, rtol=1e-9, atol=0)
+    torch.testing.assert_close(ours.quats, ref.quats, atol=1e-9, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# LM behaviour
+
+
+@pytest.mark.parametrize("mode", ["no_hands", "hamer_wrist", "hamer_reproj2"])
+def test_cost_never_increases_on_accepted_steps(model: BodyModel, mode: str) -> None:
+    clip = make_clip(model, 16, S=2, arm_noise=0.2, hand_noise=0.2, seed=3)
+    hands = clip_hand_observations(model, clip)
+    params = replace(GuidanceParams.defaults(mode, "post"), cost_tolerance=0.0,
+                     parameter_tolerance=0.0, gradient_tolerance=0.0)
+    result = solve_lm(build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands))
+    assert result.iterations == 20
+    costs = result.costs
+    assert bool((costs[1:] <= costs[:-1]).all())
+    acc = result.accepted
+    assert bool((result.proposed[acc] < costs[:-1][acc]).all())
+    assert bool((costs[1:][~acc] == costs[:-1][~acc]).all())  # rejected steps change nothing
+    assert bool(acc[0].all()) and float(costs[-1].max()) < 0.5 * float(costs[0].min())
+
+
+def test_skating_falls_and_gt_error_does_not_grow(model: BodyModel) -> None:
+    T = 48
+    clip = make_clip(model, T, S=2, skate=0.15, seed=1)
+    params = GuidanceParams.defaults("no_hands", "post")
+    problem = build_problem(model, clip.T_world_cpf, clip.init, params)
+    gt = clip.gt_quats[None, :, :21].expand(2, T, 21, 4).to(problem.q_init)
+    guided, _ = guide(model, clip.T_world_cpf, clip.init, params)
+    q = matrix_to_quat(guided.body_rotmats)
+    skate0, skate1 = _skate(problem, problem.q_init), _skate(problem, q)
+    assert float(_skate(problem, gt).max()) < 1e-5  # the GT feet are planted
+    assert bool((skate0 > 0.015).all())
+    assert bool((skate1 < skate0 / 8).all()), (skate0, skate1)
+    err0, err1 = _mpjpe(problem, problem.q_init, gt), _mpjpe(problem, q, gt)
+    assert bool((err1 <= err0).all()), (err0, err1)
+    # Guidance leaves the inputs it does not optimize alone.
+    assert torch.equal(guided.betas, clip.init.betas)
+    assert torch.equal(guided.contacts, clip.init.contacts)
+    assert torch.equal(guided.hand_rotmats, clip.init.hand_rotmats)
+
+
+@pytest.mark.parametrize("mode", ["hamer_wrist", "hamer_reproj2"])
+def test_wrist_target_is_reached(model: BodyModel, mode: str) -> None:
+    T = 16
+    clip = make_clip(model, T, S=2, skate=0.05, arm_noise=0.25, hand_noise=0.2, seed=2)
+    hands = clip_hand_observations(model, clip)
+    params = GuidanceParams.defaults(mode, "post")
+    problem = build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands)
+    gt = clip.gt_quats[None].expand(2, T, 51, 4).to(problem.q_init)
+    guided, _ = guide(model, clip.T_world_cpf, clip.init, params, hands=hands)
+    q = matrix_to_quat(torch.cat((guided.body_rotmats, guided.hand_rotmats), dim=2))
+    R, p = problem.forward_kinematics(q)
+    Rg, pg = problem.forward_kinematics(gt)
+    _, p0 = problem.forward_kinematics(problem.q_init)
+    w = [19, 20]
+    err0 = (p0[:, :, w] - pg[:, :, w]).norm(dim=-1)
+    err = (p[:, :, w] - pg[:, :, w]).norm(dim=-1)
+    ang = so3_log(matrix_to_quat(R[:, :, w].mT @ Rg[:, :, w])).norm(dim=-1)
+    assert float(err0.mean()) > 0.1
+    assert float(err.max()) < 0.015 and float(err.mean()) < 0.006, err
+    assert float(ang.max()) < np.radians(2.0)
+    # Observed finger rotations are taken over (local pose weight 5 vs prior 0.1).
+    hand_err = so3_log(quat_multiply(q[:, :, 21:] * torch.tensor([1, -1, -1, -1.0]),
+                                     gt[:, :, 21:])).norm(dim=-1)
+    assert float(hand_err.max()) < 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# The sampler hook
+
+
+def test_make_guidance_hook_under_inference_mode(model: BodyModel) -> None:
+    N = 20
+    clip = make_clip(model, N, S=2, seed=4)
+    T_world_cpf = np.concatenate((clip.T_world_cpf[:1].numpy(), clip.T_world_cpf.numpy()))
+    trajectory = CpfTrajectory(np.arange(N + 1, dtype=np.int64) * 33_000_000, T_world_cpf, 0.0)
+    hook = make_guidance(model, trajectory)
+    with torch.inference_mode():
+        state = DenoiseState(*(x.clone() for x in (clip.init.betas, clip.init.body_rotmats,
+                                                   clip.init.contacts, clip.init.hand_rotmats)))
+        inner = hook(state, "inner")
+        post = hook(state, "post")
+    for out in (inner, post):
+        assert out.body_rotmats.shape == state.body_rotmats.shape
+        assert out.body_rotmats.dtype == torch.float32
+        assert torch.equal(out.betas, state.betas) and torch.equal(out.contacts, state.contacts)
+        eye = torch.eye(3).expand_as(out.body_rotmats)
+        torch.testing.assert_close(out.body_rotmats.mT @ out.body_rotmats, eye, atol=1e-5,
+                                   rtol=0)
+    problem = build_problem(model, clip.T_world_cpf, state, GuidanceParams.defaults())
+    s_in, s_inner, s_post = (_skate(problem, matrix_to_quat(x.body_rotmats))
+                             for x in (state, inner, post))
+    assert bool((s_inner < s_in).all()) and bool((s_post <= s_inner * 1.01).all())
+    with pytest.raises(ValueError, match="frames"):
+        short = (x[:, :-1] for x in (state.betas, state.body_rotmats, state.contacts,
+                                     state.hand_rotmats))
+        hook(DenoiseState(*short), "post")
+    with pytest.raises(ValueError, match="mode"):
+        make_guidance(model, trajectory, mode="bogus")
+
+
+def test_params_defaults_follow_the_reference() -> None:
+    inner, post = GuidanceParams.defaults("no_hands", "inner"), GuidanceParams.defaults()
+    assert (inner.max_iters, post.max_iters) == (5, 20)
+    assert not (post.hand_quat_priors or post.hamer_reproj or post.aria_wrists)
+    r_in, r_post = (GuidanceParams.defaults("hamer_reproj2", ph) for ph in ("inner", "post"))
+    assert not r_in.hamer_reproj and r_post.hamer_reproj and r_post.hamer_wrist_pose
+    assert GuidanceParams.defaults("aria_wrist_only").aria_wrists
+    assert not GuidanceParams.defaults("aria_wrist_only").hamer_local_pose
+    assert (post.prior_quat_weight, post.prior_pos_weight, post.skate_weight) == (1.0, 5.0, 30.0)
+    assert (post.body_quat_delta_smoothness_weight, post.body_quat_vel_smoothness_weight) \
+        == (10.0, 5.0)
+    assert (post.lambda_initial, post.lambda_factor, post.step_quality_min) == (0.1, 2.0, 1e-3)
+
+
+def test_synthetic_model_loads(tmp_path) -> None:
+    synthetic = BodyModel.load(write_synthetic_body_model(tmp_path / "s.npz"))
+    assert synthetic.parent_indices[14] == 11 and synthetic.num_betas == 16
