@@ -1,4 +1,5 @@
-"""BVH (Biovision Hierarchy) reader with vectorized forward kinematics.
+"""
+BVH (Biovision Hierarchy) reader with vectorized forward kinematics.
 
 Why not a PyPI library: `bvh` (0.3, 2017) is unmaintained and parses values one by one;
 `bvhio` (maintained) builds a per-frame object hierarchy on PyGLM, which is slow for the
@@ -15,8 +16,8 @@ whatever the file used: BVH does not record them, so callers pass them explicitl
 
 from __future__ import annotations
 
-import gzip
 from dataclasses import dataclass
+import gzip
 from pathlib import Path
 
 import numpy as np
@@ -109,7 +110,8 @@ class BvhClip:
         return R, p
 
     def world(self, scale: float, up: str = "y") -> tuple[np.ndarray, np.ndarray]:
-        """World rotations (T, J, 3, 3) and positions (T, J, 3) in a Z-up world, metres.
+        """
+        World rotations (T, J, 3, 3) and positions (T, J, 3) in a Z-up world, metres.
 
         `scale` converts file units to metres (0.01 for cm); `up` names the file's up axis
         ("y" or "z"). A joint's world rotation maps its local (file) frame into the Z-up world.
@@ -166,7 +168,7 @@ class _Tokens:
             line = self.toks[self.i][1] if self.i < len(self.toks) else self.last_line
         return ValueError(f"{self.path}, line {line}: {msg}")
 
-    def next(self, what: str) -> tuple[str, int]:
+    def take(self, what: str) -> tuple[str, int]:
         if self.i >= len(self.toks):
             raise self.error(f"unexpected end of file, expected {what}")
         tok = self.toks[self.i]
@@ -174,7 +176,7 @@ class _Tokens:
         return tok
 
     def expect(self, word: str) -> int:
-        tok, line = self.next(repr(word))
+        tok, line = self.take(repr(word))
         if tok.upper() != word.upper():
             raise self.error(f"expected {word!r}, got {tok!r}", line)
         return line
@@ -182,7 +184,7 @@ class _Tokens:
     def floats(self, n: int, what: str) -> np.ndarray:
         out = []
         for _ in range(n):
-            tok, line = self.next(what)
+            tok, line = self.take(what)
             try:
                 out.append(float(tok))
             except ValueError:
@@ -197,12 +199,12 @@ def _parse_hierarchy(tk: _Tokens) -> BvhSkeleton:
     channels: list[tuple[str, ...]] = []
     end_offsets: dict[int, np.ndarray] = {}
     tk.expect("HIERARCHY")
-    word, line = tk.next("ROOT")
+    word, line = tk.take("ROOT")
     if word.upper() != "ROOT":
         raise tk.error(f"expected 'ROOT', got {word!r}", line)
 
     def joint(parent: int) -> None:
-        name, _ = tk.next("joint name")
+        name, _ = tk.take("joint name")
         idx = len(names)
         names.append(name)
         parents.append(parent)
@@ -211,17 +213,17 @@ def _parse_hierarchy(tk: _Tokens) -> BvhSkeleton:
         tk.expect("OFFSET")
         offsets.append(tk.floats(3, f"OFFSET of {name}"))
         while True:
-            word, line = tk.next("CHANNELS, JOINT, End Site or '}'")
+            word, line = tk.take("CHANNELS, JOINT, End Site or '}'")
             up = word.upper()
             if up == "CHANNELS":
-                n_tok, n_line = tk.next("channel count")
+                n_tok, n_line = tk.take("channel count")
                 try:
                     n = int(n_tok)
                 except ValueError:
                     raise tk.error(f"bad channel count {n_tok!r}", n_line) from None
                 got = []
                 for _ in range(n):
-                    ch, ch_line = tk.next("channel name")
+                    ch, ch_line = tk.take("channel name")
                     if ch.lower() not in _ROT and ch.lower() not in _POS:
                         raise tk.error(f"unknown channel {ch!r}", ch_line)
                     got.append(ch.lower())

@@ -1,0 +1,476 @@
+"""
+The training-set file (HDF5): writing it from BVH clips, and reading random windows.
+
+Layout (format version 1). M sequences (each clip, and its mirror image), N frames in all,
+S shape variants per sequence (variant 0: β fitted to the source actor; 1..S-1: sampled):
+
+- ``seq/name`` (M,) str, ``seq/clip`` (M,) str (the source file; mirror shares it),
+  ``seq/content`` (M,) str, ``seq/mirrored`` (M,) bool, ``seq/split`` (M,) uint8
+  (0 train, 1 val; by clip), ``seq/start`` (M,) int64 and ``seq/length`` (M,) int64 (frame
+  range in ``frames/*``), ``seq/betas`` (M, S, 16), ``seq/height`` (M, S), ``seq/floor_z``
+  (M, S) (what was subtracted from the retargeted z).
+- ``frames/body_quats`` (N, 21, 4), ``frames/hand_quats`` (N, 30, 4): shared by the shape
+  variants (the same joint rotations on every body).
+- ``frames/T_world_root``, ``frames/T_world_cpf``, ``frames/T_cpf_tm1_cpf_t`` (S, N, 7) and
+  ``frames/contacts`` (S, N, 21) uint8: per shape variant.
+
+All floats are float32, chunked along frames (random windows read a few chunks), 30 fps,
+raw frame 0 of every sequence dropped (§3.3). Attributes record the seed, sources, counts
+and the data licence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import json
+import os
+from pathlib import Path
+import re
+from typing import Any, Iterator, Sequence
+
+import h5py
+import numpy as np
+
+from egoallo_ros.motion.amass import amass_sequence, read_amass
+from egoallo_ros.motion.bvh import BvhClip, read_bvh
+from egoallo_ros.motion.retarget import BANDAI_RIG, Retargeter, SourceRig
+from egoallo_ros.motion.sequence import mirror, PosedSequence, training_arrays
+from egoallo_ros.motion.shape import (
+    fit_betas, height_gradient, sample_betas, scale_trajectory,
+)
+from egoallo_ros.motion.skeleton import skeleton_from_model, TargetSkeleton
+
+FORMAT_VERSION = 1
+CHUNK = 64
+PER_VARIANT = ("T_world_root", "T_world_cpf", "T_cpf_tm1_cpf_t", "contacts")
+SHARED = ("body_quats", "hand_quats")
+FIELD_SHAPES = {"T_world_root": (7,), "T_world_cpf": (7,), "T_cpf_tm1_cpf_t": (7,),
+                "contacts": (21,), "body_quats": (21, 4), "hand_quats": (30, 4)}
+BANDAI_LICENSE = ("Bandai-Namco-Research-Motiondataset, Bandai Namco Research Inc., "
+                  "CC BY-NC 4.0 (non-commercial; models trained on it inherit this)")
+
+
+@dataclass
+class SequenceRecord:
+    """One stored sequence: shared rotations plus per-variant fields."""
+
+    name: str
+    clip: str
+    content: str
+    mirrored: bool
+    shared: dict[str, np.ndarray]  # body_quats (T, 21, 4), hand_quats (T, 30, 4)
+    variants: list[dict[str, np.ndarray]]  # per variant: PER_VARIANT fields
+    betas: np.ndarray  # (S, 16)
+    heights: np.ndarray  # (S,)
+    floor_z: np.ndarray  # (S,)
+
+    @property
+    def length(self) -> int:
+        """Stored frames."""
+        return int(self.shared["body_quats"].shape[0])
+
+
+def clip_content(path: str | Path) -> str:
+    """Content label: Bandai dataset-N_{content}_{style}_{id}.bvh.gz, else the parent folder."""
+    stem = Path(path).name.split(".")[0]
+    m = re.match(r"(dataset-\d+)_([^_]+)_", stem)
+    return f"{m.group(1)}/{m.group(2)}" if m else Path(path).parent.name or "unknown"
+
+
+def normalize_floor(seq: PosedSequence, target: TargetSkeleton) -> tuple[PosedSequence, float]:
+    """Shift the sequence so the floor (robust estimate, toes 1 cm above) is at z = 0."""
+    floor_z = float(training_arrays(seq, target)["floor_z"])
+    p = seq.p_world_root.copy()
+    p[:, 2] -= floor_z
+    return PosedSequence(seq.R_world_root, p, seq.local_rots, seq.fps), floor_z
+
+
+class ClipProcessor:
+    """BVH clip -> sequence records (mirror and shape variants), caching the β fit per rig."""
+
+    def __init__(self, model: Any, rig: SourceRig = BANDAI_RIG, scale: float = 0.01,
+                 up: str = "y") -> None:
+        """`model`: a BodyModel; `scale`, `up`: the BVH files' units (to metres) and up axis."""
+        self.model = model
+        self.rig = rig
+        self.scale = scale
+        self.up = up
+        self._fits: dict[bytes, tuple[TargetSkeleton, float]] = {}
+        self._grad: np.ndarray | None = None
+
+    def sample_shape(self, rng: np.random.Generator) -> TargetSkeleton:
+        """A random body (heights 1.50-1.95 m), see `shape.sample_betas`."""
+        if self._grad is None:
+            self._grad = height_gradient(self.model)
+        return skeleton_from_model(self.model, sample_betas(self.model, rng, grad=self._grad))
+
+    def fitted(self, clip: BvhClip) -> tuple[TargetSkeleton, float]:
+        """Target skeleton fitted to the clip's skeleton (cached by its offsets)."""
+        key = np.round(clip.skeleton.offsets, 3).tobytes()
+        if key not in self._fits:
+            betas, resid = fit_betas(self.model, clip, self.rig, self.scale, self.up)
+            self._fits[key] = (skeleton_from_model(self.model, betas), resid)
+        return self._fits[key]
+
+    def posed(self, clip: BvhClip) -> tuple[PosedSequence, TargetSkeleton, Retargeter]:
+        """Retargeted sequence (floor at z = 0) on the fitted skeleton."""
+        target, _ = self.fitted(clip)
+        rt = Retargeter(target, self.rig, self.scale, self.up)
+        r = rt.retarget(clip)
+        seq = PosedSequence(r.R_world_root, r.p_world_root, r.local_rots, r.fps)
+        seq, _ = normalize_floor(seq, target)
+        return seq, target, rt
+
+    def records(self, path: str | Path, n_shapes: int,
+                rng: np.random.Generator) -> list[SequenceRecord]:
+        """
+        The clip and its mirror image, each with 1 + n_shapes shape variants.
+
+        `path`: a BVH file (retargeted, β fitted), or an AMASS npz (its own β; `.npz`).
+        """
+        if str(path).endswith(".npz"):
+            data = read_amass(path)
+            fitted = skeleton_from_model(self.model, data["betas"])
+            try:
+                seq = amass_sequence(data, fitted)
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from None
+            seq, _ = normalize_floor(seq, fitted)
+        else:
+            seq, fitted, _ = self.posed(read_bvh(path))
+        shapes = [fitted] + [self.sample_shape(rng) for _ in range(n_shapes)]
+        name = Path(path).name.split(".")[0]
+        out = []
+        for mirrored in (False, True):
+            base = mirror(seq) if mirrored else seq
+            variants, floors = [], []
+            shared: dict[str, np.ndarray] = {}
+            for target in shapes:
+                moved = base if target is fitted else scale_trajectory(base, fitted, target)
+                arr = training_arrays(moved, target)
+                variants.append({k: arr[k] for k in PER_VARIANT})
+                floors.append(float(arr["floor_z"]))
+                shared = {k: arr[k] for k in SHARED}
+            out.append(SequenceRecord(
+                name=name + ("_mirror" if mirrored else ""), clip=str(path),
+                content=clip_content(path), mirrored=mirrored, shared=shared,
+                variants=variants, betas=np.stack([t.betas for t in shapes]),
+                heights=np.array([t.height for t in shapes]), floor_z=np.array(floors)))
+        return out
+
+
+def split_clips(paths: Sequence[str], seed: int, val_fraction: float) -> dict[str, int]:
+    """Clip -> split (0 train, 1 val), deterministic in (sorted paths, seed)."""
+    names = sorted(set(paths))
+    order = np.random.default_rng(seed).permutation(len(names))
+    n_val = int(round(val_fraction * len(names)))
+    val = {names[i] for i in order[:n_val]}
+    return {n: int(n in val) for n in names}
+
+
+class TrainingSetWriter:
+    """Appends sequence records to an HDF5 training set."""
+
+    def __init__(self, path: str | Path, n_variants: int, attrs: dict[str, Any]) -> None:
+        """Create (overwrite) `path` for sequences with `n_variants` shape variants each."""
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = h5py.File(self.path, "w")
+        self.S = n_variants
+        self.n = 0
+        self.meta: dict[str, list[Any]] = {k: [] for k in (
+            "name", "clip", "content", "mirrored", "split", "start", "length", "betas",
+            "height", "floor_z")}
+        g = self.f.create_group("frames")
+        for k in SHARED:
+            g.create_dataset(k, (0,) + FIELD_SHAPES[k], np.float32,
+                             maxshape=(None,) + FIELD_SHAPES[k],
+                             chunks=(CHUNK,) + FIELD_SHAPES[k], compression="lzf")
+        for k in PER_VARIANT:
+            dt = np.uint8 if k == "contacts" else np.float32
+            g.create_dataset(k, (self.S, 0) + FIELD_SHAPES[k], dt,
+                             maxshape=(self.S, None) + FIELD_SHAPES[k],
+                             chunks=(1, CHUNK) + FIELD_SHAPES[k], compression="lzf")
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["fps"] = 30.0
+
+    def add(self, rec: SequenceRecord, split: int) -> None:
+        """Append one sequence."""
+        T = rec.length
+        g = self.f["frames"]
+        for k in SHARED:
+            d = g[k]
+            d.resize(self.n + T, axis=0)
+            d[self.n:self.n + T] = rec.shared[k]
+        for k in PER_VARIANT:
+            d = g[k]
+            d.resize(self.n + T, axis=1)
+            d[:, self.n:self.n + T] = np.stack([v[k] for v in rec.variants]).astype(d.dtype)
+        m = self.meta
+        for k, v in (("name", rec.name), ("clip", rec.clip), ("content", rec.content),
+                     ("mirrored", rec.mirrored), ("split", split), ("start", self.n),
+                     ("length", T), ("betas", rec.betas), ("height", rec.heights),
+                     ("floor_z", rec.floor_z)):
+            m[k].append(v)
+        self.n += T
+
+    def close(self) -> None:
+        """Write the sequence table and close the file."""
+        g = self.f.create_group("seq")
+        str_dt = h5py.string_dtype()
+        for k in ("name", "clip", "content"):
+            g.create_dataset(k, data=np.array(self.meta[k], dtype=object), dtype=str_dt)
+        g["mirrored"] = np.array(self.meta["mirrored"], dtype=bool)
+        g["split"] = np.array(self.meta["split"], dtype=np.uint8)
+        g["start"] = np.array(self.meta["start"], dtype=np.int64)
+        g["length"] = np.array(self.meta["length"], dtype=np.int64)
+        empty = (0, self.S)
+        g["betas"] = (np.array(self.meta["betas"], dtype=np.float32)
+                      if self.meta["betas"] else np.zeros(empty + (16,), np.float32))
+        g["height"] = (np.array(self.meta["height"], dtype=np.float32)
+                       if self.meta["height"] else np.zeros(empty, np.float32))
+        g["floor_z"] = (np.array(self.meta["floor_z"], dtype=np.float32)
+                        if self.meta["floor_z"] else np.zeros(empty, np.float32))
+        self.f.attrs["num_frames"] = self.n
+        self.f.attrs["num_sequences"] = len(self.meta["name"])
+        self.f.close()
+
+
+def stats(path: str | Path) -> dict[str, Any]:
+    """Summary of a training set: minutes, frames, contents, height distribution, splits."""
+    with h5py.File(path, "r") as f:
+        g = f["seq"]
+        length = g["length"][:]
+        split = g["split"][:]
+        mirrored = g["mirrored"][:]
+        content = [c.decode() if isinstance(c, bytes) else c for c in g["content"][:]]
+        height = g["height"][:]
+        fps = float(f.attrs["fps"])
+        n_var = int(f["frames/T_world_root"].shape[0])
+        contacts = f["frames/contacts"][0]
+    out: dict[str, Any] = {"fps": fps, "shape_variants": n_var}
+    for name, sel in (("train", split == 0), ("val", split == 1)):
+        out[name] = {
+            "sequences": int(sel.sum()),
+            "clips": int((sel & ~mirrored).sum()),
+            "frames": int(length[sel].sum()),
+            "minutes": float(length[sel].sum() / fps / 60.0),  # mirrored copies included
+            "minutes_unmirrored": float(length[sel & ~mirrored].sum() / fps / 60.0),
+            "frames_with_variants": int(length[sel].sum() * n_var),
+        }
+    per_content: dict[str, float] = {}
+    for c, n, m in zip(content, length, mirrored):
+        if not m:
+            per_content[c] = per_content.get(c, 0.0) + n / fps / 60.0
+    out["minutes_per_content"] = {k: round(v, 2) for k, v in sorted(per_content.items())}
+    h = height.ravel()
+    if h.size:
+        edges = np.arange(1.40, 2.05, 0.05)
+        hist, _ = np.histogram(h, edges)
+        out["height"] = {
+            "fitted_actor": [float(x) for x in np.unique(np.round(height[:, 0], 3))][:10],
+            "min": float(h.min()), "max": float(h.max()), "mean": float(h.mean()),
+            "histogram": {f"{a:.2f}-{a + 0.05:.2f}": int(n) for a, n in zip(edges, hist)},
+        }
+    if contacts.size:
+        out["contact_rate"] = {str(j): round(float(contacts[:, j].mean()), 3)
+                               for j in (3, 4, 6, 7, 9, 10, 19, 20)}
+    out["short_sequences_lt_128"] = int((length < 128).sum())
+    return out
+
+
+# -- reading ---------------------------------------------------------------------------------
+class TrainingSet:
+    """
+    Random windows of a training-set file, without loading it into RAM.
+
+    The file is opened lazily in each process (safe with DataLoader workers). A window comes
+    from a sequence drawn with probability proportional to its length, a uniformly drawn
+    shape variant and start; sequences shorter than the window are padded by repeating the
+    last frame with `mask` False (the reference's padding rule, §5.3).
+    """
+
+    def __init__(self, path: str | Path, split: str = "train",
+                 variants: Sequence[int] | None = None, in_memory: bool = False) -> None:
+        """
+        Open a training set for sampling.
+
+        `split`: "train", "val" or "all"; `variants`: shape variants to use (None: all);
+        `in_memory`: read the frame arrays into RAM once (about 1.3 kB per frame and shape
+        variant) for fast vectorized batches, instead of reading each window from disk.
+        """
+        self.path = str(path)
+        with h5py.File(self.path, "r") as f:
+            sp = f["seq/split"][:]
+            self._start = f["seq/start"][:]
+            self._length = f["seq/length"][:]
+            self._betas = f["seq/betas"][:]
+            self.names = [n.decode() if isinstance(n, bytes) else n for n in f["seq/name"][:]]
+            self.num_variants = int(f["frames/T_world_root"].shape[0])
+        want = {"train": sp == 0, "val": sp == 1, "all": np.ones_like(sp, bool)}
+        if split not in want:
+            raise ValueError(f"split must be train, val or all, not {split!r}")
+        self.indices = np.nonzero(want[split] & (self._length > 0))[0]
+        self.variants = np.arange(self.num_variants) if variants is None else np.asarray(
+            variants)
+        lengths = self._length[self.indices].astype(np.float64)
+        self._p = lengths / lengths.sum() if lengths.size else lengths
+        self._f: h5py.File | None = None
+        self._pid = -1
+        self._mem: dict[str, np.ndarray] | None = None
+        if in_memory:
+            with h5py.File(self.path, "r") as f:
+                self._mem = {k: f["frames"][k][...] for k in SHARED + PER_VARIANT}
+
+    def _file(self) -> h5py.File:
+        if self._f is None or self._pid != os.getpid():
+            self._f = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._f
+
+    @property
+    def num_frames(self) -> int:
+        """Frames in this split (one shape variant)."""
+        return int(self._length[self.indices].sum())
+
+    def __len__(self) -> int:
+        """Windows per epoch, as in the reference: frames // 128."""
+        return max(1, self.num_frames // 128) if self.indices.size else 0
+
+    def window(self, seq: int, variant: int, start: int, length: int) -> dict[str, np.ndarray]:
+        """A fixed window: sequence `seq` (file index), shape `variant`, frames from `start`."""
+        f = self._file()["frames"]
+        s0, n = int(self._start[seq]), int(self._length[seq])
+        start = int(np.clip(start, 0, max(n - 1, 0)))
+        stop = min(start + length, n)
+        got = stop - start
+        out: dict[str, np.ndarray] = {"betas": self._betas[seq, variant].astype(np.float32)}
+        for k in SHARED:
+            out[k] = f[k][s0 + start:s0 + stop]
+        for k in PER_VARIANT:
+            out[k] = f[k][variant, s0 + start:s0 + stop].astype(np.float32)
+        if got < length:
+            for k in SHARED + PER_VARIANT:
+                pad = np.repeat(out[k][-1:], length - got, axis=0)
+                out[k] = np.concatenate([out[k], pad], axis=0)
+        mask = np.zeros(length, dtype=bool)
+        mask[:got] = True
+        out["mask"] = mask
+        return out
+
+    def sample_window(self, rng: np.random.Generator, length: int = 128) -> dict[str, np.ndarray]:
+        """
+        A random window of `length` frames (see the class doc for how it is drawn).
+
+        Returns float32 betas (16,), body_quats (L,21,4), hand_quats (L,30,4), contacts
+        (L,21), T_world_cpf, T_cpf_tm1_cpf_t, T_world_root (L,7), and mask (L,) bool.
+        """
+        seq = int(self.indices[rng.choice(self.indices.size, p=self._p)])
+        variant = int(self.variants[rng.integers(self.variants.size)])
+        n = int(self._length[seq])
+        start = int(rng.integers(0, max(n - length, 0) + 1))
+        return self.window(seq, variant, start, length)
+
+    def draw(self, rng: np.random.Generator, batch_size: int,
+             length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Random windows as (sequence, variant, start) arrays (B,), for `window`."""
+        seq = self.indices[rng.choice(self.indices.size, size=batch_size, p=self._p)]
+        var = self.variants[rng.integers(self.variants.size, size=batch_size)]
+        n = self._length[seq]
+        start = np.floor(rng.random(batch_size) * (np.maximum(n - length, 0) + 1))
+        return seq, var, start.astype(np.int64)
+
+    def sample_batch(self, rng: np.random.Generator, batch_size: int,
+                     length: int = 128) -> dict[str, np.ndarray]:
+        """`batch_size` random windows stacked along a new leading axis (B, L, ...)."""
+        if self._mem is None:
+            items = [self.sample_window(rng, length) for _ in range(batch_size)]
+            return {k: np.stack([it[k] for it in items]) for k in items[0]}
+        # In memory: draw all windows, then gather every field with one fancy index.
+        seq, var, start = self.draw(rng, batch_size, length)
+        n = self._length[seq]
+        offs = start[:, None] + np.arange(length)[None, :]  # (B, L)
+        mask = offs < n[:, None]
+        idx = self._start[seq][:, None] + np.minimum(offs, n[:, None] - 1)
+        out = {"betas": self._betas[seq, var].astype(np.float32), "mask": mask}
+        for k in SHARED:
+            out[k] = self._mem[k][idx]
+        for k in PER_VARIANT:
+            out[k] = self._mem[k][var[:, None], idx].astype(np.float32)
+        return out
+
+    def iter_batches(self, seed: int, batch_size: int, length: int = 128
+                     ) -> Iterator[dict[str, np.ndarray]]:
+        """Endless random batches (deterministic in seed)."""
+        rng = np.random.default_rng(seed)
+        while True:
+            yield self.sample_batch(rng, batch_size, length)
+
+
+def torch_dataset(path: str | Path, split: str = "train", length: int = 128, seed: int = 0,
+                  batch_size: int = 256, in_memory: bool = True) -> Any:
+    """
+    A torch IterableDataset of ready batches (dicts of tensors) for a DataLoader.
+
+    Use with ``DataLoader(ds, batch_size=None, num_workers=k, pin_memory=True)``: each worker
+    draws whole batches with its own seed (seed, worker id), which avoids per-item collation.
+    """
+    import torch
+    from torch.utils.data import IterableDataset, get_worker_info
+
+    class _Batches(IterableDataset):
+        def __init__(self) -> None:
+            super().__init__()
+            self.ts = TrainingSet(path, split, in_memory=in_memory)
+
+        def __iter__(self) -> Iterator[dict[str, Any]]:
+            info = get_worker_info()
+            wid = 0 if info is None else info.id
+            rng = np.random.default_rng([seed, wid])
+            while True:
+                b = self.ts.sample_batch(rng, batch_size, length)
+                yield {k: torch.from_numpy(v) for k, v in b.items()}
+
+    return _Batches()
+
+
+def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int = 0,
+            n_shapes: int = 0, val_fraction: float = 0.05, rig: SourceRig = BANDAI_RIG,
+            progress: bool = True, attrs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """
+    Write the training set for BVH (and AMASS .npz) `paths`; returns its stats (JSON too).
+
+    Deterministic in (sorted paths, seed): each clip's shape samples use a generator seeded
+    by (seed, the clip's index in sorted order).
+    """
+    from tqdm import tqdm
+
+    paths = sorted(str(p) for p in paths)
+    splits = split_clips(paths, seed, val_fraction)
+    proc = ClipProcessor(model, rig)
+    a = {"seed": seed, "shape_augmentations": n_shapes, "val_fraction": val_fraction,
+         "license": BANDAI_LICENSE, "num_clips": len(paths)}
+    a.update(attrs or {})
+    writer = TrainingSetWriter(out, 1 + n_shapes, a)
+    failed: list[str] = []
+    try:
+        for i, p in enumerate(tqdm(paths, desc="prepare-data", disable=not progress)):
+            rng = np.random.default_rng([seed, i])
+            try:
+                recs = proc.records(p, n_shapes, rng)
+            except ValueError as exc:  # a malformed clip: report and go on
+                failed.append(f"{p}: {exc}")
+                continue
+            for r in recs:
+                writer.add(r, splits[p])
+        if proc._fits:
+            writer.f.attrs["beta_fit_rms_m"] = max(r for _, r in proc._fits.values())
+        writer.f.attrs["failed_clips"] = json.dumps(failed)
+    finally:
+        writer.close()
+    st = stats(out)
+    st["failed_clips"] = failed
+    Path(str(out) + ".stats.json").write_text(json.dumps(st, indent=2))
+    return st
