@@ -31,9 +31,13 @@ test: venv
 	rc=0; $(ROS_ENV) && $(PY) -m pytest -q -p no:cacheprovider test || rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
 
+# The demo: the embedded Aria bag (data/demo/) replayed through the real nodes over loopback DDS,
+# recorded, and rendered (egoallo_ros/cli/demo.py); plus the body model's info and shapes.
 demo: venv
-	$(ROS_ENV) && $(VENV)/bin/egoallo body-info
+	@mkdir -p $(OUT)
+	$(ROS_ENV) && $(VENV)/bin/egoallo body-info | tee $(OUT)/body_info.txt
 	$(ROS_ENV) && $(VENV)/bin/egoallo body-render --out $(OUT)/body_shapes.png
+	$(ROS_ENV) && $(VENV)/bin/egoallo demo --out $(OUT)
 	@echo "demo outputs in $(OUT)/"
 
 bench: venv

@@ -54,27 +54,25 @@ class TrainConfig:
     hands_from_static_sequences: bool = True
 
 
-def windows_to_batch(windows: Sequence[dict[str, np.ndarray]],
-                     device: torch.device | str = "cpu") -> TrainingBatch:
-    """Stack training-set windows (see `egoallo_ros.motion.dataset`) into a TrainingBatch."""
-    def stack(key: str) -> torch.Tensor:
-        return torch.from_numpy(np.stack([w[key] for w in windows])).to(device)
+def arrays_to_batch(arrays: dict[str, np.ndarray],
+                    device: torch.device | str = "cpu") -> TrainingBatch:
+    """A TrainingBatch from stacked training-set windows (`TrainingSet.sample_batch`)."""
+    def get(key: str) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(arrays[key])).to(device)
 
-    body_quats = stack("body_quats").float()           # (B, T, 21, 4)
-    hand_quats = stack("hand_quats").float()           # (B, T, 30, 4)
+    body_quats = get("body_quats").float()             # (B, T, 21, 4)
     B, T = body_quats.shape[:2]
-    betas = stack("betas").float().reshape(B, 1, 16).expand(B, T, 16)
     state = DenoiseState(
-        betas=betas,
+        betas=get("betas").float().reshape(B, 1, 16).expand(B, T, 16),
         body_rotmats=quat_to_matrix(body_quats),
-        contacts=stack("contacts").float(),
-        hand_rotmats=quat_to_matrix(hand_quats),
+        contacts=get("contacts").float(),
+        hand_rotmats=quat_to_matrix(get("hand_quats").float()),
     )
     return TrainingBatch(
         x_0=state.pack(),
-        T_world_cpf=stack("T_world_cpf").float(),
-        T_cpf_tm1_cpf_t=stack("T_cpf_tm1_cpf_t").float(),
-        mask=stack("mask").bool(),
+        T_world_cpf=get("T_world_cpf").float(),
+        T_cpf_tm1_cpf_t=get("T_cpf_tm1_cpf_t").float(),
+        mask=get("mask").bool(),
     )
 
 
@@ -170,14 +168,15 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(model)
 
-    train_set = TrainingSet(data_path, split="train")
-    val_set = TrainingSet(data_path, split="val")
+    # In memory: one fancy-indexed gather per batch instead of HDF5 reads per window.
+    train_set = TrainingSet(data_path, split="train", in_memory=True)
+    val_set = TrainingSet(data_path, split="val", in_memory=True)
     rng = np.random.default_rng(config.seed * 1000 + rank + step)
     val_rng = np.random.default_rng(12345)
+    val_size = min(config.batch_size, config.val_windows)
     val_batches = [
-        windows_to_batch([val_set.sample_window(val_rng, config.subseq_len)
-                          for _ in range(min(config.batch_size, config.val_windows))], device)
-        for _ in range(max(1, config.val_windows // config.batch_size))
+        arrays_to_batch(val_set.sample_batch(val_rng, val_size, config.subseq_len), device)
+        for _ in range(max(1, config.val_windows // val_size))
     ]
     schedule = NoiseSchedule.cosine(model_config.max_t)
     loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
@@ -196,9 +195,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     model.train()
     try:
         while step < config.max_steps and (time.time() - start) / 60 < config.max_minutes:
-            windows = [train_set.sample_window(rng, config.subseq_len)
-                       for _ in range(config.batch_size)]
-            batch = windows_to_batch(windows, device)
+            batch = arrays_to_batch(
+                train_set.sample_batch(rng, config.batch_size, config.subseq_len), device)
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):

@@ -18,6 +18,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.bags",
     "egoallo_ros.cli.viz",
     "egoallo_ros.cli.hands",
+    "egoallo_ros.cli.demo",
 )
 
 

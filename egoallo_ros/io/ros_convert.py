@@ -2,10 +2,12 @@
 
 Why rosbags types and not rclpy's: offline tools (aria-to-bag, process-bag) must run without a
 ROS graph and must serialize with rosbags (rclpy's serializer can append bytes that rosbags'
-readers reject, see ros_facts.md). `frame_messages` mirrors `nodes/estimator_node.py`'s
-`_publish_frames` (topics, types, frames, latching; not /humans/bodies/tracked, whose hri_msgs
-type rosbags lacks), so a processed bag and a live run look the same: keep the two in step, or
-let the node build its messages from these (`OUTPUT_TOPICS` is the table).
+readers reject, see ros_facts.md). The estimator's outputs are built here once, for both
+consumers: `frame_outputs` / `shape_outputs` give one frame's messages keyed by output (the
+`OUTPUT_KEYS` table); `process-bag` writes them into a bag (`frame_messages`, keyed by topic),
+and `nodes/estimator_node.py` publishes their CDR bytes (`to_cdr`) on its rclpy publishers, so
+a processed bag and a live run carry the same messages. Only `/humans/bodies/tracked`
+(hri_msgs, which rosbags lacks) and the node's `/diagnostics` are built in the node.
 
 Poses are wxyz_xyz 7-vectors; the quaternion order flips only through
 `egoallo_ros.geometry.ros_quat`.
@@ -170,6 +172,27 @@ def camera_info(stamp: int, frame_id: str, width: int, height: int, fx: float, f
 # --- estimator outputs ------------------------------------------------------------------------
 
 
+#: Every estimator output, in publishing order: key → (topic, type). `{p}` is the REP-155
+#: per-body namespace. The node maps the same keys onto its publishers.
+OUTPUT_KEYS: dict[str, tuple[str, str]] = {
+    "joint_states": ("{p}/joint_states", JOINT_STATE),
+    "tf": ("/tf", TF_MESSAGE),
+    "root_pose": ("{p}/root_pose", POSE_STAMPED),
+    "head_pose": ("{p}/head_pose", POSE_STAMPED),
+    "urdf": ("{p}/urdf", STRING),
+    "teleop_head": ("/teleop/head_pose", POSE_STAMPED),
+    "teleop_left_wrist": ("/teleop/left_wrist_pose", POSE_STAMPED),
+    "teleop_right_wrist": ("/teleop/right_wrist_pose", POSE_STAMPED),
+    "markers": ("{p}/markers", MARKER_ARRAY),
+    "betas": ("{p}/betas", FLOAT64_ARRAY),
+    "height": ("{p}/height", FLOAT64),
+    "foot_contacts": ("{p}/foot_contacts", JOINT_STATE),
+    "diagnostics": ("/diagnostics", DIAGNOSTIC_ARRAY),
+}
+#: The latched outputs (transient-local): sent on the first frame and when β moves.
+SHAPE_KEYS = ("urdf", "betas", "height")
+
+
 @dataclass(frozen=True)
 class OutputNames:
     """Topics and frames of the estimator outputs (defaults: REP-155 + the teleop frames)."""
@@ -190,28 +213,17 @@ class OutputNames:
         """REP-155 body root frame."""
         return f"body_{self.body_id}"
 
+    def topic(self, key: str) -> str:
+        """The topic of output `key` (an `OUTPUT_KEYS` key)."""
+        return OUTPUT_KEYS[key][0].format(p=self.prefix)
+
     def topics(self) -> dict[str, str]:
         """Output topic → message type."""
-        p = self.prefix
-        return {
-            f"{p}/joint_states": JOINT_STATE,
-            "/tf": TF_MESSAGE,
-            f"{p}/root_pose": POSE_STAMPED,
-            f"{p}/head_pose": POSE_STAMPED,
-            f"{p}/urdf": STRING,
-            "/teleop/head_pose": POSE_STAMPED,
-            "/teleop/left_wrist_pose": POSE_STAMPED,
-            "/teleop/right_wrist_pose": POSE_STAMPED,
-            f"{p}/markers": MARKER_ARRAY,
-            f"{p}/betas": FLOAT64_ARRAY,
-            f"{p}/height": FLOAT64,
-            f"{p}/foot_contacts": JOINT_STATE,
-            "/diagnostics": DIAGNOSTIC_ARRAY,
-        }
+        return {self.topic(k): msgtype for k, (_, msgtype) in OUTPUT_KEYS.items()}
 
     def latched(self) -> set[str]:
         """Output topics published transient-local (last value for late subscribers)."""
-        return {f"{self.prefix}/urdf", f"{self.prefix}/betas", f"{self.prefix}/height"}
+        return {self.topic(k) for k in SHAPE_KEYS}
 
 
 #: The default output table (what `process-bag` writes).
@@ -286,6 +298,14 @@ def _marker(stamp: int, frame: str, ns: str, mid: int, kind: int, scale: float,
         mesh_use_embedded_materials=False)
 
 
+def delete_all_markers(stamp: int, frame_id: str) -> Any:
+    """MarkerArray holding one DELETEALL (what the node sends after a stream reset)."""
+    M = T["visualization_msgs/msg/Marker"]
+    marker = _marker(stamp, frame_id, "", 0, M.ARROW, 0.0, _color(0, 0, 0, 0), np.zeros((0, 3)))
+    marker.action = M.DELETEALL
+    return T[MARKER_ARRAY](markers=[marker])
+
+
 def skeleton_markers(stamp: int, names: OutputNames, joints_world: np.ndarray,
                      reset: bool = False) -> Any:
     """MarkerArray as the node sends it: ns `<id>/body` and `<id>/hands`, SPHERE_LIST + LINE_LIST.
@@ -296,11 +316,7 @@ def skeleton_markers(stamp: int, names: OutputNames, joints_world: np.ndarray,
     J = np.asarray(joints_world, dtype=np.float64)
     parents = _parents()
     frame = names.world_frame
-    markers = []
-    if reset:
-        markers.append(_marker(stamp, frame, "", 0, M.SPHERE_LIST, 0.0, _color(0, 0, 0, 0),
-                               np.zeros((0, 3))))
-        markers[-1].action = M.DELETEALL
+    markers = list(delete_all_markers(stamp, frame).markers) if reset else []
     for ns, lo, hi, size, rgba in (("body", 0, 22, 0.05, (0.2, 0.6, 0.9, 1.0)),
                                    ("hands", 22, 52, 0.015, (0.9, 0.5, 0.2, 1.0))):
         bones = np.array([(parents[j - 1], j) for j in range(max(lo, 1), hi)]).reshape(-1)
@@ -332,33 +348,53 @@ def body_urdf(names: OutputNames, T_world_root: np.ndarray, Ts_world_joint: np.n
     return make_urdf(names.body_id, offsets), height_proxy(offsets)
 
 
-def frame_messages(frame: Any, names: OutputNames = OutputNames(),
-                   shape: bool = False) -> list[tuple[str, Any]]:
-    """(topic, message) pairs for one `FrameEstimate`, stamped with its input stamp.
+def shape_outputs(frame: Any, names: OutputNames = OutputNames()) -> dict[str, Any]:
+    """The latched outputs (`SHAPE_KEYS`) at one `FrameEstimate`'s shape: URDF, β, height."""
+    urdf, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
+    return {"urdf": string(urdf), "betas": float64_array(frame.betas, "betas"),
+            "height": float64(height)}
 
-    `shape` adds the latched URDF, β and height (the node sends them on the first frame and
-    whenever β moves by more than its `urdf_beta_tolerance`: see `ShapeLatch`).
+
+def frame_outputs(frame: Any, names: OutputNames = OutputNames(), *, tf: bool = True,
+                  markers: bool = True) -> dict[str, Any]:
+    """Key → message for one `FrameEstimate`, in publishing order, stamped with its input stamp.
+
+    `tf`/`markers` False leave those out (the node's `publish_tf`/`publish_markers`), so
+    nothing is built that is not sent.
     """
     s = int(frame.timestamp_ns)
-    p = names.prefix
-    out: list[tuple[str, Any]] = []
-    if shape:
-        urdf, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
-        out += [(f"{p}/urdf", string(urdf)), (f"{p}/betas", float64_array(frame.betas, "betas")),
-                (f"{p}/height", float64(height))]
-    teleop = {"head": frame.T_world_cpf, "left_wrist": frame.Ts_world_joint[LEFT_WRIST],
-              "right_wrist": frame.Ts_world_joint[RIGHT_WRIST]}
-    out += [
-        (f"{p}/joint_states", joint_state(s, frame.local_quats, names.body_id)),
-        (f"{p}/root_pose", pose_stamped(s, names.world_frame, frame.T_world_root)),
-        (f"{p}/head_pose", pose_stamped(s, names.world_frame, frame.T_world_cpf)),
-        *((f"/teleop/{k}_pose", pose_stamped(s, names.world_frame, T)) for k, T in teleop.items()),
-        ("/tf", tf_message(joint_transforms(s, names, frame.T_world_root, frame.Ts_world_joint,
-                                            frame.T_world_cpf))),
-        (f"{p}/foot_contacts", foot_contacts(s, frame.contacts, names.body_id)),
-        (f"{p}/markers", skeleton_markers(s, names, frame.joints_world)),
-    ]
+    w = names.world_frame
+    out = {
+        "joint_states": joint_state(s, frame.local_quats, names.body_id),
+        "root_pose": pose_stamped(s, w, frame.T_world_root),
+        "head_pose": pose_stamped(s, w, frame.T_world_cpf),
+        "teleop_head": pose_stamped(s, w, frame.T_world_cpf),
+        "teleop_left_wrist": pose_stamped(s, w, frame.Ts_world_joint[LEFT_WRIST]),
+        "teleop_right_wrist": pose_stamped(s, w, frame.Ts_world_joint[RIGHT_WRIST]),
+    }
+    if tf:
+        out["tf"] = tf_message(joint_transforms(s, names, frame.T_world_root,
+                                                frame.Ts_world_joint, frame.T_world_cpf))
+    out["foot_contacts"] = foot_contacts(s, frame.contacts, names.body_id)
+    if markers:
+        out["markers"] = skeleton_markers(s, names, frame.joints_world)
     return out
+
+
+def frame_messages(frame: Any, names: OutputNames = OutputNames(),
+                   shape: bool = False) -> list[tuple[str, Any]]:
+    """(topic, message) pairs for one `FrameEstimate`: what the node publishes for it.
+
+    `shape` puts the latched URDF, β and height first (the node sends them on the first frame
+    and whenever β moves by more than its `urdf_beta_tolerance`: see `ShapeLatch`).
+    """
+    out = {**(shape_outputs(frame, names) if shape else {}), **frame_outputs(frame, names)}
+    return [(names.topic(key), msg) for key, msg in out.items()]
+
+
+def to_cdr(msg: Any) -> bytes:
+    """CDR bytes of a rosbags message: what the node hands to rclpy's `publish(bytes)`."""
+    return bytes(TYPESTORE.serialize_cdr(msg, msg.__msgtype__))
 
 
 class ShapeLatch:

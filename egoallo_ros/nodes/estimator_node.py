@@ -9,7 +9,9 @@ calls happen on the worker, so the estimator needs no locking of its own.
 
 Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
 revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
-every joint), root/head/teleop poses, markers, foot contacts; β and height are latched.
+every joint), root/head/teleop poses, markers, foot contacts; β and height are latched. The
+messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes into bags),
+published as their CDR bytes, so a live run and a processed bag carry the same messages.
 
 A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
 its grid after a gap) first flushes the frames no window has covered yet (one last window), then
@@ -24,19 +26,20 @@ import time
 from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Point, PoseStamped, TransformStamped
+from geometry_msgs.msg import PoseStamped
 import numpy as np
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Float64, Float64MultiArray, String
 import torch
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
-from egoallo_ros.body.joints import FOOT_JOINTS, LEFT_WRIST, RIGHT_WRIST
-from egoallo_ros.geometry import pose_to_wxyz_xyz, se3_compose, se3_inverse, wxyz_xyz_to_pose
+from egoallo_ros.body.joints import FOOT_JOINTS
+from egoallo_ros.geometry import pose_to_wxyz_xyz
+from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.nodes import urdf
 from egoallo_ros.nodes.common import (
     BURST_QOS,
@@ -64,9 +67,6 @@ except ImportError:
 
 #: Builds the estimator from the node's settings (tests pass their own).
 EstimatorFactory = Callable[[Any], Any]
-
-_BODY_BONES = [(urdf.parent_of(j), j) for j in range(1, 22)]
-_HAND_BONES = [(urdf.parent_of(j), j) for j in range(22, 52)]
 
 
 def default_estimator_factory(settings: Any) -> Any:
@@ -120,7 +120,12 @@ class EstimatorNode(Node):
         self._queue: deque[tuple[str, Any]] = deque()
         self._recv_wall: dict[int, float] = {}
         self._last_stamp: int | None = None
-        self._urdf_betas: np.ndarray | None = None
+        self._names = rc.OutputNames(
+            body_id=bid, world_frame=self.world_frame,
+            head_frame=self.teleop_frames["head"],
+            left_wrist_frame=self.teleop_frames["left_wrist"],
+            right_wrist_frame=self.teleop_frames["right_wrist"])
+        self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
                        "dropped_queue_full": 0, "dropped_invalid": 0}
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
@@ -148,6 +153,13 @@ class EstimatorNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
         self.tracked_pub = (self.create_publisher(IdsList, "/humans/bodies/tracked", DEFAULT_QOS)
                             if IdsList is not None else None)
+        #: `ros_convert.OUTPUT_KEYS` key → publisher (teleop topics stay namespace-relative).
+        self._out_pubs: dict[str, Any] = {
+            "joint_states": self.joint_pub, "tf": self.tf_pub, "root_pose": self.root_pub,
+            "head_pose": self.head_pub, "urdf": self.urdf_pub,
+            **{f"teleop_{k}": pub for k, pub in self.teleop_pubs.items()},
+            "markers": self.marker_pub, "betas": self.betas_pub, "height": self.height_pub,
+            "foot_contacts": self.contacts_pub}
         self.create_subscription(PoseStamped, self.cpf_pose_topic, self._on_cpf_pose,
                                  BURST_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
@@ -299,40 +311,27 @@ class EstimatorNode(Node):
         self.estimator.reset()
         self._recv_wall.clear()
         if self.publish_markers:
-            marker = Marker(action=Marker.DELETEALL)
-            marker.header.frame_id = self.world_frame
-            marker.header.stamp = self.get_clock().now().to_msg()
-            self.marker_pub.publish(MarkerArray(markers=[marker]))
+            self._send("markers", rc.delete_all_markers(self.get_clock().now().nanoseconds,
+                                                        self.world_frame))
         self.publish_diagnostics(reset_reason=why)
 
     # -- outputs -----------------------------------------------------------------------------
+    def _send(self, key: str, msg: Any) -> None:
+        """Publish a `ros_convert` (rosbags) message as CDR bytes on the output `key`."""
+        self._out_pubs[key].publish(rc.to_cdr(msg))
+
     def _publish_frames(self, frames: list[Any]) -> None:
         """Publish every output for each frame; latched ones when they change."""
         self.counts["windows"] += 1
         self.window_first_stamps.append(frames[0].timestamp_ns)
-        angles = urdf.xyz_angles(np.stack([f.local_quats for f in frames]))
-        self._maybe_publish_shape(frames[-1])
-        for f, ang in zip(frames, angles):
-            stamp = ns_to_stamp(f.timestamp_ns)
-            js = JointState(name=self.dof_names, position=ang.reshape(-1).tolist())
-            js.header.stamp = stamp
-            js.header.frame_id = self.root_frame
-            self.joint_pub.publish(js)
-            self.root_pub.publish(self._pose(stamp, f.T_world_root))
-            self.head_pub.publish(self._pose(stamp, f.T_world_cpf))
-            teleop = {"head": f.T_world_cpf, "left_wrist": f.Ts_world_joint[LEFT_WRIST],
-                      "right_wrist": f.Ts_world_joint[RIGHT_WRIST]}
-            for key, T in teleop.items():
-                self.teleop_pubs[key].publish(self._pose(stamp, T))
-            if self.tf_pub is not None:
-                self.tf_pub.publish(self._tf(stamp, f, teleop))
-            contacts = JointState(name=self.foot_names,
-                                  position=[float(f.contacts[j]) for j in FOOT_JOINTS])
-            contacts.header.stamp = stamp
-            contacts.header.frame_id = self.root_frame
-            self.contacts_pub.publish(contacts)
-            if self.publish_markers:
-                self.marker_pub.publish(self._markers(stamp, f.joints_world))
+        if self._shape_latch(frames[-1].betas):
+            for key, msg in rc.shape_outputs(frames[-1], self._names).items():
+                self._send(key, msg)
+        for f in frames:
+            outputs = rc.frame_outputs(f, self._names, tf=self.tf_pub is not None,
+                                       markers=self.publish_markers)
+            for key, msg in outputs.items():
+                self._send(key, msg)
             self.counts["frames_published"] += 1
         newest = frames[-1].timestamp_ns
         recv = self._recv_wall.get(newest)
@@ -345,74 +344,6 @@ class EstimatorNode(Node):
             ids = IdsList(ids=[self.body_id])
             ids.header.stamp = ns_to_stamp(newest)
             self.tracked_pub.publish(ids)
-
-    def _pose(self, stamp: Any, T: np.ndarray) -> PoseStamped:
-        msg = PoseStamped()
-        msg.header.stamp = stamp
-        msg.header.frame_id = self.world_frame
-        (msg.pose.position.x, msg.pose.position.y, msg.pose.position.z), (
-            msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
-            msg.pose.orientation.w) = wxyz_xyz_to_pose(T)
-        return msg
-
-    def _tf(self, stamp: Any, f: Any, teleop: dict[str, np.ndarray]) -> "TFMessage":
-        """world → body_<id> (root), body_<id> → pelvis (identity), parent → each joint."""
-        Ts = np.concatenate([f.T_world_root[None], f.Ts_world_joint], axis=0)  # (52, 7)
-        parents = [urdf.parent_of(j) for j in range(1, 52)]
-        T_parent_joint = se3_compose(se3_inverse(torch.as_tensor(Ts[parents])),
-                                     torch.as_tensor(Ts[1:])).numpy()
-        edges = [(self.world_frame, self.root_frame, f.T_world_root),
-                 (self.root_frame, self.link_names[0], np.array([1.0, 0, 0, 0, 0, 0, 0]))]
-        edges += [(self.link_names[p], self.link_names[j], T_parent_joint[j - 1])
-                  for j, p in zip(range(1, 52), parents)]
-        edges += [(self.world_frame, self.teleop_frames[k], T) for k, T in teleop.items()]
-        msg = TFMessage()
-        for parent, child, T in edges:
-            t = TransformStamped()
-            t.header.stamp = stamp
-            t.header.frame_id = parent
-            t.child_frame_id = child
-            (t.transform.translation.x, t.transform.translation.y,
-             t.transform.translation.z), (
-                t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
-                t.transform.rotation.w) = wxyz_xyz_to_pose(T)
-            msg.transforms.append(t)
-        return msg
-
-    def _markers(self, stamp: Any, joints: np.ndarray) -> MarkerArray:
-        """SPHERE_LIST + LINE_LIST for the body (ns body) and for the hands (ns hands)."""
-        pts = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in joints]
-        out = []
-        for ns, idx, bones, size, rgba in (
-                ("body", range(22), _BODY_BONES, 0.05, (0.2, 0.6, 0.9, 1.0)),
-                ("hands", range(22, 52), _HAND_BONES, 0.015, (0.9, 0.5, 0.2, 1.0))):
-            for mid, (mtype, points) in enumerate((
-                    (Marker.SPHERE_LIST, [pts[i] for i in idx]),
-                    (Marker.LINE_LIST, [pts[i] for b in bones for i in b]))):
-                m = Marker(ns=f"{self.body_id}/{ns}", id=mid, type=mtype, action=Marker.ADD,
-                           points=points, color=ColorRGBA(r=rgba[0], g=rgba[1], b=rgba[2],
-                                                          a=rgba[3]))
-                m.header.stamp = stamp
-                m.header.frame_id = self.world_frame
-                m.pose.orientation.w = 1.0
-                s = size if mtype == Marker.SPHERE_LIST else size * 0.4
-                m.scale.x = m.scale.y = m.scale.z = s
-                out.append(m)
-        return MarkerArray(markers=out)
-
-    def _maybe_publish_shape(self, f: Any) -> None:
-        """Latched URDF, β and height: on the first frame and whenever β moves."""
-        betas = np.asarray(f.betas, dtype=np.float64)
-        if (self._urdf_betas is not None
-                and np.max(np.abs(betas - self._urdf_betas)) <= self.urdf_beta_tolerance):
-            return
-        self._urdf_betas = betas
-        offsets = urdf.rest_offsets(f.T_world_root, f.Ts_world_joint)
-        self.urdf_pub.publish(String(data=urdf.make_urdf(self.body_id, offsets)))
-        arr = Float64MultiArray(data=betas.tolist())
-        arr.layout.dim = [MultiArrayDimension(label="betas", size=len(betas), stride=len(betas))]
-        self.betas_pub.publish(arr)
-        self.height_pub.publish(Float64(data=urdf.height_proxy(offsets)))
 
     def publish_diagnostics(self, reset_reason: str = "") -> None:
         """Latency, buffer fill, drops, time per window on /diagnostics."""

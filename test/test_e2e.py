@@ -1,0 +1,289 @@
+"""End to end: the demo bag → player → pose node → estimator → recorder, over loopback DDS.
+
+The real nodes run in-process (`egoallo_ros.cli.demo.run_replay`, what `make demo` runs) with
+the conftest's loopback-only DDS environment; the recorder takes the raw CDR off DDS and writes
+it with rosbags, and every assertion reads that bag back. The replay runs twice with one seed
+and the two recordings must hold the same messages. The denoiser is the shipped checkpoint
+when it exists, else `demo.FALLBACK_CHECKPOINT` (random weights: the feet check is then only a
+sanity bound, see `test_feet_near_the_floor`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Iterator
+import warnings
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
+
+from egoallo_ros.cli import demo  # noqa: E402
+from egoallo_ros.io import bags  # noqa: E402
+from egoallo_ros.io import ros_convert as rc  # noqa: E402
+from egoallo_ros.nodes import urdf  # noqa: E402
+
+P = "/humans/bodies/wearer"
+PER_FRAME = [f"{P}/joint_states", f"{P}/root_pose", f"{P}/head_pose", f"{P}/foot_contacts",
+             f"{P}/markers", "/teleop/head_pose", "/teleop/left_wrist_pose",
+             "/teleop/right_wrist_pose"]
+HOP = 16
+RATE = 2.0  # playback speed: stamps, not arrival times, drive every node
+
+
+@dataclasses.dataclass
+class Run:
+    """One replay and what it wrote; the bag is read once, messages decoded on demand."""
+
+    result: demo.ReplayResult
+    bag: Path
+    npz: dict[str, np.ndarray]
+    _raw: dict[str, list[tuple[str, bytes]]] = dataclasses.field(default_factory=dict)
+    _decoded: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        """Read every message of the recorded bag (the rosbags reader checks the file)."""
+        with bags.open_bag(self.bag) as reader:
+            for c, _, raw in bags.iter_messages(reader):
+                self._raw.setdefault(c.topic, []).append((c.msgtype, bytes(raw)))
+
+    def messages(self, topic: str) -> list[Any]:
+        """The rosbags messages of `topic`, in bag order."""
+        if topic not in self._decoded:
+            self._decoded[topic] = [bags.deserialize(raw, msgtype, self.bag)
+                                    for msgtype, raw in self._raw.get(topic, [])]
+        return self._decoded[topic]
+
+    def rclpy_messages(self, topic: str) -> list[Any]:
+        """The messages of `topic` deserialized by rclpy (what a subscriber gets)."""
+        from rclpy.serialization import deserialize_message
+
+        from egoallo_ros.nodes.bag_player import message_class
+
+        return [deserialize_message(raw, message_class(msgtype))
+                for msgtype, raw in self._raw.get(topic, [])]
+
+    def stamps(self, topic: str) -> list[int]:
+        """Header stamps of `topic` (a MarkerArray's first marker, a TFMessage's first TF)."""
+        return [demo.header_stamp(m) for m in self.messages(topic)]
+
+
+@pytest.fixture(scope="module")
+def checkpoint() -> str:
+    """The shipped motion prior if it exists, else the fallback (random weights)."""
+    return demo.demo_checkpoint()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Iterator[list[Run]]:
+    """Two replays of the demo bag with one seed, each recorded into its own MCAP bag."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a shared 2-core box: contending threads ran 10x slower
+    try:
+        out = []
+        for k in range(2):
+            result = demo.run_replay(demo.DEMO_BAG, checkpoint=checkpoint, steps=2, seed=5,
+                                     hop=HOP, rate=RATE, timeout_s=120.0)
+            path = tmp_path_factory.mktemp(f"e2e{k}") / "estimate.mcap"
+            result.recorder.write(path, (result.bag.start_ns, result.bag.end_ns))
+            out.append(Run(result, path, demo.estimate_npz(result.frames)))
+        yield out
+    finally:
+        torch.set_num_threads(threads)
+
+
+def grid(bag: demo.BagInfo) -> tuple[list[int], np.ndarray]:
+    """The pose node's 30 Hz grid over the bag's device poses, and those poses (stamp, T)."""
+    dev = [(rc.stamp_ns(m.header.stamp), rc.pose_from_msg(m.pose))
+           for m in _bag_messages(demo.DEMO_BAG, bags.DEVICE_POSE)]
+    t0, t1 = dev[0][0], dev[-1][0]
+    stamps = [t0 + round(k * 1e9 / 30.0) for k in range(int((t1 - t0) * 30e-9) + 2)]
+    return [s for s in stamps if s <= t1], np.array([s for s, _ in dev])
+
+
+def _bag_messages(path: Path, topic: str) -> list[Any]:
+    with bags.open_bag(path) as reader:
+        return [bags.deserialize(raw, c.msgtype, path)
+                for c, _, raw in bags.iter_messages(reader, [topic])]
+
+
+# --- counts, stamps, frames, names ----------------------------------------------------------
+
+
+def test_counts_and_30hz_stamps(runs: list[Run]) -> None:
+    """Every input recorded; one output per frame, stamped with the CPF stamps of the grid."""
+    run = runs[0]
+    res = run.result
+    cpf_grid, _ = grid(res.bag)
+    n = len(cpf_grid)
+    frames = HOP * ((n - 1) // HOP)  # the first pose anchors; whole hops only
+    assert res.cpf_published == n and res.pose_drops == dict.fromkeys(res.pose_drops, 0)
+    assert res.estimator_counts["resets"] == 0
+    assert res.estimator_counts["dropped_invalid"] == 0
+    assert res.estimator_counts["dropped_queue_full"] == 0
+    assert len(res.frames) == res.estimator_counts["frames_published"] == frames > 300
+    summary = bags.bag_summary(run.bag)
+    for topic, (msgtype, count, latched) in res.bag.topics.items():
+        got = summary[topic]
+        assert got[0] == msgtype and got[2] == latched, topic
+        assert got[1] == (count + frames if topic == "/tf" else count), topic
+    for topic in PER_FRAME:
+        assert summary[topic][1] == frames, topic
+    shapes = summary[f"{P}/urdf"][1]
+    assert 1 <= shapes <= frames // HOP
+    assert summary[f"{P}/betas"][1] == summary[f"{P}/height"][1] == shapes
+    assert all(summary[f"{P}/{t}"][2] for t in ("urdf", "betas", "height"))
+    assert summary["/diagnostics"][1] >= 2
+
+    assert run.stamps(demo.CPF_TOPIC) == cpf_grid
+    js = run.stamps(f"{P}/joint_states")
+    assert js == cpf_grid[1:1 + frames]
+    for topic in PER_FRAME:
+        assert run.stamps(topic) == js, topic
+    out_tf = [m for m in run.messages("/tf") if len(m.transforms) > 1]
+    assert [rc.stamp_ns(m.transforms[0].header.stamp) for m in out_tf] == js
+    np.testing.assert_array_equal(run.npz["timestamps_ns"], js)
+    assert set(run.npz) >= {"Ts_world_cpf", "Ts_world_root", "body_quats", "left_hand_quats",
+                            "right_hand_quats", "contacts", "betas", "frame_nums",
+                            "timestamps_ns"}
+    assert run.npz["body_quats"].shape == (1, frames, 21, 4)
+
+
+def test_frames_and_joint_names(runs: list[Run]) -> None:
+    """REP-155 frames and names; JointState names are the URDF's revolute joints."""
+    run = runs[0]
+    js, *_ = run.messages(f"{P}/joint_states")
+    assert js.header.frame_id == "body_wearer"
+    robot, *_ = run.messages(f"{P}/urdf")
+    root = ET.fromstring(robot.data)
+    revolute = [j.get("name") for j in root.iter("joint") if j.get("type") == "revolute"]
+    assert list(js.name) == revolute == urdf.dof_names("wearer")
+    assert len(js.name) == 153 and len(js.position) == 153
+    contacts, *_ = run.messages(f"{P}/foot_contacts")
+    assert contacts.header.frame_id == "body_wearer"
+    assert list(contacts.name) == ["left_ankle_wearer", "right_ankle_wearer",
+                                   "left_foot_wearer", "right_foot_wearer"]
+    for topic in (demo.CPF_TOPIC, f"{P}/root_pose", f"{P}/head_pose", "/teleop/head_pose"):
+        assert {m.header.frame_id for m in run.messages(topic)} == {"world"}, topic
+    markers, *_ = run.messages(f"{P}/markers")
+    assert {m.header.frame_id for m in markers.markers} == {"world"}
+    assert {m.ns for m in markers.markers} == {"wearer/body", "wearer/hands"}
+    assert all(m.action == m.ADD for ms in run.messages(f"{P}/markers")
+               for m in ms.markers)  # no reset, so no DELETEALL
+    tf = next(m for m in run.messages("/tf") if len(m.transforms) > 1)
+    edges = {t.child_frame_id: t.header.frame_id for t in tf.transforms}
+    assert edges["body_wearer"] == "world" and edges["pelvis_wearer"] == "body_wearer"
+    assert edges["left_knee_wearer"] == "left_hip_wearer"
+    assert {edges[k] for k in ("head", "left_wrist", "right_wrist")} == {"world"}
+    assert len(edges) == 52 + 1 + 3
+
+
+# --- geometry -------------------------------------------------------------------------------
+
+
+def test_cpf_is_the_input_pose(runs: list[Run]) -> None:
+    """The pose node's CPF is the bag's CPF on the grid; the head output is that CPF."""
+    from egoallo_ros.nodes.pose_node import interpolate
+
+    run = runs[0]
+    cpf_in = [(rc.stamp_ns(m.header.stamp), rc.pose_from_msg(m.pose))
+              for m in _bag_messages(demo.DEMO_BAG, bags.CPF_POSE)]
+    t_in = np.array([s for s, _ in cpf_in])
+    T_in = np.stack([T for _, T in cpf_in])
+    cpf_out = {rc.stamp_ns(m.header.stamp): rc.pose_from_msg(m.pose)
+               for m in run.messages(demo.CPF_TOPIC)}
+    first = min(cpf_out)
+    assert first == t_in[0]
+    np.testing.assert_allclose(cpf_out[first], T_in[0], atol=1e-9)
+    for s, T in list(cpf_out.items())[::7]:
+        k = int(np.searchsorted(t_in, s, side="right")) - 1
+        k1 = min(k + 1, len(t_in) - 1)
+        alpha = 0.0 if k1 == k else (s - t_in[k]) / (t_in[k1] - t_in[k])
+        want = interpolate(T_in[k], T_in[k1], alpha)  # slerp/lerp of the bag's CPF poses
+        assert np.linalg.norm(T[4:] - want[4:]) < 5e-3, s
+        assert abs(abs(float(np.dot(T[:4], want[:4]))) - 1.0) < 1e-6, s
+    for topic in (f"{P}/head_pose", "/teleop/head_pose"):
+        for m in run.messages(topic):
+            T, want = rc.pose_from_msg(m.pose), cpf_out[rc.stamp_ns(m.header.stamp)]
+            assert np.linalg.norm(T[4:] - want[4:]) < 1e-5, topic  # float32 in the sampler
+            assert abs(abs(float(np.dot(T[:4], want[:4]))) - 1.0) < 1e-6, topic
+    np.testing.assert_allclose(run.npz["Ts_world_cpf"][:, 4:], np.stack(
+        [rc.pose_from_msg(m.pose) for m in run.messages(f"{P}/head_pose")])[:, 4:],
+        atol=1e-5)
+
+
+def test_feet_near_the_floor(runs: list[Run], checkpoint: str) -> None:
+    """The lowest ankle/foot joint stays near the floor (`/aria/floor_height`) while walking.
+
+    With random weights (no shipped checkpoint yet) the body is not an estimate, so only a
+    bound holds: the feet lie within a body length below the head. The strict check runs as
+    soon as `demo_checkpoint()` returns the shipped prior.
+    """
+    run = runs[0]
+    floor = run.result.bag.floor_z
+    J = np.stack([np.array([[p.x, p.y, p.z] for p in m.markers[0].points])
+                  for m in run.messages(f"{P}/markers")])  # (T, 22, 3) body joints
+    np.testing.assert_allclose(J, run.npz["joints_world"][0, :, :22], atol=1e-5)
+    feet = J[:, list(demo.FOOT_JOINTS_52), 2].min(axis=1) - floor
+    head = run.npz["Ts_world_cpf"][:, 6] - floor
+    assert 1.2 < np.median(head) < 1.9  # the wearer's eyes above the fitted floor
+    if checkpoint.startswith("random:"):
+        warnings.warn(f"{checkpoint}: feet-near-floor checked only as a bound until the "
+                      "shipped motion prior exists", stacklevel=1)
+        assert np.all(np.abs(head - feet) < 2.0)
+        return
+    assert abs(float(np.median(feet))) < 0.15, np.median(feet)
+    assert np.mean(np.abs(feet) < 0.3) > 0.9
+
+
+# --- determinism and bad bags ---------------------------------------------------------------
+
+
+def test_second_run_is_identical(runs: list[Run]) -> None:
+    """Same seed, same messages on every output and input topic (diagnostics hold timings)."""
+    a, b = runs
+    topics = sorted(set(bags.bag_summary(a.bag)) - {"/diagnostics"})
+    assert topics == sorted(set(bags.bag_summary(b.bag)) - {"/diagnostics"})
+    for topic in topics:
+        ma, mb = a.rclpy_messages(topic), b.rclpy_messages(topic)
+        assert len(ma) == len(mb), topic
+        assert ma == mb, topic  # field by field (rclpy's __eq__), never the bytes
+    for key in a.npz:
+        np.testing.assert_array_equal(a.npz[key], b.npz[key], err_msg=key)
+
+
+def test_truncated_or_corrupt_bags_give_clear_errors(tmp_path: Path, ros_context: Any) -> None:
+    """The replay names the bad bag before any DDS traffic; so does the player on its own."""
+    from rclpy.parameter import Parameter
+
+    from egoallo_ros.nodes.bag_player import BagPlayer
+
+    data = demo.DEMO_BAG.read_bytes()
+    truncated = tmp_path / "truncated.mcap"
+    truncated.write_bytes(data[: len(data) // 2])
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8)
+    bad_payload = tmp_path / "bad_payload.mcap"
+    with bags.BagWriter(bad_payload) as w:
+        w.write(bags.FLOOR_HEIGHT, 10**9, rc.float64(0.0), latched=True)
+        conn = w.add_topic(bags.CPF_POSE, rc.POSE_STAMPED)
+        w.write_raw(conn, 10**9, b"\x00\x01\x00\x00\x07")
+    for bad in (truncated, garbage, bad_payload):
+        with pytest.raises(ValueError, match=rf"{bad.name}.*(truncated or corrupt|corrupt bag)"):
+            demo.run_replay(bad, checkpoint="random:tiny", timeout_s=5.0)
+    with pytest.raises(FileNotFoundError):
+        demo.run_replay(tmp_path / "missing.mcap", checkpoint="random:tiny")
+    for bad in (truncated, garbage):
+        player = None
+        with pytest.raises(ValueError, match=rf"{bad.name}.*truncated or corrupt"):
+            player = BagPlayer(context=ros_context, parameter_overrides=[
+                Parameter("bag", value=str(bad)), Parameter("wait_timeout_s", value=0.0)])
+            player.play()
+        if player is not None:
+            player.destroy_node()
