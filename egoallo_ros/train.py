@@ -15,6 +15,7 @@ import json
 import math
 import os
 from pathlib import Path
+import signal
 import time
 
 import numpy as np
@@ -193,8 +194,17 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     start = time.time()
     bar = tqdm(total=config.max_steps, initial=step, disable=rank != 0, desc="train")
     model.train()
+    # SIGTERM/SIGINT finish the current step and checkpoint (a background job ignores SIGINT,
+    # so SIGTERM is the way to stop a nohup run).
+    stop = {"requested": False}
+
+    def request_stop(signum: int, _frame: object) -> None:
+        stop["requested"] = True
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        while step < config.max_steps and (time.time() - start) / 60 < config.max_minutes:
+        while (step < config.max_steps and not stop["requested"]
+               and (time.time() - start) / 60 < config.max_minutes):
             batch = arrays_to_batch(
                 train_set.sample_batch(rng, config.batch_size, config.subseq_len), device)
             for group in optimizer.param_groups:
@@ -224,6 +234,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             if rank == 0 and step % config.checkpoint_every == 0:
                 _checkpoint(out_dir, step, model, optimizer)
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if rank == 0:
             _checkpoint(out_dir, step, model, optimizer)
         log_file.close()
