@@ -43,6 +43,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--vrs", default=None, help="VRS file for T_device_cpf (MPS input)")
     p.set_defaults(func=_estimate)
 
+    p = subparsers.add_parser("evaluate-set",
+                              help="score a checkpoint on held-out clips of a training set")
+    p.add_argument("--data", required=True, help="training set from `egoallo prepare-data`")
+    p.add_argument("--split", default="val")
+    p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: shipped)")
+    p.add_argument("--body-model", default=None)
+    p.add_argument("--lengths", type=int, nargs="+", default=[32, 128])
+    p.add_argument("--windows", type=int, default=64)
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--guidance", choices=("off", "post"), default="post")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the JSON here too")
+    p.set_defaults(func=_evaluate_set)
+
     p = subparsers.add_parser("evaluate", help="score a prediction against ground truth")
     p.add_argument("--pred", required=True, help="npz from `egoallo estimate`")
     p.add_argument("--gt", required=True, help="npz from `egoallo cpf-from-bvh`")
@@ -89,6 +103,26 @@ def _estimate(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out, **result.to_npz_dict(), floor_z=np.float64(trajectory.floor_z))
     print(f"{result.Ts_world_root.shape[1]} frames × {args.samples} sample(s) → {out}")
+    return 0
+
+
+def _evaluate_set(args: argparse.Namespace) -> int:
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.pipeline.estimate import load_default_denoiser
+    from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
+
+    denoiser = load_default_denoiser(args.checkpoint)
+    body_model = BodyModel.load(args.body_model)
+    results = {}
+    for length in args.lengths:
+        cfg = EvalConfig(length=length, max_windows=args.windows, steps=args.steps,
+                         seed=args.seed)
+        results[str(length)] = evaluate_on_set(denoiser, body_model, args.data, args.split,
+                                               cfg, guidance_post=args.guidance == "post")
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
     return 0
 
 

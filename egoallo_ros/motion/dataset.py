@@ -339,6 +339,11 @@ class TrainingSet:
         """Windows per epoch, as in the reference: frames // 128."""
         return max(1, self.num_frames // 128) if self.indices.size else 0
 
+    @property
+    def sequence_lengths(self) -> np.ndarray:
+        """Frames of each sequence in this split, (len(indices),), in `indices` order."""
+        return self._length[self.indices]
+
     def window(self, seq: int, variant: int, start: int, length: int) -> dict[str, np.ndarray]:
         """A fixed window: sequence `seq` (file index), shape `variant`, frames from `start`."""
         f = self._file()["frames"]
