@@ -28,7 +28,7 @@ $(STAMP):
 
 # pytest exits 5 when it collected nothing: that is a failure, not a pass.
 test: venv
-	rc=0; $(ROS_ENV) && $(PY) -m pytest -q -p no:cacheprovider test || rc=$$?; \
+	rc=0; $(ROS_ENV) && $(PY) -m pytest -q -rs -p no:cacheprovider test || rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
 
 # The demo: the embedded Aria bag (data/demo/) replayed through the real nodes over loopback DDS,
