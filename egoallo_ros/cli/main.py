@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.viz",
     "egoallo_ros.cli.hands",
     "egoallo_ros.cli.demo",
+    "egoallo_ros.cli.bench",
 )
 
 

@@ -7,7 +7,7 @@ streaming (a 128-frame buffer whose first frames are pinned to the previous wind
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -104,6 +104,8 @@ def sample(
     guidance_post: bool = False,
     x_0_prefix: Tensor | None = None,
     progress: Callable[[int, int], None] | None = None,
+    ts: Sequence[int] | None = None,
+    x_t_init: Tensor | None = None,
 ) -> DenoiseState:
     """Sample S trajectories of N frames from N+1 CPF poses.
 
@@ -114,6 +116,9 @@ def sample(
             at every step x̂₀ on those frames is replaced by them (inpainting), so the new frames
             continue the published ones without a jump.
         progress: called with (step index, number of steps) after each step.
+        ts: descending noise levels ending at 0 (default: `quadratic_ts(config.steps)`); with
+            `x_t_init` (S, N, D), sampling starts from that state at level ts[0] instead of
+            from pure noise (warm starts, see `diffusion/fast.py`).
 
     Returns:
         DenoiseState with shapes (S, N, …); betas are per frame (not averaged).
@@ -134,14 +139,17 @@ def sample(
     schedule = NoiseSchedule.cosine(model.config.max_t)
     alpha_bar = schedule.alpha_bar.to(device)
     betas = schedule.betas.to(device)
-    ts = quadratic_ts(config.steps, schedule.max_t)
+    ts = list(ts) if ts is not None else quadratic_ts(config.steps, schedule.max_t)
+    if ts[-1] != 0 or any(a <= b for a, b in zip(ts, ts[1:])):
+        raise ValueError(f"noise levels must descend to 0, got {ts}")
 
     if x_0_prefix is not None and x_0_prefix.shape[1] > N:
         raise ValueError(f"prefix of {x_0_prefix.shape[1]} frames is longer than the "
                          f"{N}-frame window")
 
     x_t = torch.randn((num_samples, N, D), generator=generator, device=device, dtype=dtype)
-    state = DenoiseState.unpack(x_t, include_hands)
+    if x_t_init is not None:
+        x_t = x_t_init.to(device=device, dtype=dtype)
     for i in range(len(ts) - 1):
         t, t_next = ts[i], ts[i + 1]
         x_0_hat = denoise_windows(model, x_t, t, shifted, T_rel, config)

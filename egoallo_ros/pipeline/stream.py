@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.diffusion.sampler import sample, SamplerConfig
+from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
+from egoallo_ros.diffusion.sampler import SamplerConfig
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 
@@ -25,17 +26,31 @@ class StreamConfig:
 
     window: int = 128
     hop: int = 16
+    #: Steps of a window with nothing to warm-start from (the first after a reset).
     steps: int = 10
     num_samples: int = 1
     seed: int = 0
     guidance: str = "off"
+    #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
+    #: noised to `t_restart`, with `warm_steps` network calls.
+    warm_start: bool = True
+    warm_steps: int = 4
+    t_restart: int = 400
 
     def __post_init__(self) -> None:
         """Reject settings that cannot stream."""
         if not 1 <= self.hop <= self.window:
             raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
-        if self.steps < 1 or self.num_samples < 1:
-            raise ValueError("steps and num_samples must be ≥ 1")
+        if self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1:
+            raise ValueError("steps, warm_steps and num_samples must be ≥ 1")
+        if not 1 <= self.t_restart <= 1000:
+            raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
+
+    @property
+    def fast(self) -> FastSamplerConfig:
+        """The sampler settings these streaming settings imply."""
+        return FastSamplerConfig(steps=self.warm_steps, t_restart=self.t_restart,
+                                 cold_steps=self.steps, warm_start=self.warm_start)
 
 
 @dataclass(frozen=True)
@@ -63,7 +78,11 @@ class StreamingEstimator:
 
     def __init__(self, denoiser: EgoDenoiser | None = None, body_model: BodyModel | None = None,
                  config: StreamConfig = StreamConfig()) -> None:
-        """Load the shipped defaults for whatever is not given."""
+        """Load the shipped defaults for whatever is not given.
+
+        `denoiser` may be anything with `EgoDenoiser`'s call signature and `config` (e.g. the
+        ONNX Runtime wrapper `egoallo_ros.model.onnx.OnnxDenoiser`).
+        """
         self.config = config
         self._denoiser = denoiser if denoiser is not None else load_default_denoiser()
         self._body_model = body_model if body_model is not None else BodyModel.load()
@@ -134,8 +153,8 @@ class StreamingEstimator:
                   if prefix_rows else None)
         cfg = SamplerConfig(steps=self.config.steps, window=self.config.window,
                             overlap=min(32, self.config.window - 1))
-        state = sample(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
-                       self._generator, x_0_prefix=prefix)
+        state = sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
+                            self._generator, x_0_prefix=prefix, fast=self.config.fast)
         first_new = len(prefix_rows)
         new = state.apply(lambda x: x[:, first_new:])
         with torch.inference_mode():

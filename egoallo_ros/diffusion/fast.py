@@ -1,0 +1,149 @@
+"""Faster sampling for streaming: warm starts from the previous window, and a device wrapper.
+
+Why: a streamed window re-samples 128 frames of which all but the last `hop` were already
+published (and are pinned by inpainting). Starting every window from pure noise at t = 1000
+spends most network calls re-deriving what is known. A warm start instead builds x₀ from the
+pinned frames (the new frames hold the last pinned frame), noises it to a moderate level
+`t_restart` (a partial-noise restart, SDEdit-style) and runs a few DDIM steps from there. It is
+`sampler.sample` itself, started from that state with a shorter noise schedule.
+
+`sample_fast` has `sample`'s signature plus `fast=`, so a driver can switch between the two.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+import functools
+from typing import Any
+
+import torch
+from torch import nn, Tensor
+
+from egoallo_ros.diffusion.sampler import GuidanceFn, sample, SamplerConfig
+from egoallo_ros.diffusion.schedule import NoiseSchedule, quadratic_ts
+from egoallo_ros.model.state import DenoiseState
+
+
+@dataclass(frozen=True)
+class FastSamplerConfig:
+    """Warm-start settings; `steps` network calls per warm window, `cold_steps` without one."""
+
+    steps: int = 4
+    #: Noise level a warm window restarts from (of max_t = 1000; cosine ᾱ(400) ≈ 0.36).
+    t_restart: int = 400
+    #: Steps of a window with nothing to warm-start from (the first after a reset).
+    cold_steps: int = 10
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        """Reject schedules that cannot be built."""
+        if self.steps < 1 or self.cold_steps < 1:
+            raise ValueError("steps and cold_steps must be >= 1")
+        if not 1 <= self.t_restart <= 1000:
+            raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
+
+
+def restart_ts(steps: int, t_start: int) -> list[int]:
+    """Descending levels t_start·((steps−i)/steps)² for i = 0 … steps, ending at 0.
+
+    The quadratic spacing of the reference's schedule (dense near t = 0, where detail forms),
+    compressed to start at `t_start`. Duplicates from rounding are dropped, so very small
+    `t_start` may give fewer than `steps` calls.
+    """
+    ts = [round(t_start * ((steps - i) / steps) ** 2) for i in range(steps + 1)]
+    out = sorted(set(ts), reverse=True)
+    if out[-1] != 0:
+        out.append(0)
+    return out
+
+
+def sample_fast(
+    model: Any,
+    Ts_world_cpf: Tensor,
+    floor_z: float,
+    num_samples: int = 1,
+    config: SamplerConfig = SamplerConfig(),
+    generator: torch.Generator | None = None,
+    guidance: GuidanceFn | None = None,
+    guidance_inner: bool = False,
+    guidance_post: bool = False,
+    x_0_prefix: Tensor | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    fast: FastSamplerConfig = FastSamplerConfig(),
+) -> DenoiseState:
+    """`sampler.sample`, warm-started from `x_0_prefix` when there is one.
+
+    Args:
+        model: an `EgoDenoiser` or anything with its call signature and `.config`
+            (`OnnxDenoiser`, `DeviceDenoiser`).
+        Ts_world_cpf: (N+1, 7) world CPF poses, unshifted.
+        x_0_prefix: (S, P, D) published states of the first P frames; pinned at every step
+            and, with `fast.warm_start`, the start point of all N frames (new ones hold the
+            last pinned frame) noised to `fast.t_restart`.
+        fast: warm-start settings; `config.steps` is ignored (its window and overlap are used).
+
+    Returns:
+        DenoiseState with shapes (S, N, …).
+    """
+    warm = fast.warm_start and x_0_prefix is not None and x_0_prefix.shape[1] > 0
+    if not warm:
+        return sample(model, Ts_world_cpf, floor_z, num_samples, config, generator, guidance,
+                      guidance_inner, guidance_post, x_0_prefix, progress,
+                      ts=quadratic_ts(fast.cold_steps, model.config.max_t))
+    assert x_0_prefix is not None
+    N = Ts_world_cpf.shape[0] - 1
+    P, D = x_0_prefix.shape[1], model.config.d_state
+    if P > N:
+        raise ValueError(f"prefix of {P} frames is longer than the {N}-frame window")
+    ts = restart_ts(fast.steps, min(fast.t_restart, model.config.max_t))
+    alpha_bar = NoiseSchedule.cosine(model.config.max_t).alpha_bar.to(torch.float32)
+    prefix = x_0_prefix.to(device=Ts_world_cpf.device, dtype=torch.float32)
+    # New frames start from the last pinned frame; all frames are noised to ts[0].
+    x_init = torch.cat((prefix, prefix[:, -1:].expand(num_samples, N - P, D)), dim=1)
+    noise = torch.randn(x_init.shape, generator=generator, device=x_init.device)
+    ab0 = alpha_bar[ts[0]]
+    x_t_init = ab0.sqrt() * x_init + (1 - ab0).sqrt() * noise
+    return sample(model, Ts_world_cpf, floor_z, num_samples, config, generator, guidance,
+                  guidance_inner, guidance_post, x_0_prefix, progress, ts=ts,
+                  x_t_init=x_t_init)
+
+
+def fast_sampler(fast: FastSamplerConfig) -> Callable[..., DenoiseState]:
+    """`sample_fast` with `fast` bound: a drop-in for `sample` in a streaming driver."""
+    return functools.partial(sample_fast, fast=fast)
+
+
+class DeviceDenoiser(nn.Module):
+    """Runs a denoiser on `device` (optionally under autocast) for a sampler working on CPU.
+
+    Why: the streaming estimator keeps its buffers on the CPU; moving one (S, 128, 496) window
+    per call costs ~0.25 MB, far less than a GPU forward saves. Outputs come back as float32 on
+    the inputs' device, so the sampler's arithmetic is unchanged.
+    """
+
+    def __init__(self, model: nn.Module, device: str | torch.device,
+                 autocast_dtype: torch.dtype | None = None) -> None:
+        """Move `model` to `device`; `autocast_dtype` (e.g. torch.bfloat16) for its forward."""
+        super().__init__()
+        self.device = torch.device(device)
+        self.inner = model.to(self.device).eval()
+        self.autocast_dtype = autocast_dtype
+
+    @property
+    def config(self) -> Any:
+        """The wrapped model's `DenoiserConfig`."""
+        return self.inner.config
+
+    def forward(self, x_t_packed: Tensor, t: Tensor, T_world_cpf: Tensor,
+                T_cpf_tm1_cpf_t: Tensor, *args: Any, **kwargs: Any) -> Tensor:
+        """x̂₀ (B, T, D) float32 on x_t's device; arguments as `EgoDenoiser.forward`."""
+        home = x_t_packed.device
+        dev = self.device
+        moved = [a.to(dev) if isinstance(a, Tensor) else a for a in args]
+        kw = {k: v.to(dev) if isinstance(v, Tensor) else v for k, v in kwargs.items()}
+        with torch.autocast(dev.type, dtype=self.autocast_dtype or torch.float32,
+                            enabled=self.autocast_dtype is not None):
+            out = self.inner(x_t_packed.to(dev), t.to(dev), T_world_cpf.to(dev),
+                             T_cpf_tm1_cpf_t.to(dev), *moved, **kw)
+        return out.float().to(home)

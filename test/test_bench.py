@@ -1,0 +1,132 @@
+"""`egoallo bench --quick --json` end to end, the warm-start sampler, and ONNX vs eager."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.bench import REQUIRED_KEYS, simulate_stream
+from egoallo_ros.diffusion.fast import FastSamplerConfig, restart_ts, sample_fast
+from egoallo_ros.diffusion.sampler import sample, SamplerConfig
+from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.config import TINY
+from egoallo_ros.model.network import EgoDenoiser
+
+DEMO_BAG = Path(__file__).resolve().parents[1] / "data" / "demo" / "aria_sample.mcap"
+
+
+@pytest.fixture(scope="module")
+def tiny() -> EgoDenoiser:
+    torch.manual_seed(0)
+    return EgoDenoiser(TINY).eval()
+
+
+def _poses(n: int) -> torch.Tensor:
+    """N poses (N, 7) of a head walking along +X, 1.6 m up."""
+    t = torch.arange(n, dtype=torch.float32) / 30.0
+    q = torch.tensor([0.5, 0.5, 0.5, 0.5]).expand(n, 4)
+    p = torch.stack((1.2 * t, 0.05 * torch.sin(3 * t), 1.6 + 0.02 * torch.sin(6 * t)), dim=-1)
+    return torch.cat((q, p), dim=-1)
+
+
+@pytest.mark.skipif(not DEMO_BAG.exists(), reason="demo bag missing")
+def test_bench_quick_writes_the_keys(tmp_path: Path) -> None:
+    from egoallo_ros.cli.bench import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    out = tmp_path / "bench.json"
+    plot = tmp_path / "bench.png"
+    # tiny random weights keep this well under a minute even on a loaded 2-core machine.
+    args = parser.parse_args(["bench", "--quick", "--json", str(out), "--plot", str(plot),
+                              "--model-config", "tiny",
+                              "--no-guidance", "--threads", "1"])
+    assert args.func(args) == 0
+    report = json.loads(out.read_text())
+    for key in REQUIRED_KEYS:
+        assert key in report, key
+    assert report["streaming_rtf"] > 0
+    assert 0 < report["latency_p50_s"] <= report["latency_p95_s"]
+    assert "eager" in report["forward_ms"] and report["forward_ms"]["eager"] > 0
+    assert report["machine"]["cpu_count"] == __import__("os").cpu_count()
+    assert report["streaming"]["fast"]["frames_emitted"] > 0
+    assert plot.stat().st_size > 0
+
+
+def test_restart_schedule() -> None:
+    assert restart_ts(4, 400) == [400, 225, 100, 25, 0]
+    assert restart_ts(1, 1000) == [1000, 0]
+    ts = restart_ts(30, 1000)
+    assert ts[0] == 1000 and ts[-1] == 0 and len(ts) == 31
+
+
+def test_cold_fast_sampler_matches_sample(tiny: EgoDenoiser) -> None:
+    """Without a prefix and with cold_steps = steps, sample_fast is sample, bit for bit."""
+    Ts = _poses(41)
+    a = sample(tiny, Ts, 0.0, 2, SamplerConfig(steps=5), torch.Generator().manual_seed(3))
+    b = sample_fast(tiny, Ts, 0.0, 2, SamplerConfig(), torch.Generator().manual_seed(3),
+                    fast=FastSamplerConfig(cold_steps=5))
+    assert torch.equal(a.pack(), b.pack())
+
+
+def test_warm_start_pins_the_prefix(tiny: EgoDenoiser) -> None:
+    Ts = _poses(41)
+    prefix = sample(tiny, Ts, 0.0, 1, SamplerConfig(steps=3)).pack()[:, :24]
+    calls = []
+    out = sample_fast(tiny, Ts, 0.0, 1, SamplerConfig(), torch.Generator().manual_seed(0),
+                      x_0_prefix=prefix, progress=lambda i, n: calls.append(n),
+                      fast=FastSamplerConfig(steps=3, t_restart=300))
+    assert len(calls) == 3
+    packed = out.pack()
+    assert packed.shape == (1, 40, TINY.d_state)
+    # Betas and contacts of pinned frames come back exactly; rotations up to SO(3) projection.
+    assert torch.allclose(packed[:, :24, :16], prefix[:, :, :16])
+    assert torch.isfinite(packed).all()
+
+
+def test_simulated_stream_accounts_latency(tiny: EgoDenoiser) -> None:
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+
+    n = 70
+    stamps = 1_000_000_000 + np.arange(n, dtype=np.int64) * 33_333_333
+    traj = CpfTrajectory(stamps, _poses(n).double().numpy(), floor_z=0.0)
+    est = StreamingEstimator(tiny, BodyModel.load(), StreamConfig(hop=16, steps=2))
+    r = simulate_stream(est, traj)
+    # Windows after 16, 32, 48, 64 new frames: 64 frames out of 69.
+    assert r["windows"] == 4 and r["frames_emitted"] == 64
+    # A window's first frame waited at least 15 periods for its hop to fill.
+    assert r["latency_max_s"] >= 15 / 30
+    assert r["rtf"] > 0 and len(r["latencies_s"]) == 64
+
+
+def test_onnx_matches_eager(tiny: EgoDenoiser, tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from egoallo_ros.model.onnx import OnnxDenoiser
+
+    onnx_model = OnnxDenoiser.from_denoiser(tiny, cache_dir=tmp_path, threads=1)
+    gen = torch.Generator().manual_seed(0)
+    for B, T in ((1, 128), (3, 37)):
+        x = torch.randn(B, T, TINY.d_state, generator=gen)
+        t = torch.randint(1, 1000, (B,), generator=gen)
+        poses = _poses(T + 1)
+        from egoallo_ros.model.conditioning import relative_cpf_motion
+
+        P = poses[1:].expand(B, T, 7).contiguous()
+        R = relative_cpf_motion(poses).expand(B, T, 7).contiguous()
+        with torch.inference_mode():
+            want = tiny(x, t, P, R)
+        got = onnx_model(x, t, P, R, project_output_rotmats=False)
+        assert got.shape == want.shape and got.dtype == torch.float32
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    # The sampler runs on it and agrees with eager up to float noise.
+    a = sample(tiny, _poses(41), 0.0, 1, SamplerConfig(steps=3), torch.Generator().manual_seed(1))
+    b = sample(onnx_model, _poses(41), 0.0, 1, SamplerConfig(steps=3),
+               torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a.pack(), b.pack(), atol=1e-3, rtol=1e-3)
