@@ -30,7 +30,12 @@
     rate_hz: 30.0
     window: 128
     hop: 16
-    steps: 10
+    steps: 10                         # a window started from noise (the first)
+    warm_start: true                  # later windows restart from the published frames
+    warm_steps: 4
+    t_restart: 400
+    threads: 1                        # torch intra-op threads; 1 is fastest on 2 busy cores
+    backend: eager                    # or onnx (ONNX Runtime; exports once, cached)
     num_samples: 1
     seed: 0
     guidance: "off"                   # quoted: a bare off is a YAML boolean

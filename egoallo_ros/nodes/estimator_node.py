@@ -79,7 +79,10 @@ def default_estimator_factory(settings: Any) -> Any:
 
     config = StreamConfig(window=settings.window, hop=settings.hop, steps=settings.steps,
                           num_samples=settings.num_samples, seed=settings.seed,
-                          guidance=settings.guidance)
+                          guidance=settings.guidance, warm_start=settings.warm_start,
+                          warm_steps=settings.warm_steps, t_restart=settings.t_restart)
+    if settings.threads > 0:
+        torch.set_num_threads(settings.threads)
     denoiser = None
     if settings.checkpoint.startswith("random:"):
         from egoallo_ros.model.config import NAMED_CONFIGS
@@ -91,6 +94,12 @@ def default_estimator_factory(settings: Any) -> Any:
         from egoallo_ros.model.checkpoint import load_denoiser
 
         denoiser = load_denoiser(settings.checkpoint)
+    if settings.backend == "onnx":
+        from egoallo_ros.model.onnx import OnnxDenoiser
+        from egoallo_ros.pipeline.estimate import load_default_denoiser
+
+        eager = denoiser if denoiser is not None else load_default_denoiser()
+        denoiser = OnnxDenoiser.from_denoiser(eager, threads=max(settings.threads, 1))
     body_model = None
     if settings.body_model:
         from egoallo_ros.body.model import BodyModel
@@ -189,8 +198,24 @@ class EstimatorNode(Node):
                                    int_range=(2, 4096))
         self.hop: int = declare(self, "hop", 16, "New frames between windows (<= window).",
                                 int_range=(1, 4096))
-        self.steps: int = declare(self, "steps", 10, "Denoising steps per window.",
-                                  int_range=(1, 1000))
+        self.steps: int = declare(
+            self, "steps", 10, "Denoising steps of a window started from noise (the first).",
+            int_range=(1, 1000))
+        self.warm_start: bool = declare(
+            self, "warm_start", True,
+            "Start later windows from the published frames, partially re-noised.")
+        self.warm_steps: int = declare(self, "warm_steps", 4,
+                                       "Network calls of a warm-started window.",
+                                       int_range=(1, 1000))
+        self.t_restart: int = declare(self, "t_restart", 400,
+                                      "Noise level a warm window restarts from.",
+                                      int_range=(1, 1000))
+        self.threads: int = declare(
+            self, "threads", 1,
+            "torch intra-op threads (0 = torch's default); one is fastest on 2 busy cores.",
+            int_range=(0, 256))
+        self.backend: str = declare(self, "backend", "eager",
+                                    "Denoiser backend: eager (PyTorch) or onnx (ONNX Runtime).")
         self.num_samples: int = declare(self, "num_samples", 1,
                                         "Samples per window (the first is published).",
                                         int_range=(1, 64))
@@ -229,6 +254,8 @@ class EstimatorNode(Node):
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
         if not self.cpf_pose_topic:
             reject(self, "cpf_pose_topic", "", "must not be empty")
+        if self.backend not in ("eager", "onnx"):
+            reject(self, "backend", self.backend, "must be eager or onnx")
         if self.checkpoint.startswith("random:"):
             from egoallo_ros.model.config import NAMED_CONFIGS
 
