@@ -78,3 +78,27 @@ def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDe
     assert np.all(np.abs(lengths - lengths.mean(0)) < 0.05)
     with pytest.raises(ValueError, match="does not follow"):
         stream.push(int(traj.timestamps_ns[-1]), traj.T_world_cpf[-1])
+
+
+def test_streaming_post_guidance_reduces_skating(body_model: BodyModel,
+                                                 denoiser: EgoDenoiser) -> None:
+    """Guidance in the stream runs on each window and keeps the frames aligned to the head."""
+    from egoallo_ros.pipeline.metrics import foot_skate
+
+    traj = _walk(40)
+    runs = {}
+    for mode in ("off", "post"):
+        stream = StreamingEstimator(denoiser, body_model,
+                                    StreamConfig(window=40, hop=39, steps=2, guidance=mode))
+        stream.set_floor_z(traj.floor_z)
+        for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
+            stream.push(int(stamp), pose)
+        runs[mode] = stream.run_window()
+    for frames in runs.values():
+        head = np.stack([f.T_world_cpf[4:] for f in frames])
+        np.testing.assert_allclose(head, traj.T_world_cpf[1:, 4:], atol=1e-5)
+    joints = {m: np.stack([f.joints_world for f in frames]) for m, frames in runs.items()}
+    assert not np.allclose(joints["off"], joints["post"])
+    assert foot_skate(joints["post"]) <= foot_skate(joints["off"]) + 1e-6
+    with pytest.raises(ValueError, match="guidance"):
+        StreamConfig(guidance="sometimes")

@@ -220,8 +220,9 @@ class EstimatorNode(Node):
                                         "Samples per window (the first is published).",
                                         int_range=(1, 64))
         self.seed: int = declare(self, "seed", 0, "Sampler seed.", int_range=(0, 2**31 - 1))
-        self.guidance: str = declare(self, "guidance", "off",
-                                     "Guidance mode, passed to the stream core.")
+        self.guidance: str = declare(
+            self, "guidance", "off",
+            "Body-only LM guidance: off, post (each window's result) or inner (every step).")
         self.checkpoint: str = declare(
             self, "checkpoint", "",
             "Denoiser checkpoint folder; empty = shipped default; random:<tiny|small|official> "
@@ -254,6 +255,8 @@ class EstimatorNode(Node):
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
         if not self.cpf_pose_topic:
             reject(self, "cpf_pose_topic", "", "must not be empty")
+        if self.guidance not in ("off", "post", "inner"):
+            reject(self, "guidance", self.guidance, "must be off, post or inner")
         if self.backend not in ("eager", "onnx"):
             reject(self, "backend", self.backend, "must be eager or onnx")
         if self.checkpoint.startswith("random:"):

@@ -16,6 +16,8 @@ import torch
 from egoallo_ros.body.model import BodyModel
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
+from egoallo_ros.guidance.optimizer import make_guidance
+from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 
@@ -30,6 +32,8 @@ class StreamConfig:
     steps: int = 10
     num_samples: int = 1
     seed: int = 0
+    #: "off", "post" (body-only LM guidance on each window's result) or "inner" (also at
+    #: every denoising step). Guidance costs ~20 LM iterations per window: see the README.
     guidance: str = "off"
     #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
     #: noised to `t_restart`, with `warm_steps` network calls.
@@ -45,6 +49,8 @@ class StreamConfig:
             raise ValueError("steps, warm_steps and num_samples must be ≥ 1")
         if not 1 <= self.t_restart <= 1000:
             raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
+        if self.guidance not in ("off", "post", "inner"):
+            raise ValueError(f"guidance must be off, post or inner, got {self.guidance!r}")
 
     @property
     def fast(self) -> FastSamplerConfig:
@@ -153,8 +159,16 @@ class StreamingEstimator:
                   if prefix_rows else None)
         cfg = SamplerConfig(steps=self.config.steps, window=self.config.window,
                             overlap=min(32, self.config.window - 1))
+        guidance = None
+        if self.config.guidance != "off":
+            window = CpfTrajectory(np.array(self._stamps, dtype=np.int64),
+                                   np.stack(self._poses), self._floor_z)
+            guidance = make_guidance(self._body_model, window, mode="no_hands")
         state = sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
-                            self._generator, x_0_prefix=prefix, fast=self.config.fast)
+                            self._generator, guidance=guidance,
+                            guidance_inner=self.config.guidance == "inner",
+                            guidance_post=guidance is not None, x_0_prefix=prefix,
+                            fast=self.config.fast)
         first_new = len(prefix_rows)
         new = state.apply(lambda x: x[:, first_new:])
         with torch.inference_mode():
