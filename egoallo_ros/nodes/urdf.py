@@ -9,7 +9,7 @@ with massless intermediate links `<joint>_<id>_rx_link`, `_ry_link`, ending in t
 
 The rest offsets come from the estimator's own forward kinematics (parent-frame offset of each
 joint, identical for every frame of one shape), so the URDF is the body model at the current β
-by construction. `egoallo_ros/viz/urdf.py` (a later issue) replaces the geometry with meshes.
+by construction; `urdf_for_shape` builds the same from the body model and β directly.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
+from egoallo_ros.body.model import BodyModel
 from egoallo_ros.geometry import quat_apply, quat_inverse, quat_to_matrix
 
 AXES = ("rx", "ry", "rz")
@@ -187,3 +188,9 @@ def make_urdf(body_id: str, offsets: np.ndarray) -> str:
                 f"<axis{_attrs(xyz=_v(np.eye(3)[k]))}/><limit{limit}/></joint>")
     out.append("</robot>\n")
     return "\n".join(out)
+
+
+def urdf_for_shape(body_model: BodyModel, betas: np.ndarray, body_id: str) -> str:
+    """URDF of the body model at shape `betas` (16,): the rest offsets are `t_parent_joint`."""
+    shaped = body_model.with_shape(torch.as_tensor(np.asarray(betas), dtype=torch.float32))
+    return make_urdf(body_id, shaped.t_parent_joint.double().numpy())

@@ -1,0 +1,72 @@
+"""The URDF and the joint-state angles reproduce the body model's forward kinematics."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.body.joints import JOINT_NAMES
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.geometry import quat_to_matrix, se3_to_matrix, so3_exp
+from egoallo_ros.nodes.urdf import dof_names, link_name, urdf_for_shape, xyz_angles
+
+
+def _axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    return quat_to_matrix(so3_exp(torch.as_tensor(axis * angle))).numpy()
+
+
+def _urdf_fk(urdf: str, angles: dict[str, float], root: str) -> dict[str, np.ndarray]:
+    """World (root-frame) 4×4 poses of every link, walking the URDF's joint tree."""
+    tree = ET.fromstring(urdf)
+    joints = tree.findall("joint")
+    by_parent: dict[str, list[ET.Element]] = {}
+    for j in joints:
+        by_parent.setdefault(j.find("parent").get("link"), []).append(j)
+    poses = {root: np.eye(4)}
+    stack = [root]
+    while stack:
+        link = stack.pop()
+        for j in by_parent.get(link, []):
+            child = j.find("child").get("link")
+            origin = j.find("origin")
+            T = np.eye(4)
+            if origin is not None:
+                T[:3, 3] = [float(v) for v in origin.get("xyz").split()]
+                assert origin.get("rpy", "0 0 0").split() == ["0", "0", "0"]
+            if j.get("type") == "revolute":
+                axis = np.array([float(v) for v in j.find("axis").get("xyz").split()])
+                limit = j.find("limit")
+                assert float(limit.get("lower")) < 0 < float(limit.get("upper"))
+                R = np.eye(4)
+                R[:3, :3] = _axis_angle_matrix(axis, angles[j.get("name")])
+                T = T @ R
+            poses[child] = poses[link] @ T
+            stack.append(child)
+    return poses
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_urdf_fk_equals_body_model(seed: int) -> None:
+    body_model = BodyModel.load()
+    g = torch.Generator().manual_seed(seed)
+    betas = torch.randn(16, generator=g)
+    local = so3_exp(0.5 * torch.randn(51, 3, generator=g, dtype=torch.float32))
+    T_world_root = torch.tensor([1.0, 0, 0, 0, 0, 0, 0])
+    posed = body_model.with_shape(betas).with_pose(T_world_root, local)
+    urdf = urdf_for_shape(body_model, betas.numpy(), "wearer")
+    names = dof_names("wearer")
+    values = xyz_angles(local.numpy()).reshape(-1)
+    fk = _urdf_fk(urdf, dict(zip(names, values)), "body_wearer")
+    revolute = {j.get("name") for j in ET.fromstring(urdf).findall("joint")
+                if j.get("type") == "revolute"}
+    assert revolute == set(names) and len(names) == 153
+    expected = se3_to_matrix(posed.Ts_world_joint).double().numpy()
+    for j in range(1, 52):
+        got = fk[link_name(j, "wearer")]
+        np.testing.assert_allclose(got[:3, 3], expected[j - 1, :3, 3], atol=1e-5,
+                                   err_msg=JOINT_NAMES[j])
+        np.testing.assert_allclose(got[:3, :3], expected[j - 1, :3, :3], atol=1e-5,
+                                   err_msg=JOINT_NAMES[j])
