@@ -92,7 +92,7 @@ def _frames_bag(path: Path) -> tuple[Iterator[tuple[int, np.ndarray]], PinholeCa
                 cam = PinholeCamera.from_camera_info(msg)
             elif conn.topic == bags.TF_STATIC:
                 for tf in msg.transforms:
-                    statics[tf.child_frame_id] = rc.transform_from_msg(tf)
+                    statics[tf.child_frame_id] = rc.transform_from_msg(tf.transform)
     if cam is None:
         raise ValueError(f"{path}: no {bags.RGB_INFO} messages")
     T_cc = None

@@ -30,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-resume", action="store_true")
     p.set_defaults(func=_train)
 
+    p = subparsers.add_parser("export-checkpoint",
+                              help="copy a checkpoint as fp16 (how the shipped one is made)")
+    p.add_argument("source", help="checkpoint dir or experiment dir (its latest step)")
+    p.add_argument("--out", required=True, help="experiment dir to write (official layout)")
+    p.set_defaults(func=_export_checkpoint)
+
     p = subparsers.add_parser("estimate", help="estimate bodies for a head trajectory")
     p.add_argument("input", help="MPS closed_loop_trajectory.csv, a trajectory .npz, or a bag")
     p.add_argument("--out", required=True, help="output .npz (official keys + joints_world)")
@@ -41,6 +47,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--floor-z", type=float, default=None, help="override the floor height")
     p.add_argument("--vrs", default=None, help="VRS file for T_device_cpf (MPS input)")
+    p.add_argument("--hands", default=None,
+                   help="hand observations from `egoallo detect-hands` (hands.npz)")
+    p.add_argument("--guidance-mode", default=None,
+                   help="no_hands, hamer_wrist, hamer_reproj2, … (default: hamer_wrist with "
+                        "--hands, else no_hands)")
     p.set_defaults(func=_estimate)
 
     p = subparsers.add_parser("evaluate-set",
@@ -79,6 +90,18 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_checkpoint(args: argparse.Namespace) -> int:
+    import torch
+
+    from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
+
+    source = resolve_checkpoint_dir(args.source)
+    step = int(source.name.split("_")[-1])
+    out = save_checkpoint(args.out, step, load_denoiser(source), dtype=torch.float16)
+    print(f"{source} → {out} (fp16)")
+    return 0
+
+
 def _estimate(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
     from egoallo_ros.diffusion.sampler import SamplerConfig
@@ -94,7 +117,21 @@ def _estimate(args: argparse.Namespace) -> int:
     if args.guidance != "off":
         from egoallo_ros.guidance.optimizer import make_guidance
 
-        guidance = make_guidance(body_model, trajectory)
+        hands = None
+        if args.hands:
+            from egoallo_ros.hands.observations import correspond, read_hands_npz, to_guidance
+
+            detections, T_camera_cpf = read_hands_npz(args.hands)
+            if T_camera_cpf is None:
+                raise ValueError(f"{args.hands} has no T_camera_cpf (re-run detect-hands on a "
+                                 "VRS or a bag with /tf_static)")
+            with np.load(args.hands) as z:
+                image_stamps = z["stamps_ns"]
+            frames = correspond(trajectory.timestamps_ns[1:], detections,
+                                frame_stamps_ns=image_stamps)
+            hands = to_guidance(frames, T_camera_cpf)
+        mode = args.guidance_mode or ("hamer_wrist" if hands is not None else "no_hands")
+        guidance = make_guidance(body_model, trajectory, mode=mode, hands=hands)
     result = estimate(trajectory, denoiser, body_model, args.samples,
                       SamplerConfig(steps=args.steps), args.seed, guidance=guidance,
                       guidance_inner=args.guidance == "inner",

@@ -58,7 +58,7 @@ class PinholeCamera:
 
         Distortion (``d``) is not modelled: the topic must carry a rectified image.
         """
-        d = np.asarray(getattr(info, "d", []) or [], dtype=np.float64)
+        d = np.asarray(getattr(info, "d", []), dtype=np.float64).reshape(-1)
         if d.size and np.any(np.abs(d) > 1e-9):
             raise ValueError("CameraInfo has non-zero distortion; rectify the image first")
         return cls(np.asarray(info.k, dtype=np.float64).reshape(3, 3), int(info.width),

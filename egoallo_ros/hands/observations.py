@@ -65,8 +65,13 @@ class TimedHand:
 
 def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
                dedup_radius_m: float = 0.1, dedup_window: tuple[int, int] = (15, 15),
-               check_rate: bool = True) -> list[tuple[TimedHand | None, TimedHand | None]]:
+               check_rate: bool = True, frame_stamps_ns: np.ndarray | None = None,
+               ) -> list[tuple[TimedHand | None, TimedHand | None]]:
     """Per target frame (left, right) detections, as the reference's §8.2.
+
+    ``frame_stamps_ns``: every image the detector looked at, with or without a hand (the
+    reference's HaMeR output has a key per image); the rate and the matching use them, so a
+    few detections do not look like a fast stream. Defaults to the detections' own stamps.
 
     1. detection rate = count / duration must lie in (5, 40) Hz (``check_rate``);
     2. only detections within [first target − 1/fps, last target + 1/fps] take part;
@@ -81,7 +86,9 @@ def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
     out: list[list[TimedHand | None]] = [[None, None] for _ in range(n)]
     if n == 0 or not detections:
         return [tuple(p) for p in out]  # type: ignore[misc]
-    stamps = np.unique(np.array([d.stamp_ns for d in detections], dtype=np.int64))
+    stamps = np.unique(np.asarray(
+        frame_stamps_ns if frame_stamps_ns is not None else [d.stamp_ns for d in detections],
+        dtype=np.int64))
     if len(stamps) > 1:
         fps = len(stamps) / ((stamps[-1] - stamps[0]) * 1e-9)
         if check_rate and not 5.0 < fps < 40.0:
