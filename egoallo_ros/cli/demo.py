@@ -43,7 +43,7 @@ DEMO_BAG = REPO_ROOT / "data" / "demo" / "aria_sample.mcap"
 #: The denoiser used while the shipped motion prior (`egoallo_ros/assets/motion_prior/`) does
 #: not exist yet. Set it to None once the checkpoint ships: its absence is then an error, not a
 #: silent switch to random weights (the demo and test/test_e2e.py both follow this constant).
-FALLBACK_CHECKPOINT: str | None = "random:tiny"
+FALLBACK_CHECKPOINT: str | None = None
 #: The pose node's output as the recorder names it.
 CPF_TOPIC = "/egoallo/cpf_pose"
 #: Ankles and feet (52-joint indexing, pelvis = 0): what stands on the floor.
