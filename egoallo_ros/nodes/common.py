@@ -21,6 +21,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 #: several windows, reliable so a slow subscriber does not lose frames silently.
 BURST_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+#: The 30 Hz CPF stream from the pose node to the estimator: every pose is needed (a missing
+#: one reads as a gap and resets the buffer), and the estimator's executor may be busy with a
+#: window for seconds on a loaded CPU, so the queue holds 30 s of poses.
+CPF_STREAM_QOS = QoSProfile(depth=900, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE,
+                            history=HistoryPolicy.KEEP_LAST)
 #: The TF broadcaster profile (what tf2_ros uses): reliable, volatile, depth 100.
 TF_QOS = BURST_QOS
 #: tf2_ros' static broadcaster/listener profile: reliable, transient local. Depth 100 on the

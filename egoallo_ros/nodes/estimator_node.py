@@ -45,6 +45,7 @@ from egoallo_ros.nodes.common import (
     BURST_QOS,
     check_frame_id,
     check_name_token,
+    CPF_STREAM_QOS,
     declare,
     DEFAULT_QOS,
     diagnostic_array,
@@ -170,7 +171,7 @@ class EstimatorNode(Node):
             "markers": self.marker_pub, "betas": self.betas_pub, "height": self.height_pub,
             "foot_contacts": self.contacts_pub}
         self.create_subscription(PoseStamped, self.cpf_pose_topic, self._on_cpf_pose,
-                                 BURST_QOS, callback_group=self._io_group)
+                                 CPF_STREAM_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
                                  callback_group=self._io_group)
         self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)

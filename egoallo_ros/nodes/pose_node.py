@@ -9,7 +9,7 @@ the rigid CPF offset). A gap longer than `max_gap_s` restarts the grid (a reset 
 shorter gaps are bridged by interpolation, so the output has either exact grid spacing or a jump
 larger than `max_gap_s`, which is how the estimator recognises a reset.
 
-Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 100).
+Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 900).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from egoallo_ros.geometry import (
 )
 from egoallo_ros.nodes.common import (
     best_effort_qos,
-    BURST_QOS,
     check_frame_id,
+    CPF_STREAM_QOS,
     declare,
     DEFAULT_QOS,
     diagnostic_array,
@@ -202,7 +202,7 @@ class PoseNode(Node):
         self._last_reset_gap_s = 0.0
 
         self._group = MutuallyExclusiveCallbackGroup()
-        self.cpf_pub = self.create_publisher(PoseStamped, "egoallo/cpf_pose", BURST_QOS)
+        self.cpf_pub = self.create_publisher(PoseStamped, "egoallo/cpf_pose", CPF_STREAM_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
         input_qos = best_effort_qos(self.input_queue_depth)
         if self.input_reliability == "reliable":
