@@ -22,9 +22,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 import numpy as np
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import ReliabilityPolicy
 import torch
@@ -46,6 +45,7 @@ from egoallo_ros.nodes.common import (
     diagnostic_status,
     ns_to_stamp,
     reject,
+    spin_alone,
     stamp_to_ns,
     TF_STATIC_QOS,
 )
@@ -323,20 +323,7 @@ class PoseNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the pose node alone (console script `pose_node`)."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PoseNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # a signal between two waits: rcl says 'context is not valid'
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_alone(PoseNode, SingleThreadedExecutor, args)
 
 
 if __name__ == "__main__":
