@@ -74,14 +74,9 @@ def _aria_to_bag(args: argparse.Namespace) -> int:
 
 
 def _play(args: argparse.Namespace) -> int:
-    import threading
-    import time
-
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from egoallo_ros.nodes.bag_player import BagPlayer
+    from egoallo_ros.nodes.bag_player import run_player
 
     overrides = [Parameter("bag", value=str(args.bag)), Parameter("rate", value=float(args.rate)),
                  Parameter("loop", value=bool(args.loop)),
@@ -90,23 +85,8 @@ def _play(args: argparse.Namespace) -> int:
                  Parameter("wait_timeout_s", value=float(args.wait_timeout))]
     if args.topics:
         overrides.append(Parameter("topics", Parameter.Type.STRING_ARRAY, list(args.topics)))
-    rclpy.init(args=None)
-    node = None
-    executor = SingleThreadedExecutor()
-    try:
-        node = BagPlayer(parameter_overrides=overrides)
-        executor.add_node(node)
-        threading.Thread(target=executor.spin, daemon=True).start()
-        n = node.play()
-        time.sleep(0.5)  # reliable deliveries in flight
-        print(f"played {n} messages from {args.bag}", file=sys.stderr)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    n = run_player(None, overrides)
+    print(f"played {n} messages from {args.bag}", file=sys.stderr)
     return 0
 
 

@@ -181,17 +181,18 @@ class BagPlayer(Node):
         return n
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run the player (console entry): ``--ros-args -p bag:=BAG [-p rate:=2.0] ...``."""
+def run_player(args: list[str] | None = None,
+               overrides: list[Parameter] | None = None) -> int:
+    """Play a bag once and return how many messages were published (console script and CLI)."""
     rclpy.init(args=args)
     node = None
     executor = SingleThreadedExecutor()
+    n = 0
     try:
-        node = BagPlayer()
+        node = BagPlayer(parameter_overrides=overrides or [])
         executor.add_node(node)
-        spin = threading.Thread(target=executor.spin, daemon=True)
-        spin.start()
-        node.play()
+        threading.Thread(target=executor.spin, daemon=True).start()
+        n = node.play()
         time.sleep(0.5)  # let reliable deliveries finish before the publishers go
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -200,6 +201,12 @@ def main(args: list[str] | None = None) -> None:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    return n
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the player (console entry): ``--ros-args -p bag:=BAG [-p rate:=2.0] ...``."""
+    run_player(args)
 
 
 if __name__ == "__main__":
