@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from egoallo_ros.geometry import numpy_se3 as np_se3
 from egoallo_ros.io import aria, floor
 from egoallo_ros.io.trajectory import CpfTrajectory
 
@@ -103,7 +104,7 @@ def test_slerp_matches_scipy() -> None:
     rng = np.random.default_rng(0)
     r = Rotation.random(2, random_state=1)
     s = rng.uniform(0, 1, 20)
-    ours = aria.quat_slerp(np.roll(r.as_quat()[0], 1)[None], np.roll(r.as_quat()[1], 1)[None], s)
+    ours = np_se3.quat_slerp(np.roll(r.as_quat()[0], 1)[None], np.roll(r.as_quat()[1], 1)[None], s)
     ref = Slerp([0.0, 1.0], r)(s).as_quat()
     ref_wxyz = np.roll(ref, 1, axis=1)
     np.testing.assert_allclose(np.abs(np.sum(ours * ref_wxyz, axis=1)), 1.0, atol=1e-9)
@@ -153,11 +154,11 @@ def test_se3_helpers_against_matrices() -> None:
         return M
 
     a, b = pose(1), pose(2)
-    np.testing.assert_allclose(mat(aria.se3_compose(a, b)), mat(a) @ mat(b), atol=1e-12)
-    np.testing.assert_allclose(mat(aria.se3_inverse(a)), np.linalg.inv(mat(a)), atol=1e-12)
-    np.testing.assert_allclose(mat(aria.pose_from_matrix(mat(a))), mat(a), atol=1e-12)
+    np.testing.assert_allclose(mat(np_se3.se3_compose(a, b)), mat(a) @ mat(b), atol=1e-12)
+    np.testing.assert_allclose(mat(np_se3.se3_inverse(a)), np.linalg.inv(mat(a)), atol=1e-12)
+    np.testing.assert_allclose(mat(np_se3.pose_from_matrix(mat(a))), mat(a), atol=1e-12)
     R180 = np.diag([1.0, -1.0, -1.0])  # 180 deg about x: the branchy case
-    np.testing.assert_allclose(aria.quat_from_matrix(R180), [0, 1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(np_se3.quat_from_matrix(R180), [0, 1, 0, 0], atol=1e-12)
 
 
 # --- CPF trajectory ---------------------------------------------------------------------------
@@ -169,7 +170,7 @@ def test_cpf_trajectory(slam_dir: Path, T_device_cpf: np.ndarray,
     assert len(cpf) == 349 and 29.5 < cpf.rate_hz < 31.0
     assert cpf.duration_s == pytest.approx(11.36, abs=0.05)
     assert 7.5 < cpf.path_length_m() < 8.2  # CPF swings a little more than the device
-    back = aria.se3_compose(cpf.T_world_cpf, aria.se3_inverse(T_device_cpf)[None])
+    back = np_se3.se3_compose(cpf.T_world_cpf, np_se3.se3_inverse(T_device_cpf)[None])
     np.testing.assert_allclose(back[:, 4:], device_traj.T_world_device[::33, 4:], atol=1e-9)
     dist = np.linalg.norm(cpf.T_world_cpf[:, 4:] - device_traj.T_world_device[::33, 4:], axis=1)
     np.testing.assert_allclose(dist, np.linalg.norm(T_device_cpf[4:]), atol=1e-9)

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from egoallo_ros.geometry import numpy_se3 as np_se3
 from egoallo_ros.io import aria, bags
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.floor import find_points_file, fit_floor
@@ -104,7 +105,7 @@ def test_aria_to_bag_round_trip(aria_bag: tuple[Path, bags.AriaBagReport],
     cpf = _messages(path, bags.CPF_POSE)
     T_dev = np.stack([rc.pose_from_msg(m.pose) for _, m, _ in dev])
     T_cpf = np.stack([rc.pose_from_msg(m.pose) for _, m, _ in cpf])
-    np.testing.assert_allclose(T_cpf, aria.se3_compose(T_dev, T_device_cpf[None]), atol=1e-9)
+    np.testing.assert_allclose(T_cpf, np_se3.se3_compose(T_dev, T_device_cpf[None]), atol=1e-9)
     tf = _messages(path, bags.TF)
     assert all(m.transforms[0].header.frame_id == "world"
                and m.transforms[0].child_frame_id == "aria_device" for _, m, _ in tf)
@@ -160,7 +161,7 @@ def _synthetic_bag(path: Path, rate_hz: float, seconds: float, with_cpf: bool,
         w.write(bags.TF_STATIC, int(stamps[0]), rc.tf_message([rc.transform_stamped(
             int(stamps[0]), "aria_device", "aria_cpf", T_device_cpf)]), latched=True)
         w.write(bags.FLOOR_HEIGHT, int(stamps[0]), rc.float64(-0.1), latched=True)
-        T_cpf = aria.se3_compose(T, T_device_cpf[None])
+        T_cpf = np_se3.se3_compose(T, T_device_cpf[None])
         for s, Td, Tc in zip(stamps.tolist(), T, T_cpf):
             w.write(bags.DEVICE_POSE, s, rc.pose_stamped(s, "world", Td))
             if with_cpf:

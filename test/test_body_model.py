@@ -8,12 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from egoallo_ros.body.joints import (
-    HEAD,
-    JOINT_NAMES,
-    MIRROR_PERMUTATION,
-    SMPLH_PARENT_INDICES,
-)
+from egoallo_ros.body.joints import HEAD, JOINT_NAMES, MIRROR_PERMUTATION, SMPLH_PARENT_INDICES
 from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
 from egoallo_ros.geometry import quat_normalize, se3_apply, se3_inverse
 

@@ -19,7 +19,10 @@ from egoallo_ros.motion.rotations import quat_to_mat
 from egoallo_ros.motion.sequence import joint_speeds, mirror, training_arrays
 from egoallo_ros.motion.shape import sample_betas, scale_trajectory
 from egoallo_ros.motion.skeleton import (
-    forward_kinematics, skeleton_from_model, SMPLH_MIRROR, SMPLH_PARENTS,
+    forward_kinematics,
+    skeleton_from_model,
+    SMPLH_MIRROR,
+    SMPLH_PARENTS,
 )
 
 BANDAI = Path(__file__).resolve().parents[2] / "shared" / "data" / "motion" / "bandai"

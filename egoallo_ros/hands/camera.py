@@ -21,12 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from egoallo_ros.geometry.numpy_se3 import pose_from_matrix, se3_compose, se3_inverse
 from egoallo_ros.io.aria import (
     camera_calibration,
     load_device_calibration,
-    pose_from_matrix,
-    se3_compose,
-    se3_inverse,
     T_device_cpf_from_calibration,
 )
 

@@ -221,8 +221,8 @@ def aria_wrist_observations(samples: WristPalmSamples, target_ns: np.ndarray,
     """
     import torch
 
+    from egoallo_ros.geometry.numpy_se3 import quat_apply, se3_compose
     from egoallo_ros.guidance.observations import AriaWristObservations
-    from egoallo_ros.io.aria import quat_apply, se3_compose
 
     target_ns = np.asarray(target_ns, dtype=np.int64)
     T = np.asarray(T_world_device, dtype=np.float64)

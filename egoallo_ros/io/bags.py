@@ -34,6 +34,7 @@ from rosbags.interfaces import (
 )
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
+from egoallo_ros.geometry import numpy_se3 as np_se3
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.trajectory import CpfTrajectory
 
@@ -473,7 +474,7 @@ def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
     add(t0, FLOOR_HEIGHT, lambda: rc.float64(fit.floor_z), True)
     add(t0, CALIBRATION, lambda: rc.json_string(calib_info), True)
     add(t0, POINTS, lambda: rc.point_cloud2(t0, WORLD_FRAME, shown.positions), True)
-    T_cpf = (aria.se3_compose(traj.T_world_device, T_device_cpf[None])
+    T_cpf = (np_se3.se3_compose(traj.T_world_device, T_device_cpf[None])
              if T_device_cpf is not None else None)
     stream: list[tuple[int, int, str, Callable[[], Any]]] = []
     for i, s in enumerate(traj.timestamps_ns.tolist()):

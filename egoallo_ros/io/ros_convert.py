@@ -23,8 +23,8 @@ import numpy as np
 from rosbags.typesys import get_typestore, Stores
 
 from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
 from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
-from egoallo_ros.io.aria import se3_compose, se3_inverse
 
 #: The one typestore every bag tool uses (Jazzy definitions, incl. tf2_msgs and Marker.texture).
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

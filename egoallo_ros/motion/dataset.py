@@ -35,9 +35,7 @@ from egoallo_ros.motion.amass import amass_sequence, read_amass
 from egoallo_ros.motion.bvh import BvhClip, read_bvh
 from egoallo_ros.motion.retarget import BANDAI_RIG, Retargeter, SourceRig
 from egoallo_ros.motion.sequence import mirror, PosedSequence, training_arrays
-from egoallo_ros.motion.shape import (
-    fit_betas, height_gradient, sample_betas, scale_trajectory,
-)
+from egoallo_ros.motion.shape import fit_betas, height_gradient, sample_betas, scale_trajectory
 from egoallo_ros.motion.skeleton import skeleton_from_model, TargetSkeleton
 
 FORMAT_VERSION = 1
@@ -423,7 +421,7 @@ def torch_dataset(path: str | Path, split: str = "train", length: int = 128, see
     draws whole batches with its own seed (seed, worker id), which avoids per-item collation.
     """
     import torch
-    from torch.utils.data import IterableDataset, get_worker_info
+    from torch.utils.data import get_worker_info, IterableDataset
 
     class _Batches(IterableDataset):
         def __init__(self) -> None:

@@ -32,9 +32,7 @@ import itertools
 import numpy as np
 
 from egoallo_ros.motion.bvh import BvhClip, Y_UP_TO_Z_UP
-from egoallo_ros.motion.rotations import (
-    axis_angle_to_mat, rot_y, slerp_mat, swing,
-)
+from egoallo_ros.motion.rotations import axis_angle_to_mat, rot_y, slerp_mat, swing
 from egoallo_ros.motion.skeleton import forward_kinematics, SMPLH_PARENTS, TargetSkeleton
 
 

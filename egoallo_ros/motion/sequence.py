@@ -15,7 +15,10 @@ import numpy as np
 
 from egoallo_ros.motion.rotations import mat_to_quat, se3_from_rt, se3_relative
 from egoallo_ros.motion.skeleton import (
-    forward_kinematics, head_to_cpf, SMPLH_MIRROR, TargetSkeleton,
+    forward_kinematics,
+    head_to_cpf,
+    SMPLH_MIRROR,
+    TargetSkeleton,
 )
 
 #: Contact-capable joints in the 21-joint indexing (§4.2) and their height thresholds (m).

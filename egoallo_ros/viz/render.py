@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
-from egoallo_ros.io.aria import quat_apply
+from egoallo_ros.geometry.numpy_se3 import quat_apply
 from egoallo_ros.viz.inputs import load_input, RenderInput
 
 #: 52-joint parents (-1 for the pelvis), from the 51-joint table.
