@@ -100,4 +100,10 @@ TINY = DenoiserConfig(
     encoder_layers=1, decoder_layers=1,
 )
 
-NAMED_CONFIGS: dict[str, DenoiserConfig] = {"official": OFFICIAL, "small": SMALL, "tiny": TINY}
+NAMED_CONFIGS: dict[str, DenoiserConfig] = {
+    "official": OFFICIAL,
+    "small": SMALL,
+    #: The paper's sequence-canonicalization ablation at the default size.
+    "small-canonicalized": SMALL.replace(cond_param="canonicalized"),
+    "tiny": TINY,
+}
