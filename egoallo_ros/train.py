@@ -53,18 +53,27 @@ class TrainConfig:
     seed: int = 0
     #: Train the hand outputs on finger-less mocap too (see LossConfig).
     hands_from_static_sequences: bool = True
+    #: The paper's NoShape ablation: the β target is the mean shape (zeros), so the model never
+    #: learns body shape and every estimate has the mean body's height.
+    no_shape: bool = False
 
 
-def arrays_to_batch(arrays: dict[str, np.ndarray],
-                    device: torch.device | str = "cpu") -> TrainingBatch:
-    """A TrainingBatch from stacked training-set windows (`TrainingSet.sample_batch`)."""
+def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
+                    no_shape: bool = False) -> TrainingBatch:
+    """A TrainingBatch from stacked training-set windows (`TrainingSet.sample_batch`).
+
+    `no_shape` replaces every β by the mean shape (zeros), for the NoShape ablation.
+    """
     def get(key: str) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(arrays[key])).to(device)
 
     body_quats = get("body_quats").float()             # (B, T, 21, 4)
     B, T = body_quats.shape[:2]
+    betas = get("betas").float().reshape(B, 1, 16)
+    if no_shape:
+        betas = torch.zeros_like(betas)
     state = DenoiseState(
-        betas=get("betas").float().reshape(B, 1, 16).expand(B, T, 16),
+        betas=betas.expand(B, T, 16),
         body_rotmats=quat_to_matrix(body_quats),
         contacts=get("contacts").float(),
         hand_rotmats=quat_to_matrix(get("hand_quats").float()),
@@ -176,7 +185,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     val_rng = np.random.default_rng(12345)
     val_size = min(config.batch_size, config.val_windows)
     val_batches = [
-        arrays_to_batch(val_set.sample_batch(val_rng, val_size, config.subseq_len), device)
+        arrays_to_batch(val_set.sample_batch(val_rng, val_size, config.subseq_len), device,
+                        config.no_shape)
         for _ in range(max(1, config.val_windows // val_size))
     ]
     schedule = NoiseSchedule.cosine(model_config.max_t)
@@ -206,7 +216,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         while (step < config.max_steps and not stop["requested"]
                and (time.time() - start) / 60 < config.max_minutes):
             batch = arrays_to_batch(
-                train_set.sample_batch(rng, config.batch_size, config.subseq_len), device)
+                train_set.sample_batch(rng, config.batch_size, config.subseq_len), device,
+                config.no_shape)
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):

@@ -28,6 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--no-resume", action="store_true")
+    p.add_argument("--no-shape", action="store_true",
+                   help="NoShape ablation: train with the mean shape (β = 0) as the β target")
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser("export-checkpoint",
@@ -82,7 +84,7 @@ def _train(args: argparse.Namespace) -> int:
     config = TrainConfig(
         batch_size=args.batch_size, learning_rate=args.lr, warmup_steps=args.warmup_steps,
         max_steps=args.steps, max_minutes=args.minutes, checkpoint_every=args.checkpoint_every,
-        val_every=args.val_every, seed=args.seed,
+        val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
     )
     out = train(args.data, args.out, args.config, config, args.device,
                 resume=not args.no_resume)
