@@ -39,6 +39,10 @@
     num_samples: 1
     seed: 0
     guidance: "off"                   # quoted: a bare off is a YAML boolean
+    use_hands: false                  # guide with egoallo/hands/* (needs guidance post|inner)
+    hands_topic: egoallo/hands
+    hand_guidance_mode: hamer_wrist   # or hamer_reproj2 (+ keypoint reprojection)
+    cpf_frame: aria_cpf               # /tf_static frame for the CPF → camera extrinsic
     checkpoint: ""                    # "" = shipped default checkpoint
     body_model: ""                    # "" = shipped default body model
     teleop_head_frame: head

@@ -276,3 +276,37 @@ def test_ransac_quirks_on_synthetic_heights() -> None:
         floor.ransac_floor_z(np.array([0.0, np.nan]))
     with pytest.raises(ValueError, match="too few points"):
         floor.ransac_floor_z(np.array([0.0, 5.0]))
+
+
+def test_static_tf_tree_lookup_between_siblings() -> None:
+    """CPF → camera through their common parent equals the composed extrinsics; bad input fails."""
+    from egoallo_ros.io.tf_tree import StaticTfTree
+
+    rng = np.random.default_rng(3)
+
+    def random_pose() -> np.ndarray:
+        q = rng.normal(size=4)
+        return np.concatenate([q / np.linalg.norm(q), rng.normal(size=3)])
+
+    T_device_cpf, T_device_camera, T_world_device = random_pose(), random_pose(), random_pose()
+    tree = StaticTfTree()
+    tree.add("/aria_device", "aria_cpf", T_device_cpf)
+    tree.add("aria_device", "aria_camera_rgb_optical", T_device_camera)
+    want = np_se3.se3_compose(np_se3.se3_inverse(T_device_camera), T_device_cpf)
+    got = tree.lookup("aria_camera_rgb_optical", "aria_cpf")
+    assert got is not None
+    p = rng.normal(size=3)
+    assert np.allclose(np_se3.se3_compose(got, np.concatenate([[1.0, 0, 0, 0], p]))[4:],
+                       np_se3.se3_compose(want, np.concatenate([[1.0, 0, 0, 0], p]))[4:])
+    # A parent above the device changes nothing; a frame elsewhere is not connected.
+    tree.add("world", "aria_device", T_world_device)
+    assert np.allclose(tree.lookup("aria_camera_rgb_optical", "aria_cpf")[4:], want[4:])
+    assert np.allclose(tree.lookup("aria_cpf", "aria_cpf"), [1, 0, 0, 0, 0, 0, 0])
+    assert tree.lookup("aria_cpf", "map") is None
+    with pytest.raises(ValueError, match="NaN"):
+        tree.add("a", "b", np.full(7, np.nan))
+    with pytest.raises(ValueError, match="bad transform"):
+        tree.add("a", "a", T_device_cpf)
+    tree.add("aria_cpf", "world", T_world_device)  # closes a cycle
+    with pytest.raises(ValueError, match="cycle"):
+        tree.lookup("aria_cpf", "map")

@@ -26,7 +26,7 @@ tf2_msgs_msg = pytest.importorskip(
     "tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
-from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
+from geometry_msgs.msg import PoseArray, PoseStamped, TransformStamped  # noqa: E402
 import numpy as np  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
@@ -37,7 +37,9 @@ from std_msgs.msg import Float64, String  # noqa: E402
 import torch  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
-from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES  # noqa: E402
+from egoallo_ros.body.joints import JOINT_NAMES, LEFT_WRIST, SMPLH_PARENT_INDICES  # noqa: E402
+from egoallo_ros.body.model import BodyModel  # noqa: E402
+from egoallo_ros.geometry import numpy_se3  # noqa: E402
 from egoallo_ros.geometry import (  # noqa: E402
     pose_to_wxyz_xyz,
     quat_to_matrix,
@@ -53,8 +55,10 @@ from egoallo_ros.nodes.common import (  # noqa: E402
     ns_to_stamp,
     ParameterValueError,
     stamp_to_ns,
+    TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
+from egoallo_ros.nodes.hand_msgs import hand_to_pose_array  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
 from egoallo_ros.nodes.pose_node import PoseNode, Resampler  # noqa: E402
 
@@ -417,6 +421,80 @@ def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> N
     assert any(d.get("resets") == "1" for d in diag_values(diags, "pose input"))
 
 
+def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_npz: Path) -> None:
+    """Hand PoseArrays + /tf_static extrinsics → the estimator's wrist goes to the observation.
+
+    The observation is the rest pose's left wrist (reachable by construction) seen from the RGB
+    camera, whose extrinsic comes from /tf_static as `aria-to-bag` writes it (the real demo
+    recording's values). A malformed message and one from an unknown camera are counted drops.
+    """
+    pose, est = make_pipeline(graph, body_npz, guidance="post", use_hands=True)
+    wrists = graph.collect(PoseStamped, "teleop/left_wrist_pose")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+    T_device_camera = np.array([0.9433, 0.3278, 0.0384, 0.0337, -0.0046, -0.0117, -0.0049])
+    T_device_camera[:4] /= np.linalg.norm(T_device_camera[:4])
+    tf_pub = graph.probe.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
+    edges = []
+    for child, T in (("aria_cpf", T_device_cpf), ("aria_camera_rgb_optical", T_device_camera)):
+        t = TransformStamped(child_frame_id=child)
+        t.header.frame_id = "aria_device"
+        tr, r = t.transform.translation, t.transform.rotation
+        tr.x, tr.y, tr.z = (float(v) for v in T[4:])
+        r.w, r.x, r.y, r.z = (float(v) for v in T[:4])
+        edges.append(t)
+    tf_pub.publish(TFMessage(transforms=edges))
+
+    # The rest pose (mean shape, identity rotations): its left wrist in the CPF frame.
+    rest = BodyModel.load(body_npz).with_shape(torch.zeros(16)).with_pose(
+        torch.tensor([1.0, 0, 0, 0, 0, 0, 0]), torch.tensor([1.0, 0, 0, 0]).repeat(51, 1))
+    T_world_wrist = rest.Ts_world_joint[LEFT_WRIST].numpy()
+    T_cpf_wrist = numpy_se3.se3_compose(numpy_se3.se3_inverse(rest.T_world_cpf().numpy()),
+                                        T_world_wrist)
+    T_camera_wrist = numpy_se3.se3_compose(numpy_se3.se3_compose(
+        numpy_se3.se3_inverse(T_device_camera), T_device_cpf), T_cpf_wrist)
+    hand_pub = graph.probe.create_publisher(PoseArray, "egoallo/hands/left", BURST_QOS)
+    wait_for(lambda: hand_pub.get_subscription_count() and tf_pub.get_subscription_count(),
+             10, "estimator hand subscriptions")
+    n_cpf = 60
+    keypoints = np.tile(T_camera_wrist[4:], (21, 1))
+    for k in range(n_cpf):
+        msg = hand_to_pose_array(None, keypoints, T_camera_wrist[:4], np.tile(
+            [1.0, 0, 0, 0], (15, 1)))
+        msg.header.stamp = ns_to_stamp(BASE_NS + round(k * PERIOD_NS))
+        msg.header.frame_id = "aria_camera_rgb_optical"
+        hand_pub.publish(msg)
+        time.sleep(0.002)
+    bad = hand_to_pose_array(None, keypoints[:20], T_camera_wrist[:4], None)
+    bad.header.frame_id = "aria_camera_rgb_optical"
+    unknown = hand_to_pose_array(None, keypoints, T_camera_wrist[:4], None)
+    unknown.header.frame_id = "some_other_camera"
+    hand_pub.publish(bad)
+    hand_pub.publish(unknown)
+    wait_for(lambda: est.counts["hands_received"] == n_cpf + 2, 10, "the hand observations")
+
+    pub = input_publisher(graph)
+    play(pub, [BASE_NS + i * 1_000_000 for i in range(2000)])  # 60 CPF poses
+    expected = (n_cpf - 1) // 16 * 16
+    wait_for(lambda: len(wrists) >= expected, 60, f"{expected} wrist poses")
+    c = est.counts
+    assert c["hands_dropped_invalid"] == 1 and c["hands_dropped_no_extrinsic"] == 1, c
+    assert c["hands_used"] == n_cpf, c
+    wait_for(lambda: any(int(d.get("window_hand_frames", 0)) > 0
+                         for d in diag_values(diags, "estimator")), 5, "window_hand_frames")
+
+    errors = []
+    for m in wrists:
+        s = stamp_to_ns(m.header.stamp)
+        T_world_cpf = numpy_se3.se3_compose(T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)
+        target = numpy_se3.se3_compose(T_world_cpf, T_cpf_wrist)[4:]
+        p = m.pose.position
+        errors.append(float(np.linalg.norm(np.array([p.x, p.y, p.z]) - target)))
+    # Measured: 0.15 m with the observations, 0.37 m when they go to an unknown camera (the
+    # random denoiser's priors and the post phase's 20 iterations leave part of the way).
+    assert np.mean(errors) < 0.25, errors
+
+
 # -- parameters -------------------------------------------------------------------------------
 @pytest.mark.parametrize("cls, params, match", [
     (PoseNode, {"input_type": "pose"}, r"'input_type' must be one of \['pose_stamped'"),
@@ -429,6 +507,9 @@ def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> N
     (EstimatorNode, {"body_id": "we-arer"}, r"'body_id'.*letters, digits and underscores"),
     (EstimatorNode, {"hop": 200}, r"'hop' = 200 must not exceed window"),
     (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
+    (EstimatorNode, {"use_hands": True}, r"'use_hands'.*needs guidance post or inner"),
+    (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
+     r"'hand_guidance_mode'.*hamer_wrist or hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
 ])
 def test_bad_parameters_rejected(ros_context: Any, cls: type, params: dict, match: str) -> None:
@@ -462,7 +543,8 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
         assert rgb.shape == (48, 64, 3) and K[0, 0] == 50.0
         time.sleep(0.04)
         kp = np.array([[0.1 + 0.01 * k, 0.05, 0.4] for k in range(21)])
-        return [HandObservation("left", kp, np.array([0.0, 1.0, 0.0, 0.0]), 0.9),
+        return [HandObservation("left", kp, np.array([0.0, 1.0, 0.0, 0.0]), 0.9,
+                                hand_quats=np.tile([0.0, 0.0, 1.0, 0.0], (15, 1))),
                 HandObservation("right", kp, np.array([1.0, 0.0, 0.0, 0.0]), 0.1)]
 
     node = graph.add(ImageNode(context=graph.context, detector=detector))
@@ -500,6 +582,9 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
     o = arr.poses[0].orientation
     assert (o.x, o.y, o.z, o.w) == (1.0, 0.0, 0.0, 0.0)  # wxyz (0, 1, 0, 0) → xyzw
     assert abs(arr.poses[20].position.x - 0.3) < 1e-9
+    # Poses 1..15 carry the fitted hand joint rotations (wxyz (0, 0, 1, 0)), the tips identity.
+    assert all((p.orientation.y, p.orientation.w) == (1.0, 0.0) for p in arr.poses[1:16])
+    assert all(p.orientation.w == 1.0 for p in arr.poses[16:])
     kinds = {m.type for m in hand_markers[-1].markers}
     assert kinds == {Marker.SPHERE_LIST, Marker.LINE_LIST}
 

@@ -102,3 +102,59 @@ def test_streaming_post_guidance_reduces_skating(body_model: BodyModel,
     assert foot_skate(joints["post"]) <= foot_skate(joints["off"]) + 1e-6
     with pytest.raises(ValueError, match="guidance"):
         StreamConfig(guidance="sometimes")
+
+
+def test_streaming_hand_observations_pull_the_wrist(body_model: BodyModel,
+                                                    denoiser: EgoDenoiser) -> None:
+    """Image-frame wrist observations (every third frame) move the stream's wrist onto them."""
+    from egoallo_ros.body.joints import LEFT_WRIST
+    from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+    from egoallo_ros.hands.observations import TimedHand
+
+    traj = _walk(49)
+    # The real Aria extrinsics (device ← CPF, device ← RGB camera) of the demo recording.
+    T_device_cpf = np.array([0.6634, 0.2097, -0.2447, 0.6753, 0.0050, -0.0491, -0.0492])
+    T_device_camera = np.array([0.9433, 0.3278, 0.0384, 0.0337, -0.0046, -0.0117, -0.0049])
+    T_device_cpf[:4] /= np.linalg.norm(T_device_cpf[:4])
+    T_device_camera[:4] /= np.linalg.norm(T_device_camera[:4])
+    T_camera_cpf = se3_compose(se3_inverse(T_device_camera), T_device_cpf)
+
+    def run(hands: list[TimedHand]) -> tuple[list, StreamingEstimator]:
+        stream = StreamingEstimator(denoiser, body_model, StreamConfig(
+            window=48, hop=47, steps=2, guidance="post", hand_mode="hamer_wrist"))
+        stream.set_floor_z(traj.floor_z)
+        stream.set_T_camera_cpf(T_camera_cpf)
+        for h in hands:
+            stream.push_hand(h)
+        for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
+            stream.push(int(stamp), pose)
+        return stream.run_window(), stream
+
+    before, _ = run([])
+    observed = list(range(0, 48, 3))
+    targets, hands = {}, []
+    for k in observed:
+        T_world_wrist = before[k].Ts_world_joint[LEFT_WRIST].copy()
+        T_world_wrist[6] += 0.25  # the hand raised by 25 cm
+        targets[k] = T_world_wrist[4:]
+        T_camera_wrist = se3_compose(T_camera_cpf, se3_compose(
+            se3_inverse(before[k].T_world_cpf), T_world_wrist))
+        hands.append(TimedHand(int(traj.timestamps_ns[k + 1]), "left", T_camera_wrist,
+                               before[k].local_quats[21:36], np.zeros((21, 3)), 1.0))
+    after, stream = run(hands)
+    assert stream.last_hand_frames == len(observed)
+
+    def error(frames: list) -> float:
+        return float(np.mean([np.linalg.norm(frames[k].Ts_world_joint[LEFT_WRIST, 4:]
+                                             - targets[k]) for k in observed]))
+
+    # The priors (rotation, smoothness) pull back, so the 25 cm are not all made up.
+    assert error(before) > 0.2
+    assert error(after) < 0.4 * error(before)
+    head = np.stack([f.T_world_cpf[4:] for f in after])
+    np.testing.assert_allclose(head, traj.T_world_cpf[1:, 4:], atol=1e-5)
+    with pytest.raises(ValueError, match="hand_quats"):
+        stream.push_hand(TimedHand(0, "left", T_camera_cpf, np.zeros((14, 4)),
+                                   np.zeros((21, 3)), 1.0))
+    with pytest.raises(ValueError, match="hand_mode"):
+        StreamConfig(hand_mode="no_hands")

@@ -13,6 +13,12 @@ every joint), root/head/teleop poses, markers, foot contacts; β and height are 
 messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes into bags),
 published as their CDR bytes, so a live run and a processed bag carry the same messages.
 
+With `use_hands`, the image node's hand observations (`egoallo/hands/{left,right}`, see
+`hand_msgs`) join each window's guidance (`hand_guidance_mode`); the CPF → camera extrinsic
+comes from `/tf_static` (`cpf_frame` and the observations' frame must be connected there, as
+`aria-to-bag` writes them: both children of `aria_device`). Observations are queued like poses,
+so a window uses every one that arrived before it ran.
+
 A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
 its grid after a gap) first flushes the frames no window has covered yet (one last window), then
 resets the estimator and clears the markers (DELETEALL).
@@ -26,7 +32,7 @@ import time
 from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -39,6 +45,7 @@ from visualization_msgs.msg import MarkerArray
 from egoallo_ros.body.joints import FOOT_JOINTS
 from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
+from egoallo_ros.io.tf_tree import StaticTfTree
 from egoallo_ros.nodes import urdf
 from egoallo_ros.nodes.common import (
     BURST_QOS,
@@ -55,7 +62,9 @@ from egoallo_ros.nodes.common import (
     spin_alone,
     stamp_to_ns,
     TF_QOS,
+    TF_STATIC_QOS,
 )
+from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
 
 try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
     from tf2_msgs.msg import TFMessage
@@ -81,7 +90,8 @@ def default_estimator_factory(settings: Any) -> Any:
     config = StreamConfig(window=settings.window, hop=settings.hop, steps=settings.steps,
                           num_samples=settings.num_samples, seed=settings.seed,
                           guidance=settings.guidance, warm_start=settings.warm_start,
-                          warm_steps=settings.warm_steps, t_restart=settings.t_restart)
+                          warm_steps=settings.warm_steps, t_restart=settings.t_restart,
+                          hand_mode=settings.hand_guidance_mode)
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
     denoiser = None
@@ -138,6 +148,12 @@ class EstimatorNode(Node):
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
                        "dropped_queue_full": 0, "dropped_invalid": 0}
+        if self.use_hands:
+            self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
+                            "hands_dropped_no_extrinsic": 0}
+        self._tf_static = StaticTfTree()
+        self._camera_frame: str | None = None
+        self._hand_frames = 0
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
         self._window_s = deque(maxlen=50)
         self._latency_s = 0.0
@@ -174,6 +190,14 @@ class EstimatorNode(Node):
                                  CPF_STREAM_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
                                  callback_group=self._io_group)
+        if self.use_hands:
+            for side in ("left", "right"):
+                self.create_subscription(
+                    PoseArray, f"{self.hands_topic}/{side}",
+                    lambda msg, side=side: self._on_hand(msg, side), BURST_QOS,
+                    callback_group=self._io_group)
+            self.create_subscription(TFMessage, "/tf_static", self._on_tf_static,
+                                     TF_STATIC_QOS, callback_group=self._io_group)
         self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
@@ -224,6 +248,19 @@ class EstimatorNode(Node):
         self.guidance: str = declare(
             self, "guidance", "off",
             "Body-only LM guidance: off, post (each window's result) or inner (every step).")
+        self.use_hands: bool = declare(
+            self, "use_hands", False,
+            "Guide with the image node's hand observations (needs guidance post or inner, "
+            "and /tf_static connecting cpf_frame to the observations' camera frame).")
+        self.hands_topic: str = declare(
+            self, "hands_topic", "egoallo/hands",
+            "Prefix of the hand observation topics (<prefix>/left, <prefix>/right).")
+        self.hand_guidance_mode: str = declare(
+            self, "hand_guidance_mode", "hamer_wrist",
+            "Guidance of windows with hands: hamer_wrist (hand pose + wrist) or "
+            "hamer_reproj2 (+ keypoint reprojection).")
+        self.cpf_frame: str = check_frame_id(self, "cpf_frame", declare(
+            self, "cpf_frame", "aria_cpf", "CPF frame in /tf_static (for the camera extrinsic)."))
         self.checkpoint: str = declare(
             self, "checkpoint", "",
             "Denoiser checkpoint folder; empty = shipped default; random:<tiny|small|official> "
@@ -258,6 +295,14 @@ class EstimatorNode(Node):
             reject(self, "cpf_pose_topic", "", "must not be empty")
         if self.guidance not in ("off", "post", "inner"):
             reject(self, "guidance", self.guidance, "must be off, post or inner")
+        if self.use_hands and self.guidance == "off":
+            reject(self, "use_hands", True, "needs guidance post or inner")
+        if self.use_hands and TFMessage is None:
+            reject(self, "use_hands", True, "needs tf2_msgs for /tf_static (run "
+                   "tools/gen_tf2_msgs.py)")
+        if self.hand_guidance_mode not in ("hamer_wrist", "hamer_reproj2"):
+            reject(self, "hand_guidance_mode", self.hand_guidance_mode,
+                   "must be hamer_wrist or hamer_reproj2")
         if self.backend not in ("eager", "onnx"):
             reject(self, "backend", self.backend, "must be eager or onnx")
         if self.checkpoint.startswith("random:"):
@@ -291,6 +336,26 @@ class EstimatorNode(Node):
                 self.counts["dropped_queue_full"] += 1
             self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
 
+    def _on_hand(self, msg: PoseArray, side: str) -> None:
+        with self._lock:
+            self.counts["hands_received"] += 1
+            try:
+                item = pose_array_to_hand(msg, side)
+            except ValueError as exc:
+                self.counts["hands_dropped_invalid"] += 1
+                self.get_logger().warn(f"dropping {side} hand: {exc}", throttle_duration_sec=5.0)
+                return
+            self._queue.append(("hand", item))
+
+    def _on_tf_static(self, msg: Any) -> None:
+        edges = []
+        for t in msg.transforms:
+            tr, r = t.transform.translation, t.transform.rotation
+            edges.append((t.header.frame_id, t.child_frame_id,
+                          pose_to_wxyz_xyz((tr.x, tr.y, tr.z), (r.x, r.y, r.z, r.w))))
+        with self._lock:
+            self._queue.append(("tf_static", edges))
+
     def _on_floor(self, msg: Float64) -> None:
         if np.isfinite(msg.data):
             with self._lock:
@@ -308,6 +373,12 @@ class EstimatorNode(Node):
                 self._floor_z = item
                 self.estimator.set_floor_z(item)
                 continue
+            if kind == "tf_static":
+                self._add_tf_static(item)
+                continue
+            if kind == "hand":
+                self._add_hand(*item)
+                continue
             stamp, T, recv = item
             if self._last_stamp is not None:
                 step = stamp - self._last_stamp
@@ -324,8 +395,36 @@ class EstimatorNode(Node):
                 t0 = time.monotonic()
                 frames = self.estimator.run_window()
                 self._window_s.append(time.monotonic() - t0)
+                self._hand_frames = getattr(self.estimator, "last_hand_frames", 0)
                 if frames:
                     self._publish_frames(frames)
+
+    def _add_tf_static(self, edges: list[tuple[str, str, np.ndarray]]) -> None:
+        for parent, child, T in edges:
+            try:
+                self._tf_static.add(parent, child, T)
+            except ValueError as exc:
+                self.get_logger().warn(f"ignoring a /tf_static transform: {exc}")
+        self._camera_frame = None  # look the extrinsic up again
+
+    def _add_hand(self, frame: str, hand: Any) -> None:
+        if frame != self._camera_frame:
+            T_camera_cpf = self._tf_static.lookup(frame, self.cpf_frame)
+            if T_camera_cpf is None:
+                self.counts["hands_dropped_no_extrinsic"] += 1
+                self.get_logger().warn(
+                    f"no /tf_static path from {self.cpf_frame} to {frame}: hand dropped",
+                    throttle_duration_sec=5.0)
+                return
+            self.estimator.set_T_camera_cpf(T_camera_cpf)
+            self._camera_frame = frame
+        try:
+            self.estimator.push_hand(hand)
+        except ValueError as exc:
+            self.counts["hands_dropped_invalid"] += 1
+            self.get_logger().warn(f"dropping hand: {exc}", throttle_duration_sec=5.0)
+            return
+        self.counts["hands_used"] += 1
 
     def _flush(self) -> None:
         """Emit the buffered frames no window has covered yet (before a reset loses them)."""
@@ -390,6 +489,7 @@ class EstimatorNode(Node):
              ("latency_s", self._latency_s), ("stamp_latency_s", self._stamp_latency_s),
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
              ("window_time_s_max", float(np.max(win)) if win else 0.0),
+             ("window_hand_frames", self._hand_frames),
              ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
         self.diag_pub.publish(diagnostic_array(self, status))
 

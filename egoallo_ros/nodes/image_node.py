@@ -12,9 +12,10 @@ if that is missing (the hands extra, `pip install egoallo_ros[hands]`, is not in
 node still runs, says so once, counts frames as `skipped_no_detector` and publishes nothing.
 
 Outputs, in the image's (optical) frame, stamped with the image stamp:
-`egoallo/hands/left` and `egoallo/hands/right` (geometry_msgs/PoseArray: 21 keypoints in MANO
-order — wrist, thumb 1–4, index 1–4, middle 1–4, ring 1–4, pinky 1–4 — pose 0 carries the
-wrist orientation, the others identity) and `egoallo/hands/markers` (MarkerArray).
+`egoallo/hands/left` and `egoallo/hands/right` (geometry_msgs/PoseArray: the 21 keypoints in MANO
+order, the wrist orientation and the fitted hand joint rotations; the layout is in
+`egoallo_ros.nodes.hand_msgs`, which the estimator reads them with) and `egoallo/hands/markers`
+(MarkerArray).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any, Callable, Sequence
 
 import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Point, Pose, PoseArray
+from geometry_msgs.msg import Point, PoseArray
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -35,7 +36,6 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from egoallo_ros.geometry import wxyz_to_xyzw
 from egoallo_ros.hands.detector import HandObservation, make_detector
 from egoallo_ros.hands.fitting import MANO_BONES
 from egoallo_ros.nodes.common import (
@@ -46,6 +46,7 @@ from egoallo_ros.nodes.common import (
     diagnostic_status,
     spin_alone,
 )
+from egoallo_ros.nodes.hand_msgs import hand_to_pose_array
 
 SIDES = ("left", "right")
 _CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True),
@@ -183,23 +184,12 @@ class ImageNode(Node):
             if h.side not in SIDES or np.shape(h.keypoints) != (21, 3):
                 continue
             self.counts[h.side] += 1
-            arr = PoseArray(poses=[self._pose(p) for p in np.asarray(h.keypoints, float)])
-            arr.header = msg.header
-            x, y, z, w = (float(v) for v in wxyz_to_xyzw(np.asarray(h.wrist_quat, float)))
-            arr.poses[0].orientation.x, arr.poses[0].orientation.y = x, y
-            arr.poses[0].orientation.z, arr.poses[0].orientation.w = z, w
-            self.hand_pubs[h.side].publish(arr)
+            self.hand_pubs[h.side].publish(hand_to_pose_array(
+                msg.header, h.keypoints, h.wrist_quat, h.hand_quats))
             markers += self._markers(msg.header, h)
         if markers:
             self.marker_pub.publish(MarkerArray(markers=markers))
         self._proc_s = time.monotonic() - t0
-
-    @staticmethod
-    def _pose(p: np.ndarray) -> Pose:
-        pose = Pose()
-        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
-        pose.orientation.w = 1.0
-        return pose
 
     @staticmethod
     def _markers(header: Any, h: HandObservation) -> list[Marker]:

@@ -3,6 +3,13 @@
 Every `hop` new frames the last `window` frames are sampled again. The frames already emitted in
 that window are pinned (inpainting in the sampler), so new frames continue the published ones
 without a jump; only frames not yet emitted are returned. Nothing here knows about ROS.
+
+Hand observations (`push_hand`, camera frame, with `set_T_camera_cpf`) join the guidance of
+every window they fall in, matched to its frames as offline does (§8.2,
+`hands.observations.correspond`).
+They usually arrive later than the poses (detection is slower than the head stream), so the
+newest frames of a window often have none: the frames a window emits are guided by whatever
+had arrived when it ran.
 """
 
 from __future__ import annotations
@@ -16,10 +23,19 @@ import torch
 from egoallo_ros.body.model import BodyModel
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
+from egoallo_ros.guidance.observations import HandObservations
 from egoallo_ros.guidance.optimizer import make_guidance
+from egoallo_ros.guidance.params import MODE_ALIASES
+from egoallo_ros.hands.observations import correspond, TimedHand, to_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
+
+
+#: Guidance modes that consume image hand observations.
+HAND_MODES = ("hamer_wrist", "hamer_reproj2")
+#: Detections further than this from every frame of a window are ignored.
+_HAND_MAX_DT_NS = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -40,6 +56,9 @@ class StreamConfig:
     warm_start: bool = True
     warm_steps: int = 4
     t_restart: int = 400
+    #: Guidance mode of windows with hand observations (`push_hand`): "hamer_wrist" (hand
+    #: pose + wrist) or "hamer_reproj2" (+ keypoint reprojection). Others use "no_hands".
+    hand_mode: str = "hamer_wrist"
 
     def __post_init__(self) -> None:
         """Reject settings that cannot stream."""
@@ -51,6 +70,8 @@ class StreamConfig:
             raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
         if self.guidance not in ("off", "post", "inner"):
             raise ValueError(f"guidance must be off, post or inner, got {self.guidance!r}")
+        if MODE_ALIASES.get(self.hand_mode, self.hand_mode) not in HAND_MODES:
+            raise ValueError(f"hand_mode must be one of {HAND_MODES}, got {self.hand_mode!r}")
 
     @property
     def fast(self) -> FastSamplerConfig:
@@ -100,6 +121,10 @@ class StreamingEstimator:
         self._emitted: dict[int, np.ndarray] = {}  # stamp → packed x₀ (S, D) of emitted frames
         self._new_frames = 0
         self._window_index = 0
+        self._hands: deque[TimedHand] = deque(maxlen=4 * (config.window + 1))
+        self._T_camera_cpf: np.ndarray | None = None
+        #: Frames of the last window that had a hand observation (either side).
+        self.last_hand_frames = 0
 
     @property
     def body_model(self) -> BodyModel:
@@ -118,11 +143,49 @@ class StreamingEstimator:
         self._floor_z = float(z)
 
     def reset(self) -> None:
-        """Forget the buffer and what was emitted (e.g. after a tracking gap)."""
+        """Forget the buffer and what was emitted (e.g. after a tracking gap).
+
+        Hand observations stay: they are matched by stamp, and those that arrived ahead of
+        the poses after the gap are still needed.
+        """
         self._stamps.clear()
         self._poses.clear()
         self._emitted.clear()
         self._new_frames = 0
+
+    def set_T_camera_cpf(self, T_camera_cpf: np.ndarray) -> None:
+        """The CPF → camera extrinsic (7,) wxyz_xyz the hand observations need."""
+        T = np.asarray(T_camera_cpf, dtype=np.float64).reshape(7)
+        if not np.all(np.isfinite(T)):
+            raise ValueError("T_camera_cpf has NaN or Inf")
+        self._T_camera_cpf = T
+
+    def push_hand(self, hand: TimedHand) -> None:
+        """Add one side's detection (camera frame); used by the windows that cover its stamp."""
+        if hand.side not in ("left", "right"):
+            raise ValueError(f"hand side must be left or right, got {hand.side!r}")
+        for name, shape in (("T_camera_wrist", (7,)), ("hand_quats", (15, 4)),
+                            ("keypoints", (21, 3))):
+            value = np.asarray(getattr(hand, name))
+            if value.shape != shape or not np.all(np.isfinite(value)):
+                raise ValueError(f"hand {name} must be finite {shape}, got {value.shape}")
+        self._hands.append(hand)
+
+    def _hand_observations(self, stamps: list[int]) -> HandObservations | None:
+        """The window's hand observations (T frames), or None when no frame has one."""
+        self.last_hand_frames = 0
+        if self._T_camera_cpf is None or not self._hands:
+            return None
+        lo, hi = stamps[0] - _HAND_MAX_DT_NS, stamps[-1] + _HAND_MAX_DT_NS
+        hands = sorted((h for h in self._hands if lo <= h.stamp_ns <= hi),
+                       key=lambda h: h.stamp_ns)
+        if not hands:
+            return None
+        frames = correspond(np.asarray(stamps, dtype=np.int64), hands, check_rate=False)
+        self.last_hand_frames = sum(a is not None or b is not None for a, b in frames)
+        if not self.last_hand_frames:
+            return None
+        return to_guidance(frames, self._T_camera_cpf)  # type: ignore[return-value]
 
     def push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
         """Append one 30 Hz CPF pose (7,) wxyz_xyz; stamps must increase."""
@@ -163,7 +226,9 @@ class StreamingEstimator:
         if self.config.guidance != "off":
             window = CpfTrajectory(np.array(self._stamps, dtype=np.int64),
                                    np.stack(self._poses), self._floor_z)
-            guidance = make_guidance(self._body_model, window, mode="no_hands")
+            hands = self._hand_observations(stamps)
+            guidance = make_guidance(self._body_model, window, hands=hands,
+                                     mode="no_hands" if hands is None else self.config.hand_mode)
         state = sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
                             self._generator, guidance=guidance,
                             guidance_inner=self.config.guidance == "inner",

@@ -1,0 +1,52 @@
+"""A tree of static transforms (what `/tf_static` carries), queried between any two frames.
+
+Why not tf2_ros: it does not come as a PyPI wheel here, and the nodes only need static
+lookups (the CPF → camera extrinsic of the Aria glasses: `aria_device` → `aria_cpf` and
+`aria_device` → `aria_camera_rgb_optical` are siblings). Poses are wxyz_xyz (7,) numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+
+
+class StaticTfTree:
+    """Parent → child transforms; `lookup(target, source)` gives T_target_source."""
+
+    def __init__(self) -> None:
+        self._parent: dict[str, tuple[str, np.ndarray]] = {}  # child → (parent, T_parent_child)
+
+    def __len__(self) -> int:
+        return len(self._parent)
+
+    def add(self, parent: str, child: str, T_parent_child: np.ndarray) -> None:
+        """Set (or replace) one edge; frame names are taken without a leading '/'."""
+        parent, child = parent.lstrip("/"), child.lstrip("/")
+        T = np.asarray(T_parent_child, dtype=np.float64).reshape(7)
+        if not parent or not child or parent == child:
+            raise ValueError(f"bad transform {parent!r} -> {child!r}")
+        if not np.all(np.isfinite(T)):
+            raise ValueError(f"transform {parent!r} -> {child!r} has NaN or Inf")
+        self._parent[child] = (parent, T)
+
+    def _to_root(self, frame: str) -> tuple[str, np.ndarray]:
+        """(root, T_root_frame), walking up at most len(self) edges (a cycle stops the walk)."""
+        T = np.array([1.0, 0, 0, 0, 0, 0, 0])
+        for _ in range(len(self._parent) + 1):
+            if frame not in self._parent:
+                return frame, T
+            parent, T_parent_frame = self._parent[frame]
+            T = se3_compose(T_parent_frame, T)
+            frame = parent
+        raise ValueError(f"/tf_static has a cycle through {frame!r}")
+
+    def lookup(self, target: str, source: str) -> np.ndarray | None:
+        """T_target_source (7,): maps source-frame points into target; None if not connected."""
+        target, source = target.lstrip("/"), source.lstrip("/")
+        root_t, T_root_target = self._to_root(target)
+        root_s, T_root_source = self._to_root(source)
+        if root_t != root_s:
+            return None
+        return se3_compose(se3_inverse(T_root_target), T_root_source)
