@@ -24,7 +24,7 @@ from egoallo_ros.geometry import (
     so3_exp,
     so3_log,
 )
-from egoallo_ros.guidance.banded import BlockBanded
+from egoallo_ros.guidance.banded import BlockBanded, PENTADIAGONAL_MIN_BLOCK
 from egoallo_ros.guidance.dense import autograd_system, solve_lm_dense
 from egoallo_ros.guidance.lie import q2m, qmul, se3_jl_inv, so3_jl_inv, so3_jr_inv
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
@@ -108,18 +108,31 @@ def test_lie_jacobians_match_autograd() -> None:
     torch.testing.assert_close(q2m(a), quat_to_matrix(a))
 
 
-@pytest.mark.parametrize("T,n,bandwidth,group", [
-    (9, 5, 2, None), (10, 3, 1, None), (7, 4, 2, 3), (1, 3, 2, None), (2, 6, 2, None),
-    (13, 3, 1, 4)])
-def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int | None) -> None:
+@pytest.mark.parametrize("T,n,bandwidth,group,band2_vars", [
+    (9, 5, 2, None, None), (10, 3, 1, None, None), (7, 4, 2, 3, None), (1, 3, 2, None, None),
+    (2, 6, 2, None, None), (13, 3, 1, 4, None),
+    (5, PENTADIAGONAL_MIN_BLOCK, 2, None, None),  # block-pentadiagonal: band 2 on every var
+    (6, PENTADIAGONAL_MIN_BLOCK, 2, None, [1, 4, 5, 90]),  # … on some (the velocity term's)
+    (4, PENTADIAGONAL_MIN_BLOCK, 2, None, []),  # … on none: block-tridiagonal, stored as band 2
+])
+def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int | None,
+                                    band2_vars: list[int] | None) -> None:
     torch.manual_seed(T * n)
     B = 2
     N = T * n
-    # A random SPD matrix with the band structure: Σ over windows of (w frames) of JᵀJ.
+    # A random SPD matrix with the band structure: Σ over windows of (w frames) of JᵀJ; the
+    # three-frame windows only act on `band2_vars` of their first and last frame.
     H = torch.zeros(B, N, N, dtype=torch.float64)
     for t in range(T):
         w = min(bandwidth + 1, T - t)
         Jw = torch.randn(B, n + 2, w * n, dtype=torch.float64)
+        if band2_vars is not None:
+            Jw[:, :, 2 * n:] = 0
+            if w == 3:
+                Jw2 = torch.zeros(B, n + 2, w * n, dtype=torch.float64)
+                for v in band2_vars:
+                    Jw2[:, :, [v, 2 * n + v]] = torch.randn(B, n + 2, 2, dtype=torch.float64)
+                Jw = torch.cat((Jw, Jw2), dim=1)
         H[:, t * n:(t + w) * n, t * n:(t + w) * n] += Jw.mT @ Jw
     H4 = H.reshape(B, T, n, T, n)
     t = torch.arange(T)

@@ -4,7 +4,9 @@ Every guidance residual touches at most three consecutive frames, so JᵀJ has n
 only at (t, t), (t±1, t) and (t±2, t). Grouping K ≥ bandwidth consecutive frames into one
 "super-frame" turns that into a block-tridiagonal matrix, which a sequential block Cholesky
 factors in O(T) time and memory (vs O(T³) / O(T²) dense). Larger groups mean fewer, larger
-batched kernels, which pays off for tiny blocks (3×3 hand-joint chains).
+batched kernels, which pays off for tiny blocks (3×3 hand-joint chains). Large blocks instead
+use a block-pentadiagonal Cholesky frame by frame, which exploits that the second band only
+touches some variables.
 """
 
 from __future__ import annotations
@@ -13,6 +15,12 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+
+#: From this block size on, bandwidth-2 systems are factored frame by frame (block-pentadiagonal)
+#: rather than as two-frame super-frames. Measured at T = 128, 1 thread: n = 153 (hands with
+#: reprojection) 99 vs 200 ms; n = 63 (hands + wrist) 44 vs 24 ms (more, smaller kernels lose).
+PENTADIAGONAL_MIN_BLOCK = 96
 
 
 @dataclass
@@ -64,15 +72,20 @@ class BlockBanded:
               group: int | None = None) -> Tensor:
         """x (B, T, n) with (H + damping·I) x = rhs (B, T, n); damping is (B,) or scalar.
 
-        Group K = bandwidth frames per super-frame (a block-tridiagonal matrix) and factor it:
-        tiny blocks (≤ 16, the 3×3 joint chains) by block cyclic reduction, larger ones by the
-        sequential block Cholesky; an explicit `group` forces the sequential path with K frames.
-        A block that is not positive definite yields NaNs (the LM then rejects the step) rather
-        than raising.
+        Group K = bandwidth frames per super-frame (a block-tridiagonal matrix): tiny blocks
+        (≤ 16, the 3×3 joint chains) are solved by block cyclic reduction, others by the
+        sequential block Cholesky. Blocks of `PENTADIAGONAL_MIN_BLOCK` or more with bandwidth 2
+        use the block-pentadiagonal Cholesky instead, which also skips the zero rows/columns of
+        the second band (only body joints carry the velocity term). An explicit `group`
+        forces the sequential block-tridiagonal path with K frames per super-frame. A block
+        that is not positive definite yields NaNs (the LM then rejects the step) rather than
+        raising.
         """
         B, T, n, _ = self.diag.shape
         bw = self.bandwidth
         reduce = group is None and n * max(bw, 1) <= 16
+        if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
+            return self._solve_pentadiagonal(rhs, damping)
         if group is None:
             group = max(bw, 1) if reduce else bw
         K = max(group, bw, 1)
@@ -112,6 +125,84 @@ class BlockBanded:
         solver = block_cyclic_reduction_solve if reduce else block_tridiagonal_solve
         x = solver(D, C[:, 1:], rhs.reshape(B, M, size))
         return x.reshape(B, Tp, n)[:, :T]
+
+
+    def _solve_pentadiagonal(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
+        """`solve` for bandwidth 2: variables the second band touches are ordered last."""
+        assert self.off1 is not None and self.off2 is not None
+        B, T, n, _ = self.diag.shape
+        dtype, device = self.diag.dtype, self.diag.device
+        damping = torch.as_tensor(damping, dtype=dtype, device=device)
+        diag = self.diag + damping.reshape(-1, 1, 1, 1) * torch.eye(n, dtype=dtype,
+                                                                     device=device)
+        a = self.off2.abs()
+        touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
+        perm = torch.cat((torch.nonzero(~touched)[:, 0], torch.nonzero(touched)[:, 0]))
+        if not bool(touched.any()):
+            return block_tridiagonal_solve(diag, self.off1, rhs)
+        tail = perm[n - int(touched.sum()):]
+        x = block_pentadiagonal_solve(
+            diag[:, :, perm][:, :, :, perm], self.off1[:, :, perm][:, :, :, perm],
+            self.off2[:, :, tail][:, :, :, tail], rhs[:, :, perm])
+        out = torch.empty_like(x)
+        out[:, :, perm] = x
+        return out
+
+
+def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) -> Tensor:
+    """Solve a symmetric positive definite block-pentadiagonal system by block Cholesky.
+
+    D (B, T, n, n) = H[t, t]; E1 (B, T-1, n, n) = H[t+1, t]; E2 (B, T-2, m, m) = the last m
+    rows and columns of H[t+2, t], whose other entries are zero; rhs (B, T, n). L has blocks
+    L[t, t], L[t, t-1] and L[t, t-2] (zero outside its last m × m, like E2), so the second
+    band costs O(m³) per frame instead of O(n³); about half the flops of grouping two frames
+    into one block-tridiagonal super-frame.
+    """
+    B, T, n, _ = D.shape
+    m = E2.shape[-1]
+    s = n - m
+    solve_tri = torch.linalg.solve_triangular
+
+    def chol(A: Tensor) -> Tensor:
+        return torch.linalg.cholesky_ex(A)[0]
+
+    def sub_tail(x: Tensor, y: Tensor) -> Tensor:
+        """x − y on the last m rows of x (y has m rows)."""
+        return torch.cat((x[:, :s], x[:, s:] - y), dim=1)
+
+    Ls = [chol(D[:, 0])]
+    L1: list[Tensor] = [D.new_zeros(0)]   # L1[t] = L[t, t-1]
+    L2: list[Tensor] = [D.new_zeros(0)] * 2  # L2[t] = last m × m of L[t, t-2]
+    for t in range(1, T):
+        A = E1[:, t - 1]
+        if t >= 2:
+            L20 = solve_tri(Ls[t - 2][:, s:, s:].mT, E2[:, t - 2], upper=True, left=False)
+            L2.append(L20)
+            A = sub_tail(A, L20 @ L1[t - 1][:, :, s:].mT)
+        L10 = solve_tri(Ls[t - 1].mT, A, upper=True, left=False)
+        L1.append(L10)
+        Dt = torch.baddbmm(D[:, t], L10, L10.mT, alpha=-1.0)
+        if t >= 2:
+            Dt = torch.cat((Dt[:, :, :s], sub_tail(Dt[:, :, s:], L20 @ L20.mT)), dim=2)
+        Ls.append(chol(Dt))
+    b = rhs[..., None]
+    ys: list[Tensor] = []
+    for t in range(T):
+        r = b[:, t]
+        if t >= 1:
+            r = r - L1[t] @ ys[t - 1]
+        if t >= 2:
+            r = sub_tail(r, L2[t] @ ys[t - 2][:, s:])
+        ys.append(solve_tri(Ls[t], r, upper=False))
+    xs: list[Tensor] = [D.new_zeros(0)] * T
+    for t in range(T - 1, -1, -1):
+        r = ys[t]
+        if t + 1 < T:
+            r = r - L1[t + 1].mT @ xs[t + 1]
+        if t + 2 < T:
+            r = sub_tail(r, L2[t + 2].mT @ xs[t + 2][:, s:])
+        xs[t] = solve_tri(Ls[t].mT, r, upper=True)
+    return torch.stack(xs, dim=1)[..., 0]
 
 
 def block_tridiagonal_solve(D: Tensor, C: Tensor, rhs: Tensor) -> Tensor:
