@@ -180,6 +180,31 @@ def test_fit_recovers_synthetic_hand(side: str) -> None:
     assert fit.reproj_px.max() < 1.0
 
 
+def test_fit_jacobian_matches_finite_differences() -> None:
+    """The analytic LM Jacobian equals central differences of the residuals (every term)."""
+    torch.manual_seed(0)
+    sk = HandSkeleton.from_body("left")
+    fitter = HandFitter(sk)
+    B = 3
+    x = 0.3 * torch.randn(B, 51, dtype=torch.float64)
+    x[:, 3:6] += torch.tensor([0.0, 0.0, 0.4], dtype=torch.float64)
+    x[:, 6:] *= 3.0  # past the joint limits, so the limit rows are active
+    R0 = so3_exp(torch.randn(B, 3, dtype=torch.float64))
+    from egoallo_ros.geometry import quat_to_matrix
+
+    kp3 = 0.05 * torch.randn(B, 21, 3, dtype=torch.float64) + torch.tensor([0.0, 0.0, 0.4])
+    args = (quat_to_matrix(R0), kp3, kp3[..., :2] / kp3[..., 2:],
+            0.5 + torch.rand(B, 21, dtype=torch.float64), torch.ones(B, 1, 1, dtype=torch.float64))
+    J = fitter._jacobian(x, *args)
+    eps = 1e-6
+    E = eps * torch.eye(51, dtype=torch.float64)
+    J_fd = torch.stack([(fitter._residual(x + E[i], *args) - fitter._residual(x - E[i], *args))
+                        / (2 * eps) for i in range(51)], dim=-1)
+    assert J.shape == J_fd.shape == (B, 303, 51)
+    assert (J_fd.abs() > 0).sum() > 0.1 * J_fd.numel()
+    torch.testing.assert_close(J, J_fd, rtol=1e-5, atol=1e-6 * float(J_fd.abs().max()))
+
+
 def test_fit_prior_keeps_limits_and_3d_only() -> None:
     sk = HandSkeleton.from_body("right")
     q_wrist = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)

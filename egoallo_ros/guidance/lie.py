@@ -59,6 +59,11 @@ def _so3_jl(phi: Tensor) -> Tensor:
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
+def so3_jr(phi: Tensor) -> Tensor:
+    """Jr(φ) (..., 3, 3) = Jl(φ)ᵀ: exp(φ + ε) ≈ exp(φ)·exp(Jr(φ)·ε) (axis-angle variables)."""
+    return _so3_jl(phi).transpose(-1, -2)
+
+
 def se3_jl_inv(xi: Tensor) -> Tensor:
     """Jl⁻¹ (..., 6, 6) of SE(3) at xi = (v, ω) (..., 6): log(exp(ε)·exp(ξ)) ≈ ξ + Jl⁻¹·ε.
 

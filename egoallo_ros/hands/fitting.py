@@ -27,6 +27,7 @@ from torch import Tensor
 from egoallo_ros.body.joints import LEFT_HAND_SLICE, LEFT_WRIST, RIGHT_HAND_SLICE, RIGHT_WRIST
 from egoallo_ros.body.model import BodyModel, ShapedBody
 from egoallo_ros.geometry import matrix_to_quat, quat_to_matrix, so3_exp, so3_log
+from egoallo_ros.guidance.lie import skew, so3_jr
 
 SIDES = ("left", "right")
 NUM_KEYPOINTS = 21
@@ -143,17 +144,78 @@ class HandSkeleton:
         return torch.einsum("jab,...jb->...ja", self.axes.to(comps), comps)
 
 
-def _fk(R_w: Tensor, t_w: Tensor, R_local: Tensor, offsets: Tensor, tips: Tensor) -> Tensor:
-    """Keypoints (..., 21, 3) from wrist R (..., 3, 3), t (..., 3), local R (..., 15, 3, 3)."""
+def _fk_frames(R_w: Tensor, t_w: Tensor, R_local: Tensor, offsets: Tensor, tips: Tensor,
+               ) -> tuple[Tensor, Tensor]:
+    """Keypoints (..., 21, 3) and the hand joints' camera rotations (..., 15, 3, 3).
+
+    From the wrist R (..., 3, 3), t (..., 3) and the local rotations (..., 15, 3, 3).
+    """
+    # The five fingers are chains of three joints (_FINGER_CHAINS): one batched step per
+    # depth, not one per joint (op count, not flops, is what costs here).
+    batch = R_w.shape[:-2]
+    R_p = R_w[..., None, :, :].expand(batch + (5, 3, 3))
+    t_p = t_w[..., None, :].expand(batch + (5, 3))
     pos: list[Tensor] = []
     rot: list[Tensor] = []
-    for j, p in enumerate(HAND_PARENTS):
-        R_p, t_p = (R_w, t_w) if p < 0 else (rot[p], pos[p])
-        pos.append(t_p + torch.einsum("...ab,b->...a", R_p, offsets[j]))
-        rot.append(R_p @ R_local[..., j, :, :])
-    tip = [pos[j] + torch.einsum("...ab,b->...a", rot[j], tips[t])
-           for t, j in enumerate(TIP_JOINTS)]
-    return torch.stack([t_w, *pos, *tip], dim=-2)
+    for level in _FINGER_CHAINS.T:  # (5,) joints of one depth, finger order
+        t_p = t_p + (R_p @ offsets[level][:, :, None])[..., 0]
+        R_p = R_p @ R_local[..., level, :, :]
+        pos.append(t_p)
+        rot.append(R_p)
+    tip = pos[-1] + (rot[-1] @ tips[_TIP_OF_FINGER][:, :, None])[..., 0]  # (..., 5, 3)
+    pos_j = torch.stack(pos, dim=-3).flatten(-3, -2)[..., _JOINT_SLOT, :]
+    rot_j = torch.stack(rot, dim=-4).flatten(-4, -3)[..., _JOINT_SLOT, :, :]
+    return (torch.cat((t_w[..., None, :], pos_j, tip[..., _FINGER_OF_TIP, :]), dim=-2), rot_j)
+
+
+def _finger_chains() -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The hand as five 3-joint chains, for FK by depth.
+
+    Returns chains (5, 3) of hand joints (root first); each joint's slot d·5 + f among the
+    depth-major stacked levels; the TIP_JOINTS entry of each finger; the finger of each tip.
+    """
+    roots = [j for j, p in enumerate(HAND_PARENTS) if p < 0]
+    chains = []
+    for r in roots:
+        chain = [r]
+        while len(chain) < 3:
+            chain.append(HAND_PARENTS.index(chain[-1]))
+        chains.append(chain)
+    C = torch.tensor(chains)
+    slot = torch.empty(15, dtype=torch.long)
+    for f, chain in enumerate(chains):
+        for d, j in enumerate(chain):
+            slot[j] = d * 5 + f
+    tip_of_finger = torch.tensor([TIP_JOINTS.index(ch[-1]) for ch in chains])
+    finger_of_tip = torch.tensor([[ch[-1] for ch in chains].index(j) for j in TIP_JOINTS])
+    return C, slot, tip_of_finger, finger_of_tip
+
+
+_FINGER_CHAINS, _JOINT_SLOT, _TIP_OF_FINGER, _FINGER_OF_TIP = _finger_chains()
+
+
+def _fk(R_w: Tensor, t_w: Tensor, R_local: Tensor, offsets: Tensor, tips: Tensor) -> Tensor:
+    """Keypoints (..., 21, 3) from wrist R (..., 3, 3), t (..., 3), local R (..., 15, 3, 3)."""
+    return _fk_frames(R_w, t_w, R_local, offsets, tips)[0]
+
+
+def _moved_by() -> Tensor:
+    """(15, 21) float: 1 where hand joint j's rotation moves keypoint k (its subtree and tip)."""
+    below = [{j} for j in range(15)]
+    for j in reversed(range(15)):
+        if HAND_PARENTS[j] >= 0:
+            below[HAND_PARENTS[j]] |= below[j]
+    D = torch.zeros(15, NUM_KEYPOINTS, dtype=torch.float64)
+    for j in range(15):
+        for i in below[j] - {j}:
+            D[j, i + 1] = 1.0
+        for t, i in enumerate(TIP_JOINTS):
+            if i in below[j]:
+                D[j, 16 + t] = 1.0
+    return D
+
+
+_MOVED_BY = _moved_by()
 
 
 def _rodrigues(omega: Tensor) -> Tensor:
@@ -240,19 +302,53 @@ class HandFitter:
         B = x.shape[0]
         return torch.cat([r.reshape(B, -1) for r in (r_rel, r_abs, r_2d, r_lim, r_prior)], dim=1)
 
-    def _jacobian(self, x: Tensor, r: Tensor, args: tuple[Tensor, ...]) -> Tensor:
-        """Forward-difference Jacobian (B, M, 51), all 51 perturbations in one batched call.
+    def _jacobian(self, x: Tensor, R0: Tensor, kp3: Tensor, kp2: Tensor, w: Tensor,
+                  has2d: Tensor) -> Tensor:
+        """Analytic Jacobian (B, M, 51) of `_residual`, in its row order.
 
-        Why not autograd: torch.func.jacfwd over this many tiny ops is ~50× slower on CPU,
-        and float64 forward differences (ε = 1e-6) are accurate to ~1e-6 relative, plenty
-        for LM.
+        A rotation variable φ (the wrist's δ, a joint's ω) enters as exp(φ), so a change dφ
+        turns the joint's frame G by the camera-frame axis G·Jr(φ)·dφ about the joint; every
+        keypoint k below it moves by −[p_k − p_joint]×·G·Jr(φ)·dφ. The translation moves all.
         """
-        B, n = x.shape
-        eps = 1e-6
-        X = (x[:, None, :] + eps * torch.eye(n, dtype=x.dtype)[None]).reshape(B * n, n)
-        rep = [a.repeat_interleave(n, dim=0) for a in args]
-        r_plus = self._residual(X, *rep).reshape(B, n, -1)
-        return ((r_plus - r[:, None, :]) / eps).transpose(1, 2)
+        c, s = self.config, self.skeleton
+        B = x.shape[0]
+        R_w = R0 @ _rodrigues(x[:, :3])
+        omega = x[:, 6:].reshape(B, 15, 3)
+        pred, G = _fk_frames(R_w, x[:, 3:6], _rodrigues(omega), s.offsets, s.tip_offsets)
+        eye = torch.eye(3, dtype=x.dtype)
+        d_wrist = -skew(pred - x[:, None, 3:6]) @ (R_w @ so3_jr(x[:, :3]))[:, None]
+        pivots = pred[:, 1:16]  # joint j sits at keypoint j + 1
+        d_joint = -skew(pred[:, None] - pivots[:, :, None]) @ (G @ so3_jr(omega))[:, :, None]
+        d_joint = d_joint * _MOVED_BY[None, :, :, None, None]  # (B, 15, 21, 3, 3)
+        JP = torch.cat((d_wrist, eye.expand(B, NUM_KEYPOINTS, 3, 3),
+                        d_joint.permute(0, 2, 3, 1, 4).reshape(B, NUM_KEYPOINTS, 3, 45)),
+                       dim=-1)  # (B, 21, 3, 51)
+        wn = (w / w.sum(-1, keepdim=True).clamp_min(1e-9))[..., None, None]
+        sw = w.sqrt()[..., None, None]
+        J_rel = sw * (JP - (wn * JP).sum(1, keepdim=True)) / c.sigma_rel_m
+        J_abs = sw * JP / c.sigma_abs_m
+        z_raw = pred[..., 2:3]
+        z = z_raw.clamp_min(1e-3)
+        dz = JP[..., 2:3, :] * (z_raw >= 1e-3)[..., None]
+        J_2d = (has2d[..., None] * sw * (c.focal_px / c.sigma_px)
+                * (JP[..., :2, :] - (pred[..., :2] / z)[..., None] * dz) / z[..., None])
+        comps = s.to_anatomical(omega)
+        A_T = s.axes.transpose(-1, -2).to(x)  # d comps_j / d ω_j (15, 3, 3)
+        above = (comps > s.upper).to(x)[..., None] * A_T
+        below = -(s.lower > comps).to(x)[..., None] * A_T
+        prior = c.prior_scale * A_T / s.prior_sigma[..., None]
+
+        def joint_rows(blocks: Tensor) -> Tensor:
+            """(B, 15, 3, 3) per-joint blocks → rows (B, 45, 51) on the ω columns."""
+            out = x.new_zeros(B, 15, 3, 15, 3)
+            out.diagonal(dim1=1, dim2=3).copy_(blocks.permute(0, 2, 3, 1))
+            return torch.cat((x.new_zeros(B, 45, 6), out.reshape(B, 45, 45)), dim=-1)
+
+        return torch.cat((J_rel.reshape(B, -1, 51), J_abs.reshape(B, -1, 51),
+                          J_2d.reshape(B, -1, 51),
+                          joint_rows(above / c.sigma_limit_rad),
+                          joint_rows(below / c.sigma_limit_rad),
+                          joint_rows(prior.expand(B, 15, 3, 3))), dim=1)
 
     def fit(self, keypoints_3d: Tensor, keypoints_2d: Tensor | None = None,
             weights: Tensor | None = None, init_quats: Tensor | None = None) -> HandFit:
@@ -317,7 +413,7 @@ class HandFitter:
         eye = torch.eye(x.shape[1], dtype=torch.float64)
         it = 0
         for it in range(1, iterations + 1):
-            J = self._jacobian(x, r, args)  # (B, M, 51)
+            J = self._jacobian(x, *args)  # (B, M, 51)
             JtJ = J.transpose(1, 2) @ J
             g = (J.transpose(1, 2) @ r[..., None])[..., 0]
             diag = torch.diagonal(JtJ, dim1=1, dim2=2).clamp_min(1e-9)
