@@ -250,6 +250,7 @@ class GuidanceProblem:
         self.coupled_joints = [j for j in range(J) if touched[j]]
         self.free_joints = [j for j in range(J) if not touched[j]]
         self._sign_cache: dict[tuple, Tensor] = {}
+        self._deps_cache: dict[tuple[int, ...], tuple[list[int], Tensor]] = {}
 
         shaped = body_model.with_shape(betas.to(device=device, dtype=torch.float32)
                                        .mean(dim=1, keepdim=True))
@@ -425,6 +426,19 @@ class GuidanceProblem:
     # ----------------------------------------------------------------------------------------
     # Linearization
 
+    def _dependencies(self, targets: list[int]) -> tuple[list[int], Tensor]:
+        """The coupled joints that move any of `targets`, and their columns (3 per joint) in
+        the coupled block; cached."""
+        key = tuple(targets)
+        if key not in self._deps_cache:
+            moves = self.sign[targets].abs().sum(0) > 0
+            joints = [j for j in self.coupled_joints if bool(moves[j])]
+            pos = {j: i for i, j in enumerate(self.coupled_joints)}
+            cols = torch.tensor([3 * pos[j] + a for j in joints for a in range(3)],
+                                device=self.sign.device)
+            self._deps_cache[key] = (joints, cols)
+        return self._deps_cache[key]
+
     def _signs(self, targets: list[int], variables: list[int]) -> Tensor:
         """sign[k, j] expanded over the variable axes, (K, 1, 3V); cached."""
         key = (tuple(targets), tuple(variables))
@@ -523,65 +537,80 @@ class GuidanceProblem:
             g[:, 1:-1, sl] += _tt(Jb, r[..., None])[..., 0]
             g[:, 2:, sl] += _tt(Jc, r[..., None])[..., 0]
 
-        # Dense per-frame blocks from kinematic terms, over the coupled joints' tangents.
+        # Dense per-frame blocks from kinematic terms. Each term only moves with the joints
+        # above its targets (plus the head chain, through the CPF alignment), so its Jacobian
+        # and Gram matrix are built on those columns and scattered into the coupled blocks.
         cj = self.coupled_joints
         n = 3 * len(cj)
-        Dk = torch.zeros(S, T, n, n, dtype=dt, device=dev)
-        B1k = torch.zeros(S, max(T - 1, 0), n, n, dtype=dt, device=dev)
+        Dk = _embed_blockdiag(jd[:, :, cj])
+        B1k = _embed_blockdiag(j1[:, :, cj])
         gk = torch.zeros(S, T, n, dtype=dt, device=dev)
-        rows: list[tuple[Tensor, Tensor]] = []  # unary (J (S,T,m,n), r (S,T,m))
+        rows: list[tuple[Tensor, Tensor, Tensor]] = []  # unary (J (S,T,m,k), r (S,T,m), cols)
 
-        Jt = self._position_jacobian(ev, list(TORSO_JOINTS), cj).reshape(S, T, -1, n)
-        rows.append((P.prior_pos_weight * Jt, ev.terms["prior_pos"].reshape(S, T, -1)))
+        def add_gram(M: Tensor, J_a: Tensor, J_b: Tensor, cols: Tensor) -> None:
+            """M[..., cols, cols] += J_bᵀ J_a (M (S, T', n, n), J (S, T', m, k))."""
+            flat = (cols[:, None] * n + cols[None, :]).reshape(-1)
+            M.view(S, M.shape[1], n * n).index_add_(2, flat, _tt(J_b, J_a).reshape(
+                S, M.shape[1], -1))
+
+        torso = list(TORSO_JOINTS)
+        vt, ct = self._dependencies(torso)
+        Jt = self._position_jacobian(ev, torso, vt).reshape(S, T, -1, len(ct))
+        rows.append((P.prior_pos_weight * Jt, ev.terms["prior_pos"].reshape(S, T, -1), ct))
         if T >= 2:
-            Jf = self._position_jacobian(ev, list(FOOT_JOINTS), cj)  # (S, T, 4, 3, n)
+            feet = list(FOOT_JOINTS)
+            vf, cf = self._dependencies(feet)
+            Jf = self._position_jacobian(ev, feet, vf)  # (S, T, 4, 3, k)
             c = P.skate_weight * self.contact_pair  # (S, T-1, 4)
-            Ja = (c[..., None, None] * Jf[:, :-1]).reshape(S, T - 1, -1, n)
-            Jb = -(c[..., None, None] * Jf[:, 1:]).reshape(S, T - 1, -1, n)
+            Ja = (c[..., None, None] * Jf[:, :-1]).reshape(S, T - 1, -1, len(cf))
+            Jb = -(c[..., None, None] * Jf[:, 1:]).reshape(S, T - 1, -1, len(cf))
             r = ev.terms["skate"].reshape(S, T - 1, -1)
-            Dk[:, :-1] += _tt(Ja, Ja)
-            Dk[:, 1:] += _tt(Jb, Jb)
-            B1k += _tt(Jb, Ja)
-            gk[:, :-1] += _tt(Ja, r[..., None])[..., 0]
-            gk[:, 1:] += _tt(Jb, r[..., None])[..., 0]
+            add_gram(Dk[:, :-1], Ja, Ja, cf)
+            add_gram(Dk[:, 1:], Jb, Jb, cf)
+            add_gram(B1k, Ja, Jb, cf)
+            gk[:, :-1].index_add_(2, cf, _tt(Ja, r[..., None])[..., 0])
+            gk[:, 1:].index_add_(2, cf, _tt(Jb, r[..., None])[..., 0])
         if self.use_hamer_wrist or self.use_aria:
-            Jpw = self._position_jacobian(ev, list(WRISTS), cj).reshape(S, T, 2, 3, n)
-            Jrw = self._rotation_jacobian(ev, list(WRISTS), cj).reshape(S, T, 2, 3, n)
-            RwT = ev.R[:, :, list(WRISTS)].transpose(-1, -2)  # (S, T, 2, 3, 3)
-            # Right-tangent perturbation of the wrist frame: ξ = (Rᵀ dp, Rᵀ ω).
-            xi = torch.cat((RwT @ Jpw, RwT @ Jrw), dim=-2)  # (S, T, 2, 6, n)
-        if self.use_hamer_wrist:
-            scale = xi.new_tensor([P.hamer_abspos_weight] * 3 + [P.hamer_ori_weight] * 3)
-            w = self.mask_hamer[..., None] * scale  # (T, 2, 6)
-            Je = -w[..., None] * (se3_jl_inv(ev.aux["wrist_se3"]) @ xi)
-            rows.append((Je.reshape(S, T, -1, n), ev.terms["hamer_wrist"].reshape(S, T, -1)))
-        if self.use_aria:
-            c = self.aria_conf[..., None, None]  # (T, 2, 1, 1)
-            Jpos = c * P.aria_wrist_pos_weight * Jpw
-            Jrot = c * P.aria_wrist_ori_weight * (so3_jr_inv(ev.aux["aria_rot"]) @ xi[..., 3:, :])
-            Ja = torch.cat((Jpos, Jrot), dim=-2)
-            rows.append((Ja.reshape(S, T, -1, n), ev.terms["aria_wrist"].reshape(S, T, -1)))
+            for side, wrist in enumerate(WRISTS):
+                vw, cw = self._dependencies([wrist])
+                Jpw = self._position_jacobian(ev, [wrist], vw)[:, :, 0]  # (S, T, 3, k)
+                Jrw = self._rotation_jacobian(ev, [wrist], vw)[:, :, 0]
+                RwT = ev.R[:, :, wrist].transpose(-1, -2)  # (S, T, 3, 3)
+                # Right-tangent perturbation of the wrist frame: ξ = (Rᵀ dp, Rᵀ ω).
+                xi = torch.cat((RwT @ Jpw, RwT @ Jrw), dim=-2)  # (S, T, 6, k)
+                if self.use_hamer_wrist:
+                    scale = xi.new_tensor([P.hamer_abspos_weight] * 3 + [P.hamer_ori_weight] * 3)
+                    w = self.mask_hamer[:, side, None] * scale  # (T, 6)
+                    Je = -w[..., None] * (se3_jl_inv(ev.aux["wrist_se3"][:, :, side]) @ xi)
+                    rows.append((Je, ev.terms["hamer_wrist"][:, :, side], cw))
+                if self.use_aria:
+                    c = self.aria_conf[:, side, None, None]  # (T, 1, 1)
+                    Jpos = c * P.aria_wrist_pos_weight * Jpw
+                    Jrot = c * P.aria_wrist_ori_weight * (
+                        so3_jr_inv(ev.aux["aria_rot"][:, :, side]) @ xi[..., 3:, :])
+                    rows.append((torch.cat((Jpos, Jrot), dim=-2),
+                                 ev.terms["aria_wrist"][:, :, side], cw))
         if self.use_reproj:
-            w = P.hand_reproj_weight * self.mask_reproj  # (T, 2)
-            idx = [j for side in REPROJ_JOINTS for j in side]
-            Jpos = self._position_jacobian(ev, idx, cj).reshape(S, T, 2, 16, 3, n)
-            pc = ev.aux["reproj_pc"]  # (S, T, 2, 16, 3)
-            z = pc[..., 2].clamp_min(1e-6)
-            zero = torch.zeros_like(z)
-            Pi = torch.stack((1 / z, zero, -pc[..., 0] / (z * z),
-                              zero, 1 / z, -pc[..., 1] / (z * z)), dim=-1)
-            Pi = Pi.reshape(pc.shape[:-1] + (2, 3)) @ self.R_cam_world[:, None, None]
-            Jrep = w[..., None, None, None] * (Pi @ Jpos)  # (S, T, 2, 16, 2, n)
-            rows.append((Jrep.reshape(S, T, -1, n), ev.terms["reproj"].reshape(S, T, -1)))
-        Jrows = torch.cat([j for j, _ in rows], dim=2)
-        rrows = torch.cat([r for _, r in rows], dim=2)
-        Dk += _tt(Jrows, Jrows)
-        gk += _tt(Jrows, rrows[..., None])[..., 0]
+            pc_all = ev.aux["reproj_pc"]  # (S, T, 2, 16, 3)
+            for side, idx in enumerate(REPROJ_JOINTS):
+                w = P.hand_reproj_weight * self.mask_reproj[:, side]  # (T,)
+                vr, cr = self._dependencies(list(idx))
+                Jpos = self._position_jacobian(ev, list(idx), vr)  # (S, T, 16, 3, k)
+                pc = pc_all[:, :, side]
+                z = pc[..., 2].clamp_min(1e-6)
+                zero = torch.zeros_like(z)
+                Pi = torch.stack((1 / z, zero, -pc[..., 0] / (z * z),
+                                  zero, 1 / z, -pc[..., 1] / (z * z)), dim=-1)
+                Pi = Pi.reshape(pc.shape[:-1] + (2, 3)) @ self.R_cam_world[:, None]
+                Jrep = w[:, None, None, None] * (Pi @ Jpos)  # (S, T, 16, 2, k)
+                rows.append((Jrep.reshape(S, T, -1, len(cr)),
+                             ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
+        for Jm, r, cols in rows:
+            add_gram(Dk, Jm, Jm, cols)
+            gk.index_add_(2, cols, _tt(Jm, r.reshape(S, T, -1)[..., None])[..., 0])
         g[:, :, cj] += gk.reshape(S, T, len(cj), 3)
 
-        coupled = BlockBanded(_embed_blockdiag(jd[:, :, cj]) + Dk,
-                              _embed_blockdiag(j1[:, :, cj]) + B1k,
-                              _embed_blockdiag(j2[:, :, cj]))
+        coupled = BlockBanded(Dk, B1k, _embed_blockdiag(j2[:, :, cj]))
         chains = None
         fj = self.free_joints
         if fj:
