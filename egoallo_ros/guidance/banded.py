@@ -166,10 +166,6 @@ def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) ->
     def chol(A: Tensor) -> Tensor:
         return torch.linalg.cholesky_ex(A)[0]
 
-    def sub_tail(x: Tensor, y: Tensor) -> Tensor:
-        """x − y on the last m rows of x (y has m rows)."""
-        return torch.cat((x[:, :s], x[:, s:] - y), dim=1)
-
     Ls = [chol(D[:, 0])]
     L1: list[Tensor] = [D.new_zeros(0)]   # L1[t] = L[t, t-1]
     L2: list[Tensor] = [D.new_zeros(0)] * 2  # L2[t] = last m × m of L[t, t-2]
@@ -178,29 +174,30 @@ def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) ->
         if t >= 2:
             L20 = solve_tri(Ls[t - 2][:, s:, s:].mT, E2[:, t - 2], upper=True, left=False)
             L2.append(L20)
-            A = sub_tail(A, L20 @ L1[t - 1][:, :, s:].mT)
+            A = A.clone()
+            A[:, s:].baddbmm_(L20, L1[t - 1][:, :, s:].mT, alpha=-1.0)
         L10 = solve_tri(Ls[t - 1].mT, A, upper=True, left=False)
         L1.append(L10)
         Dt = torch.baddbmm(D[:, t], L10, L10.mT, alpha=-1.0)
         if t >= 2:
-            Dt = torch.cat((Dt[:, :, :s], sub_tail(Dt[:, :, s:], L20 @ L20.mT)), dim=2)
+            Dt[:, s:, s:].baddbmm_(L20, L20.mT, alpha=-1.0)
         Ls.append(chol(Dt))
     b = rhs[..., None]
     ys: list[Tensor] = []
     for t in range(T):
         r = b[:, t]
         if t >= 1:
-            r = r - L1[t] @ ys[t - 1]
+            r = torch.baddbmm(r, L1[t], ys[t - 1], alpha=-1.0)
         if t >= 2:
-            r = sub_tail(r, L2[t] @ ys[t - 2][:, s:])
+            r[:, s:].baddbmm_(L2[t], ys[t - 2][:, s:], alpha=-1.0)
         ys.append(solve_tri(Ls[t], r, upper=False))
     xs: list[Tensor] = [D.new_zeros(0)] * T
     for t in range(T - 1, -1, -1):
         r = ys[t]
         if t + 1 < T:
-            r = r - L1[t + 1].mT @ xs[t + 1]
+            r = torch.baddbmm(r, L1[t + 1].mT, xs[t + 1], alpha=-1.0)
         if t + 2 < T:
-            r = sub_tail(r, L2[t + 2].mT @ xs[t + 2][:, s:])
+            r[:, s:].baddbmm_(L2[t + 2].mT, xs[t + 2][:, s:], alpha=-1.0)
         xs[t] = solve_tri(Ls[t].mT, r, upper=True)
     return torch.stack(xs, dim=1)[..., 0]
 
