@@ -52,6 +52,7 @@
     publish_markers: true
     urdf_beta_tolerance: 0.05
     max_queue: 4096
+    idle_flush_s: 1.0                 # no pose for this long: emit the partial last hop
     worker_period_s: 0.01
     diagnostics_period_s: 1.0
 

@@ -122,11 +122,12 @@ def test_counts_and_30hz_stamps(runs: list[Run]) -> None:
     res = run.result
     cpf_grid, _ = grid(res.bag)
     n = len(cpf_grid)
-    frames = HOP * ((n - 1) // HOP)  # the first pose anchors; whole hops only
+    frames = n - 1  # the first pose anchors; the idle flush emits the last partial hop
     assert res.cpf_published == n and res.pose_drops == dict.fromkeys(res.pose_drops, 0)
     assert res.estimator_counts["resets"] == 0
     assert res.estimator_counts["dropped_invalid"] == 0
     assert res.estimator_counts["dropped_queue_full"] == 0
+    assert res.estimator_counts["idle_flushes"] == 1
     assert len(res.frames) == res.estimator_counts["frames_published"] == frames > 300
     summary = bags.bag_summary(run.bag)
     for topic, (msgtype, count, latched) in res.bag.topics.items():

@@ -308,9 +308,12 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
 
     n_cpf = 75  # grid stamps k = 0..74 lie within 2.499 s
     wait_for(lambda: len(cpf) >= n_cpf, 10, "75 CPF poses")
-    expected = (n_cpf - 1) // 16 * 16  # the first pose only anchors; windows every 16 frames
+    # The first pose only anchors; windows every 16 frames, then, with no pose for
+    # idle_flush_s, one more window emits the 10 frames short of a hop.
+    expected = n_cpf - 1
     wait_for(lambda: len(joints) >= expected, 60, f"{expected} joint states")
     time.sleep(0.3)
+    assert est.counts["idle_flushes"] == 1
     cpf_stamps = [stamp_to_ns(m.header.stamp) for m in cpf]
     assert cpf_stamps == [BASE_NS + round(k * PERIOD_NS) for k in range(n_cpf)]
     assert all(m.header.frame_id == "world" for m in cpf)
@@ -389,12 +392,12 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     first = set(est.window_first_stamps)
     boundary = [st for st, s in zip(steps, js_stamps[1:]) if s in first]
     inside = [st for st, s in zip(steps, js_stamps[1:]) if s not in first]
-    assert len(boundary) == expected // 16 - 1
+    assert len(boundary) == -(-expected // 16) - 1
     assert max(boundary) <= 2.0 * max(inside) + 0.01, (boundary, max(inside))
 
 
 def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> None:
-    """A gap > max_gap_s: one reset in each node, DELETEALL, no frame lost before the gap."""
+    """A gap > max_gap_s: one reset in each node, DELETEALL, no frame lost on either side."""
     pose, est = make_pipeline(graph, body_npz)
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     markers = graph.collect(MarkerArray, "/humans/bodies/wearer/markers")
@@ -406,14 +409,14 @@ def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> N
     time.sleep(0.3)
     play(pub, second)
     # 30 poses per segment: the first anchors, 29 frames; the gap flushes the 29 pre-gap
-    # frames, the second segment gives one window of 16.
-    wait_for(lambda: len(joints) >= 29 + 16, 30,
-             f"45 joint states ({len(joints)}, {est.counts}, {pose.resets})")
+    # frames, the second segment gives one window of 16 and, once idle, the other 13.
+    wait_for(lambda: len(joints) >= 29 + 29, 30,
+             f"58 joint states ({len(joints)}, {est.counts}, {pose.resets})")
     time.sleep(0.3)
-    assert pose.resets == 1 and est.counts["resets"] == 1
+    assert pose.resets == 1 and est.counts["resets"] == 1 and est.counts["idle_flushes"] == 1
     js = [stamp_to_ns(m.header.stamp) for m in joints]
     assert js == ([BASE_NS + round(k * PERIOD_NS) for k in range(1, 30)]
-                  + [BASE_NS + 2_000_000_000 + round(k * PERIOD_NS) for k in range(1, 17)])
+                  + [BASE_NS + 2_000_000_000 + round(k * PERIOD_NS) for k in range(1, 30)])
     deletes = [i for i, m in enumerate(markers) if m.markers[0].action == Marker.DELETEALL]
     assert len(deletes) == 1
     wait_for(lambda: any(d["_message"].startswith("reset") for d in diag_values(
@@ -475,8 +478,9 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
 
     pub = input_publisher(graph)
     play(pub, [BASE_NS + i * 1_000_000 for i in range(2000)])  # 60 CPF poses
-    expected = (n_cpf - 1) // 16 * 16
-    wait_for(lambda: len(wrists) >= expected, 60, f"{expected} wrist poses")
+    wait_for(lambda: est.counts["idle_flushes"] == 1, 60, "every frame (the idle flush)")
+    time.sleep(0.2)
+    assert len(wrists) == n_cpf - 1
     c = est.counts
     assert c["hands_dropped_invalid"] == 1 and c["hands_dropped_no_extrinsic"] == 1, c
     assert c["hands_used"] == n_cpf, c

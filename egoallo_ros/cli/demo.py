@@ -13,7 +13,8 @@ estimator the floor height before the first pose, or the first poses are dropped
 above the wrong floor, and a second run would differ. So the latched topics are played first,
 the streams only once both nodes report (on `/diagnostics`) that they hold them; every hop is
 reliable. Two runs with one seed then give the same messages. The estimator emits whole hops
-only (the node has no end-of-stream flush): the last `(N - 1) % hop` CPF poses get no frame.
+while poses arrive and the rest once the stream has been idle for its `idle_flush_s`, so every
+CPF pose after the first gets a frame.
 
 Outputs of the command: `estimate.mcap` (inputs as received and every output; log time = header
 stamp), `estimate.npz` (`Estimate.to_npz_dict` keys, from the frames the node published) and
@@ -370,7 +371,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             if pose.received < n_poses or est.counts["received"] < n:
                 return False
             published = est.counts["frames_published"]
-            if est.counts["resets"] == 0 and published < hop * ((n - 1) // hop):
+            if est.counts["resets"] == 0 and published < n - 1:
                 return False
             return all(recorder.count(t) >= published for t in per_frame)
 

@@ -19,7 +19,9 @@ comes from `/tf_static` (`cpf_frame` and the observations' frame must be connect
 `aria-to-bag` writes them: both children of `aria_device`). Observations are queued like poses,
 so a window uses every one that arrived before it ran.
 
-A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
+Frames are emitted a hop at a time; when no pose has arrived for `idle_flush_s` (a bag or
+stream ended), the frames short of a hop are emitted too, so every pose after the first gets
+its frame. A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
 its grid after a gap) first flushes the frames no window has covered yet (one last window), then
 resets the estimator and clears the markers (DELETEALL).
 """
@@ -139,6 +141,7 @@ class EstimatorNode(Node):
         self._lock = threading.Lock()
         self._queue: deque[tuple[str, Any]] = deque()
         self._recv_wall: dict[int, float] = {}
+        self._last_recv: float | None = None  # monotonic receipt time of the newest pose
         self._last_stamp: int | None = None
         self._names = rc.OutputNames(
             body_id=bid, world_frame=self.world_frame,
@@ -147,7 +150,7 @@ class EstimatorNode(Node):
             right_wrist_frame=self.teleop_frames["right_wrist"])
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
-                       "dropped_queue_full": 0, "dropped_invalid": 0}
+                       "dropped_queue_full": 0, "dropped_invalid": 0, "idle_flushes": 0}
         if self.use_hands:
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
                             "hands_dropped_no_extrinsic": 0}
@@ -284,6 +287,11 @@ class EstimatorNode(Node):
         self.max_queue: int = declare(self, "max_queue", 4096,
                                       "Bound on queued CPF poses (oldest dropped, counted).",
                                       int_range=(1, 1_000_000))
+        self.idle_flush_s: float = declare(
+            self, "idle_flush_s", 1.0,
+            "Once no CPF pose has arrived for this long (end of a stream or bag), emit the "
+            "frames no window has covered yet; 0 = never (whole hops only).",
+            float_range=(0.0, 3600.0))
         self.worker_period_s: float = declare(self, "worker_period_s", 0.01,
                                               "Worker poll period, s.", float_range=(1e-4, 1.0))
         self.diagnostics_period_s: float = declare(
@@ -363,11 +371,17 @@ class EstimatorNode(Node):
 
     # -- worker group ------------------------------------------------------------------------
     def _work(self) -> None:
-        """Feed queued poses to the estimator; run (and publish) every window that is due."""
+        """Feed queued poses to the estimator; run (and publish) every window that is due.
+
+        With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
+        emitted too (a later pose continues from them, as from any window).
+        """
         while True:
             with self._lock:
                 if not self._queue:
-                    return
+                    idle = (self._last_recv is not None
+                            and time.monotonic() - self._last_recv >= self.idle_flush_s)
+                    break
                 kind, item = self._queue.popleft()
             if kind == "floor":
                 self._floor_z = item
@@ -389,6 +403,7 @@ class EstimatorNode(Node):
                     self._flush()
                     self._reset(f"CPF stream discontinuity ({step * 1e-9:.3f} s step)")
             self._last_stamp = stamp
+            self._last_recv = recv
             self._recv_wall[stamp] = recv
             self.estimator.push(stamp, T)
             if self.estimator.ready():
@@ -398,6 +413,9 @@ class EstimatorNode(Node):
                 self._hand_frames = getattr(self.estimator, "last_hand_frames", 0)
                 if frames:
                     self._publish_frames(frames)
+        if idle and self.idle_flush_s > 0 and self.estimator.pending_frames:
+            self._flush()
+            self.counts["idle_flushes"] += 1
 
     def _add_tf_static(self, edges: list[tuple[str, str, np.ndarray]]) -> None:
         for parent, child, T in edges:
@@ -428,7 +446,7 @@ class EstimatorNode(Node):
 
     def _flush(self) -> None:
         """Emit the buffered frames no window has covered yet (before a reset loses them)."""
-        if self.estimator.buffer_fill >= 2:
+        if self.estimator.buffer_fill >= 2 and self.estimator.pending_frames:
             t0 = time.monotonic()
             frames = self.estimator.run_window()
             self._window_s.append(time.monotonic() - t0)

@@ -136,6 +136,11 @@ class StreamingEstimator:
         """Poses in the buffer (at most window + 1)."""
         return len(self._poses)
 
+    @property
+    def pending_frames(self) -> int:
+        """Frames pushed that no window has emitted yet."""
+        return self._new_frames
+
     def set_floor_z(self, z: float) -> None:
         """Floor height in the world frame (subtracted for conditioning only)."""
         if not np.isfinite(z):
