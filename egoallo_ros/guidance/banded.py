@@ -126,15 +126,14 @@ class BlockBanded:
         x = solver(D, C[:, 1:], rhs.reshape(B, M, size))
         return x.reshape(B, Tp, n)[:, :T]
 
-
     def _solve_pentadiagonal(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
         """`solve` for bandwidth 2: variables the second band touches are ordered last."""
         assert self.off1 is not None and self.off2 is not None
         B, T, n, _ = self.diag.shape
         dtype, device = self.diag.dtype, self.diag.device
         damping = torch.as_tensor(damping, dtype=dtype, device=device)
-        diag = self.diag + damping.reshape(-1, 1, 1, 1) * torch.eye(n, dtype=dtype,
-                                                                     device=device)
+        eye = torch.eye(n, dtype=dtype, device=device)
+        diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
         a = self.off2.abs()
         touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
         perm = torch.cat((torch.nonzero(~touched)[:, 0], torch.nonzero(touched)[:, 0]))

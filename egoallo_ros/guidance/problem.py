@@ -427,8 +427,10 @@ class GuidanceProblem:
     # Linearization
 
     def _dependencies(self, targets: list[int]) -> tuple[list[int], Tensor]:
-        """The coupled joints that move any of `targets`, and their columns (3 per joint) in
-        the coupled block; cached."""
+        """The coupled joints that move any of `targets`, and their coupled-block columns.
+
+        Three columns per joint; cached per target list.
+        """
         key = tuple(targets)
         if key not in self._deps_cache:
             moves = self.sign[targets].abs().sum(0) > 0

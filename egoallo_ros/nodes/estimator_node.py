@@ -21,9 +21,9 @@ so a window uses every one that arrived before it ran.
 
 Frames are emitted a hop at a time; when no pose has arrived for `idle_flush_s` (a bag or
 stream ended), the frames short of a hop are emitted too, so every pose after the first gets
-its frame. A discontinuity in the CPF stream (a stamp step other than one period — the pose node restarts
-its grid after a gap) first flushes the frames no window has covered yet (one last window), then
-resets the estimator and clears the markers (DELETEALL).
+its frame. A discontinuity in the CPF stream (a stamp step other than one period — the pose
+node restarts its grid after a gap) first flushes the frames no window has covered yet (one
+last window), then resets the estimator and clears the markers (DELETEALL).
 """
 
 from __future__ import annotations
