@@ -180,6 +180,26 @@ def test_fit_recovers_synthetic_hand(side: str) -> None:
     assert fit.reproj_px.max() < 1.0
 
 
+def test_fit_rescales_a_smaller_detected_hand_to_the_model() -> None:
+    """A detector whose hand is 15 % small sees it 15 % too close: the fit puts it back."""
+    torch.manual_seed(4)
+    sk = HandSkeleton.from_body("right")
+    comps = 0.5 * (sk.lower + (sk.upper - sk.lower) * torch.rand(2, 15, 3, dtype=torch.float64))
+    comps[..., 2] = 0.0
+    T = torch.cat((so3_exp(torch.randn(2, 3, dtype=torch.float64)),
+                   torch.tensor([[0.05, 0.1, 0.4], [-0.1, 0.05, 0.35]], dtype=torch.float64)), -1)
+    kp = sk.keypoints(T, so3_exp(sk.from_anatomical(comps)))
+    seen = 0.85 * kp  # same pixels, depth from a smaller hand
+    fit = HandFitter(sk).fit(seen, seen[..., :2] / seen[..., 2:])
+    torch.testing.assert_close(fit.scale, torch.full((2,), 1 / 0.85, dtype=torch.float64))
+    assert (fit.T_camera_wrist[:, 4:] - T[:, 4:]).norm(dim=-1).max() < 3e-3
+    assert fit.reproj_px.max() < 1.0
+    off = HandFitter(sk, FitConfig(match_model_scale=False)).fit(seen,
+                                                                 seen[..., :2] / seen[..., 2:])
+    assert (off.scale == 1).all()
+    assert (off.T_camera_wrist[:, 4:] - T[:, 4:]).norm(dim=-1).min() > 0.015
+
+
 def test_fit_jacobian_matches_finite_differences() -> None:
     """The analytic LM Jacobian equals central differences of the residuals (every term)."""
     torch.manual_seed(0)
@@ -313,7 +333,7 @@ def detections(rig, rgb_frames):
 
 
 def test_mediapipe_real_frames_left_hand(rig, detections) -> None:
-    out, flipped, fits, _ = detections
+    out, flipped, fits, pipe = detections
     for (dets, _), flip, obs in zip(out, flipped, fits):
         # The wearer's left hand (reaching from the lower left, back of the hand up):
         # MediaPipe's selfie convention calls it "Right".
@@ -328,8 +348,19 @@ def test_mediapipe_real_frames_left_hand(rig, detections) -> None:
         assert len(obs) == 1 and obs[0].side == "left"
         assert obs[0].reproj_px < 12.0
         assert obs[0].hand_quats.shape == (15, 4) and obs[0].T_camera_wrist.shape == (7,)
-        # The model's hand is ~20% larger than MediaPipe's, so it sits a few cm deeper.
-        assert np.linalg.norm(obs[0].T_camera_wrist[4:] - d.keypoints_cam[0]) < 0.07
+        # MediaPipe's metric hand differs in size from the model's (±15 % on these frames): the
+        # keypoints are rescaled to the model's hand about the camera (pixels stay), and the
+        # fitted wrist lands near the rescaled detection.
+        scale = fits_scale(pipe, d, rig)
+        assert 0.8 < scale < 1.25, scale
+        assert np.linalg.norm(obs[0].T_camera_wrist[4:] - scale * d.keypoints_cam[0]) < 0.04
+
+
+def fits_scale(pipe, d, rig) -> float:
+    """The scale the pipeline's fitter applies to detection `d`."""
+    kp3 = torch.as_tensor(d.keypoints_cam[None])
+    kp2 = torch.as_tensor(rig.pinhole.normalize(d.keypoints_px)[None])
+    return float(pipe.fitters[d.side].fit(kp3, kp2).scale[0])
 
 
 def test_fit_prefers_the_detected_side(rig, detections) -> None:

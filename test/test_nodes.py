@@ -547,8 +547,9 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
         assert rgb.shape == (48, 64, 3) and K[0, 0] == 50.0
         time.sleep(0.04)
         kp = np.array([[0.1 + 0.01 * k, 0.05, 0.4] for k in range(21)])
-        return [HandObservation("left", kp, np.array([0.0, 1.0, 0.0, 0.0]), 0.9,
-                                hand_quats=np.tile([0.0, 0.0, 1.0, 0.0], (15, 1))),
+        return [HandObservation("left", kp + 1.0, np.array([0.0, 1.0, 0.0, 0.0]), 0.9,
+                                hand_quats=np.tile([0.0, 0.0, 1.0, 0.0], (15, 1)),
+                                fit_keypoints=kp),
                 HandObservation("right", kp, np.array([1.0, 0.0, 0.0, 0.0]), 0.1)]
 
     node = graph.add(ImageNode(context=graph.context, detector=detector))
@@ -585,7 +586,9 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
     assert arr.header.frame_id == "camera_rgb_optical" and len(arr.poses) == 21
     o = arr.poses[0].orientation
     assert (o.x, o.y, o.z, o.w) == (1.0, 0.0, 0.0, 0.0)  # wxyz (0, 1, 0, 0) → xyzw
-    assert abs(arr.poses[20].position.x - 0.3) < 1e-9
+    assert abs(arr.poses[20].position.x - 0.3) < 1e-9  # the fitted keypoints, not the raw
+    spheres = [m for m in hand_markers[-1].markers if m.type == Marker.SPHERE_LIST]
+    assert abs(max(p.x for p in spheres[0].points) - 0.3) < 1e-9
     # Poses 1..15 carry the fitted hand joint rotations (wxyz (0, 0, 1, 0)), the tips identity.
     assert all((p.orientation.y, p.orientation.w) == (1.0, 0.0) for p in arr.poses[1:16])
     assert all(p.orientation.w == 1.0 for p in arr.poses[16:])

@@ -249,6 +249,11 @@ class FitConfig:
     prior_scale: float = 1.0
     iterations_3d: int = 15
     iterations: int = 15
+    #: Rescale the detected 3-D keypoints about the camera centre so that their bone lengths
+    #: sum to the model hand's (projections unchanged). A detector's metric hand has its own
+    #: size (MediaPipe's is ~15 % smaller than the body model's), and monocular depth scales
+    #: with it; the body's hand is the size the guidance assumes.
+    match_model_scale: bool = True
     lambda_init: float = 1e-2
     tolerance: float = 1e-8
     use_2d: bool = True
@@ -260,8 +265,10 @@ class HandFit:
 
     T_camera_wrist (B, 7) wxyz_xyz; hand_quats (B, 15, 4) local
     SMPL-H hand joint rotations; keypoints (B, 21, 3) of the fitted model (MANO order);
-    rms_3d_m (B,) centroid-relative 3-D keypoint error; reproj_px (B,) mean 2-D error (NaN
-    without 2-D input); cost (B,); iterations: LM iterations run over both stages.
+    rms_3d_m (B,) centroid-relative 3-D keypoint error (against the rescaled keypoints);
+    reproj_px (B,) mean 2-D error (NaN without 2-D input); cost (B,); iterations: LM
+    iterations run over both stages; scale (B,): the factor applied to the keypoints (1 when
+    `match_model_scale` is off).
     """
 
     T_camera_wrist: Tensor
@@ -271,6 +278,13 @@ class HandFit:
     reproj_px: Tensor
     cost: Tensor
     iterations: int
+    scale: Tensor
+
+
+def _bone_length_sum(keypoints: Tensor) -> Tensor:
+    """Σ of the 20 MANO bone lengths (...,) of keypoints (..., 21, 3): articulation-invariant."""
+    parent, child = zip(*MANO_BONES)
+    return (keypoints[..., list(child), :] - keypoints[..., list(parent), :]).norm(dim=-1).sum(-1)
 
 
 class HandFitter:
@@ -373,6 +387,11 @@ class HandFitter:
         # Wrist pose from the palm points (they depend on the wrist pose only).
         rest = _fk(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
                    torch.eye(3, dtype=torch.float64).expand(15, 3, 3), s.offsets, s.tip_offsets)
+        scale = torch.ones(B, dtype=torch.float64)
+        if c.match_model_scale:
+            scale = _bone_length_sum(rest) / _bone_length_sum(kp3).clamp_min(1e-6)
+            scale = scale.clamp(0.5, 2.0)
+            kp3 = kp3 * scale[:, None, None]
         palm = list(PALM_KEYPOINTS)
         R0, t0 = kabsch(rest[palm].expand(B, -1, -1), kp3[:, palm], w[:, palm])
         x = torch.zeros(B, 51, dtype=torch.float64)
@@ -401,7 +420,7 @@ class HandFitter:
             reproj = c.focal_px * (w * e2).sum(-1) / wsum[:, 0]
         else:
             reproj = torch.full((B,), float("nan"), dtype=torch.float64)
-        return HandFit(T, quats, pred, rms, reproj, cost, it)
+        return HandFit(T, quats, pred, rms, reproj, cost, it, scale)
 
     def _solve(self, x: Tensor, args: tuple[Tensor, ...], iterations: int) -> tuple[Tensor, int]:
         """Levenberg–Marquardt (Marquardt diagonal scaling) per hand; returns (x, iterations)."""

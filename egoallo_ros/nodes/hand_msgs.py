@@ -2,7 +2,8 @@
 
 In the image's (optical) frame, stamped with the image stamp. `poses[k].position` is keypoint k
 in MANO order (wrist; index, middle, pinky, ring, thumb 1–3; tips of thumb, index, middle, ring,
-pinky), metres. `poses[0].orientation` is the wrist orientation (camera ← wrist);
+pinky), metres: the fitted hand's when the detector fits one (consistent with the rotations
+below), else the detection's. `poses[0].orientation` is the wrist orientation (camera ← wrist);
 `poses[k].orientation` for k = 1…15 is the fitted local rotation of MANO joint k, which is
 SMPL-H hand joint k − 1 (identity when the detector does not fit); the tips' are identity.
 A PoseArray keeps the message standard (RViz shows it) while carrying what the guidance needs.

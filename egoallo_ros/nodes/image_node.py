@@ -181,26 +181,29 @@ class ImageNode(Node):
         self.counts["processed"] += 1
         markers = []
         for h in hands:
-            if h.side not in SIDES or np.shape(h.keypoints) != (21, 3):
+            # The fitted hand's keypoints when there is a fit (they agree with its wrist pose
+            # and joint rotations, which the estimator's guidance uses together).
+            kp = h.keypoints if h.fit_keypoints is None else h.fit_keypoints
+            if h.side not in SIDES or np.shape(kp) != (21, 3):
                 continue
             self.counts[h.side] += 1
             self.hand_pubs[h.side].publish(hand_to_pose_array(
-                msg.header, h.keypoints, h.wrist_quat, h.hand_quats))
-            markers += self._markers(msg.header, h)
+                msg.header, kp, h.wrist_quat, h.hand_quats))
+            markers += self._markers(msg.header, h.side, kp)
         if markers:
             self.marker_pub.publish(MarkerArray(markers=markers))
         self._proc_s = time.monotonic() - t0
 
     @staticmethod
-    def _markers(header: Any, h: HandObservation) -> list[Marker]:
-        pts = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in h.keypoints]
-        color = ColorRGBA(r=0.9, g=0.3, b=0.3, a=1.0) if h.side == "left" else ColorRGBA(
+    def _markers(header: Any, side: str, keypoints: np.ndarray) -> list[Marker]:
+        pts = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in keypoints]
+        color = ColorRGBA(r=0.9, g=0.3, b=0.3, a=1.0) if side == "left" else ColorRGBA(
             r=0.3, g=0.9, b=0.3, a=1.0)
         out = []
         for mid, (mtype, points, scale) in enumerate((
                 (Marker.SPHERE_LIST, pts, 0.012),
                 (Marker.LINE_LIST, [pts[i] for b in MANO_BONES for i in b], 0.005))):
-            m = Marker(ns=f"hands/{h.side}", id=mid, type=mtype, action=Marker.ADD,
+            m = Marker(ns=f"hands/{side}", id=mid, type=mtype, action=Marker.ADD,
                        points=points, color=color)
             m.header = header
             m.pose.orientation.w = 1.0
