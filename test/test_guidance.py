@@ -114,6 +114,8 @@ def test_lie_jacobians_match_autograd() -> None:
     (5, PENTADIAGONAL_MIN_BLOCK, 2, None, None),  # block-pentadiagonal: band 2 on every var
     (6, PENTADIAGONAL_MIN_BLOCK, 2, None, [1, 4, 5, 90]),  # … on some (the velocity term's)
     (4, PENTADIAGONAL_MIN_BLOCK, 2, None, []),  # … on none: block-tridiagonal, stored as band 2
+    (6, PENTADIAGONAL_MIN_BLOCK, 2, None, [92, 93, 94, 95]),  # … on the last ones (also as a
+    (7, 10, 2, None, [7, 8, 9]),                              # tail-only second band)
 ])
 def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int | None,
                                     band2_vars: list[int] | None) -> None:
@@ -147,6 +149,12 @@ def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int |
     ref = torch.linalg.solve(H + lam[:, None, None] * torch.eye(N, dtype=torch.float64),
                              rhs.reshape(B, N, 1))[..., 0]
     torch.testing.assert_close(band.solve(rhs, lam, group=group).reshape(B, N), ref)
+    if band2_vars and band2_vars == list(range(n - len(band2_vars), n)):
+        m = len(band2_vars)
+        tail = BlockBanded(band.diag, band.off1, band.off2[:, :, -m:, -m:])
+        torch.testing.assert_close(tail.to_dense(), H)
+        torch.testing.assert_close(tail.matvec(x).reshape(B, N), (H @ x.reshape(B, N, 1))[..., 0])
+        torch.testing.assert_close(tail.solve(rhs, lam, group=group).reshape(B, N), ref)
 
 
 def test_forward_kinematics_matches_body_model(model: BodyModel) -> None:

@@ -27,8 +27,9 @@ PENTADIAGONAL_MIN_BLOCK = 96
 class BlockBanded:
     """Lower band of a symmetric block-banded matrix, batched over B.
 
-    diag (B, T, n, n) holds H[t, t]; off1 (B, T-1, n, n) holds H[t+1, t]; off2 (B, T-2, n, n)
-    holds H[t+2, t] (None = bandwidth 1). Upper blocks are the transposes.
+    diag (B, T, n, n) holds H[t, t]; off1 (B, T-1, n, n) holds H[t+1, t]; off2 (B, T-2, m, m)
+    holds the last m ≤ n rows and columns of H[t+2, t], whose other entries are zero (m = n:
+    the whole block; None = bandwidth 1). Upper blocks are the transposes.
     """
 
     diag: Tensor
@@ -41,7 +42,13 @@ class BlockBanded:
         return 2 if self.off2 is not None else (1 if self.off1 is not None else 0)
 
     def bands(self) -> list[Tensor | None]:
-        return [self.diag, self.off1, self.off2][: self.bandwidth + 1]
+        """diag, off1, off2 as full n × n blocks (up to the bandwidth)."""
+        off2 = self.off2
+        n = self.diag.shape[-1]
+        if off2 is not None and off2.shape[-1] < n:
+            m = off2.shape[-1]
+            off2 = torch.nn.functional.pad(off2, (n - m, 0, n - m, 0))
+        return [self.diag, self.off1, off2][: self.bandwidth + 1]
 
     def matvec(self, x: Tensor) -> Tensor:
         """H @ x for x (B, T, n) -> (B, T, n)."""
@@ -86,6 +93,7 @@ class BlockBanded:
         reduce = group is None and n * max(bw, 1) <= 16
         if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
             return self._solve_pentadiagonal(rhs, damping)
+        bands = self.bands()
         if group is None:
             group = max(bw, 1) if reduce else bw
         K = max(group, bw, 1)
@@ -94,7 +102,7 @@ class BlockBanded:
         damping = torch.as_tensor(damping, dtype=self.diag.dtype, device=self.diag.device)
         eye = torch.eye(n, dtype=self.diag.dtype, device=self.diag.device)
         diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
-        bands = [diag] + list(self.bands()[1:])
+        bands = [diag] + bands[1:]
         if pad:  # padded frames get identity diagonals and no coupling, so their x is 0
             bands[0] = torch.cat((bands[0], eye.expand(B, pad, n, n)), dim=1)
             rhs = torch.nn.functional.pad(rhs, (0, 0, 0, pad))
@@ -127,13 +135,21 @@ class BlockBanded:
         return x.reshape(B, Tp, n)[:, :T]
 
     def _solve_pentadiagonal(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
-        """`solve` for bandwidth 2: variables the second band touches are ordered last."""
+        """`solve` for bandwidth 2.
+
+        A second band given as its last m < n rows/columns is used as is; a full one is
+        searched for the variables it touches, which are then ordered last.
+        """
         assert self.off1 is not None and self.off2 is not None
         B, T, n, _ = self.diag.shape
         dtype, device = self.diag.dtype, self.diag.device
         damping = torch.as_tensor(damping, dtype=dtype, device=device)
         eye = torch.eye(n, dtype=dtype, device=device)
         diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
+        if self.off2.shape[-1] == 0:
+            return block_tridiagonal_solve(diag, self.off1, rhs)
+        if self.off2.shape[-1] < n:
+            return block_pentadiagonal_solve(diag, self.off1, self.off2, rhs)
         a = self.off2.abs()
         touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
         perm = torch.cat((torch.nonzero(~touched)[:, 0], torch.nonzero(touched)[:, 0]))

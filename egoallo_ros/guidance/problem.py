@@ -247,7 +247,10 @@ class GuidanceProblem:
         if self.use_reproj:
             targets += [j for side in REPROJ_JOINTS for j in side]
         touched = np.abs(_sign_matrix(parents, J)[targets]).sum(0) > 0
-        self.coupled_joints = [j for j in range(J) if touched[j]]
+        # Hand joints first: only body joints carry the velocity term (the second band), and
+        # the banded solver wants those variables last (`BlockBanded.off2` holds just them).
+        self.coupled_joints = sorted((j for j in range(J) if touched[j]),
+                                     key=lambda j: (j < NUM_BODY, j))
         self.free_joints = [j for j in range(J) if not touched[j]]
         self._sign_cache: dict[tuple, Tensor] = {}
         self._deps_cache: dict[tuple[int, ...], tuple[list[int], Tensor]] = {}
@@ -612,7 +615,8 @@ class GuidanceProblem:
             gk.index_add_(2, cols, _tt(Jm, r.reshape(S, T, -1)[..., None])[..., 0])
         g[:, :, cj] += gk.reshape(S, T, len(cj), 3)
 
-        coupled = BlockBanded(Dk, B1k, _embed_blockdiag(j2[:, :, cj]))
+        body_cj = [j for j in cj if j < nb]  # the last of the coupled joints
+        coupled = BlockBanded(Dk, B1k, _embed_blockdiag(j2[:, :, body_cj]))
         chains = None
         fj = self.free_joints
         if fj:
