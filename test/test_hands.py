@@ -200,6 +200,26 @@ def test_fit_rescales_a_smaller_detected_hand_to_the_model() -> None:
     assert (off.T_camera_wrist[:, 4:] - T[:, 4:]).norm(dim=-1).min() > 0.015
 
 
+def test_fit_of_both_sides_in_one_batch_matches_separate_fits() -> None:
+    """A stacked left + right skeleton fits each hand as its own side's fitter does."""
+    torch.manual_seed(5)
+    sks = [HandSkeleton.from_body(side) for side in ("left", "right")]
+    kps = []
+    for sk in sks:
+        comps = 0.5 * (sk.lower + (sk.upper - sk.lower) * torch.rand(1, 15, 3,
+                                                                     dtype=torch.float64))
+        T = torch.cat((so3_exp(torch.randn(1, 3, dtype=torch.float64)),
+                       torch.tensor([[0.0, 0.1, 0.4]], dtype=torch.float64)), -1)
+        kps.append(sk.keypoints(T, so3_exp(sk.from_anatomical(comps))))
+    kp = torch.cat(kps)
+    both = HandFitter(HandSkeleton.stack(sks)).fit(kp, kp[..., :2] / kp[..., 2:])
+    assert HandSkeleton.stack(sks).side == "mixed"
+    for i, sk in enumerate(sks):
+        one = HandFitter(sk).fit(kp[i:i + 1], kp[i:i + 1, :, :2] / kp[i:i + 1, :, 2:])
+        torch.testing.assert_close(both.keypoints[i], one.keypoints[0], atol=1e-4, rtol=0)
+        assert both.reproj_px[i] < 1.0
+
+
 def test_fit_jacobian_matches_finite_differences() -> None:
     """The analytic LM Jacobian equals central differences of the residuals (every term)."""
     torch.manual_seed(0)

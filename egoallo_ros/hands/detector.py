@@ -221,26 +221,31 @@ class HandPipeline:
 
     def fit(self, hands: Sequence[DetectedHand], camera: PinholeCamera,
             ) -> list[HandObservation]:
-        """Fit each detected hand (one LM batch per side)."""
+        """Fit every detected hand in one LM batch (each with its side's skeleton).
+
+        One batch, not one per side: the fit's cost is mostly per-op overhead, so two hands
+        cost little more than one.
+        """
         import dataclasses
 
         import torch
 
+        from egoallo_ros.hands.fitting import HandFitter, HandSkeleton
+
+        hands = [h for h in hands if h.side in self.fitters]
+        if not hands:
+            return []
+        skeleton = HandSkeleton.stack([self.fitters[h.side].skeleton for h in hands])
+        fitter = HandFitter(skeleton, dataclasses.replace(self.fit_config, focal_px=camera.focal))
+        kp3 = torch.as_tensor(np.stack([h.keypoints_cam for h in hands]))
+        kp2 = torch.as_tensor(np.stack([camera.normalize(h.keypoints_px) for h in hands]))
+        fit = fitter.fit(kp3, kp2)
         out = []
-        for side, fitter in self.fitters.items():
-            mine = [h for h in hands if h.side == side]
-            if not mine:
-                continue
-            kp3 = torch.as_tensor(np.stack([h.keypoints_cam for h in mine]))
-            kp2 = torch.as_tensor(np.stack([camera.normalize(h.keypoints_px) for h in mine]))
-            cfg = dataclasses.replace(fitter.config, focal_px=camera.focal)
-            fitter.config = cfg
-            fit = fitter.fit(kp3, kp2)
-            for i, h in enumerate(mine):
-                T = fit.T_camera_wrist[i].numpy()
-                out.append(HandObservation(side, h.keypoints_cam, T[:4].copy(), h.score, T,
-                                           fit.hand_quats[i].numpy(), h.keypoints_px,
-                                           fit.keypoints[i].numpy(), float(fit.reproj_px[i])))
+        for i, h in enumerate(hands):
+            T = fit.T_camera_wrist[i].numpy()
+            out.append(HandObservation(h.side, h.keypoints_cam, T[:4].copy(), h.score, T,
+                                       fit.hand_quats[i].numpy(), h.keypoints_px,
+                                       fit.keypoints[i].numpy(), float(fit.reproj_px[i])))
         return out
 
     def __call__(self, rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:

@@ -72,7 +72,8 @@ class HandSkeleton:
     offsets (15, 3): each hand joint's rest offset from its parent (SMPL-H t_parent_joint,
     axis-aligned rest frames); tip_offsets (5, 3): fingertip in its distal joint's frame;
     axes (15, 3, 3): columns = flexion, abduction, twist axes in the joint's local frame;
-    lower / upper / prior_sigma (15, 3) in those axes (radians).
+    lower / upper / prior_sigma (15, 3) in those axes (radians). `stack` makes one with a
+    leading batch axis on every tensor, to fit hands of both sides in one batch.
     """
 
     side: str
@@ -93,6 +94,15 @@ class HandSkeleton:
         betas = torch.zeros(model.num_betas) if betas is None else betas
         shaped = model.with_shape(betas.reshape(-1).to(model.v_template))
         return cls._from_shaped(side, shaped)
+
+    @classmethod
+    def stack(cls, skeletons: list[HandSkeleton]) -> HandSkeleton:
+        """One skeleton per batch element (B = len(skeletons)); side is "mixed" if they differ."""
+        sides = {sk.side for sk in skeletons}
+        return cls(sides.pop() if len(sides) == 1 else "mixed",
+                   *(torch.stack([getattr(sk, f) for sk in skeletons])
+                     for f in ("offsets", "tip_offsets", "axes", "lower", "upper",
+                               "prior_sigma")))
 
     @classmethod
     def _from_shaped(cls, side: str, shaped: ShapedBody) -> HandSkeleton:
@@ -137,11 +147,11 @@ class HandSkeleton:
 
     def to_anatomical(self, omega: Tensor) -> Tensor:
         """Express local axis-angle (..., 15, 3) as (flexion, abduction, twist) components."""
-        return torch.einsum("jab,...ja->...jb", self.axes.to(omega), omega)
+        return (self.axes.to(omega) * omega[..., None]).sum(-2)
 
     def from_anatomical(self, comps: Tensor) -> Tensor:
         """(flexion, abduction, twist) (..., 15, 3) to local axis-angle vectors."""
-        return torch.einsum("jab,...jb->...ja", self.axes.to(comps), comps)
+        return (self.axes.to(comps) * comps[..., None, :]).sum(-1)
 
 
 def _fk_frames(R_w: Tensor, t_w: Tensor, R_local: Tensor, offsets: Tensor, tips: Tensor,
@@ -158,11 +168,11 @@ def _fk_frames(R_w: Tensor, t_w: Tensor, R_local: Tensor, offsets: Tensor, tips:
     pos: list[Tensor] = []
     rot: list[Tensor] = []
     for level in _FINGER_CHAINS.T:  # (5,) joints of one depth, finger order
-        t_p = t_p + (R_p @ offsets[level][:, :, None])[..., 0]
+        t_p = t_p + (R_p @ offsets[..., level, :, None])[..., 0]
         R_p = R_p @ R_local[..., level, :, :]
         pos.append(t_p)
         rot.append(R_p)
-    tip = pos[-1] + (rot[-1] @ tips[_TIP_OF_FINGER][:, :, None])[..., 0]  # (..., 5, 3)
+    tip = pos[-1] + (rot[-1] @ tips[..., _TIP_OF_FINGER, :, None])[..., 0]  # (..., 5, 3)
     pos_j = torch.stack(pos, dim=-3).flatten(-3, -2)[..., _JOINT_SLOT, :]
     rot_j = torch.stack(rot, dim=-4).flatten(-4, -3)[..., _JOINT_SLOT, :, :]
     return (torch.cat((t_w[..., None, :], pos_j, tip[..., _FINGER_OF_TIP, :]), dim=-2), rot_j)
@@ -385,15 +395,16 @@ class HandFitter:
         has2d = torch.full((B, 1, 1), 1.0 if use2d else 0.0, dtype=torch.float64)
         s = self.skeleton
         # Wrist pose from the palm points (they depend on the wrist pose only).
-        rest = _fk(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
-                   torch.eye(3, dtype=torch.float64).expand(15, 3, 3), s.offsets, s.tip_offsets)
+        eye = torch.eye(3, dtype=torch.float64)
+        rest = _fk(eye.expand(B, 3, 3), torch.zeros(B, 3, dtype=torch.float64),
+                   eye.expand(B, 15, 3, 3), s.offsets, s.tip_offsets)  # (B, 21, 3)
         scale = torch.ones(B, dtype=torch.float64)
         if c.match_model_scale:
             scale = _bone_length_sum(rest) / _bone_length_sum(kp3).clamp_min(1e-6)
             scale = scale.clamp(0.5, 2.0)
             kp3 = kp3 * scale[:, None, None]
         palm = list(PALM_KEYPOINTS)
-        R0, t0 = kabsch(rest[palm].expand(B, -1, -1), kp3[:, palm], w[:, palm])
+        R0, t0 = kabsch(rest[:, palm], kp3[:, palm], w[:, palm])
         x = torch.zeros(B, 51, dtype=torch.float64)
         x[:, 3:6] = t0
         if init_quats is not None:
