@@ -143,13 +143,13 @@ class BlockBanded:
         assert self.off1 is not None and self.off2 is not None
         B, T, n, _ = self.diag.shape
         dtype, device = self.diag.dtype, self.diag.device
-        damping = torch.as_tensor(damping, dtype=dtype, device=device)
+        damping = torch.as_tensor(damping, dtype=dtype, device=device).expand(B)
+        if 0 < self.off2.shape[-1] < n:
+            return block_pentadiagonal_solve(self.diag, self.off1, self.off2, rhs, damping)
         eye = torch.eye(n, dtype=dtype, device=device)
         diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
         if self.off2.shape[-1] == 0:
             return block_tridiagonal_solve(diag, self.off1, rhs)
-        if self.off2.shape[-1] < n:
-            return block_pentadiagonal_solve(diag, self.off1, self.off2, rhs)
         a = self.off2.abs()
         touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
         perm = torch.cat((torch.nonzero(~touched)[:, 0], torch.nonzero(touched)[:, 0]))
@@ -164,11 +164,13 @@ class BlockBanded:
         return out
 
 
-def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) -> Tensor:
+def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor,
+                              damping: Tensor | None = None) -> Tensor:
     """Solve a symmetric positive definite block-pentadiagonal system by block Cholesky.
 
     D (B, T, n, n) = H[t, t]; E1 (B, T-1, n, n) = H[t+1, t]; E2 (B, T-2, m, m) = the last m
-    rows and columns of H[t+2, t], whose other entries are zero; rhs (B, T, n). L has blocks
+    rows and columns of H[t+2, t], whose other entries are zero; rhs (B, T, n); damping (B,)
+    adds λ·I to every diagonal block (frame by frame: no second copy of D). L has blocks
     L[t, t], L[t, t-1] and L[t, t-2] (zero outside its last m × m, like E2), so the second
     band costs O(m³) per frame instead of O(n³); about half the flops of grouping two frames
     into one block-tridiagonal super-frame.
@@ -177,11 +179,16 @@ def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) ->
     m = E2.shape[-1]
     s = n - m
     solve_tri = torch.linalg.solve_triangular
+    lam_eye = None if damping is None else (
+        damping.reshape(-1, 1, 1) * torch.eye(n, dtype=D.dtype, device=D.device))
 
     def chol(A: Tensor) -> Tensor:
         return torch.linalg.cholesky_ex(A)[0]
 
-    Ls = [chol(D[:, 0])]
+    def diag(t: int) -> Tensor:
+        return D[:, t] if lam_eye is None else D[:, t] + lam_eye
+
+    Ls = [chol(diag(0))]
     L1: list[Tensor] = [D.new_zeros(0)]   # L1[t] = L[t, t-1]
     L2: list[Tensor] = [D.new_zeros(0)] * 2  # L2[t] = last m × m of L[t, t-2]
     for t in range(1, T):
@@ -193,7 +200,7 @@ def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor) ->
             A[:, s:].baddbmm_(L20, L1[t - 1][:, :, s:].mT, alpha=-1.0)
         L10 = solve_tri(Ls[t - 1].mT, A, upper=True, left=False)
         L1.append(L10)
-        Dt = torch.baddbmm(D[:, t], L10, L10.mT, alpha=-1.0)
+        Dt = torch.baddbmm(diag(t), L10, L10.mT, alpha=-1.0)
         if t >= 2:
             Dt[:, s:, s:].baddbmm_(L20, L20.mT, alpha=-1.0)
         Ls.append(chol(Dt))

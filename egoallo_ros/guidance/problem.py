@@ -254,6 +254,7 @@ class GuidanceProblem:
         self.free_joints = [j for j in range(J) if not touched[j]]
         self._sign_cache: dict[tuple, Tensor] = {}
         self._deps_cache: dict[tuple[int, ...], tuple[list[int], Tensor]] = {}
+        self._buffers: dict[str, Tensor] = {}
 
         shaped = body_model.with_shape(betas.to(device=device, dtype=torch.float32)
                                        .mean(dim=1, keepdim=True))
@@ -429,6 +430,24 @@ class GuidanceProblem:
     # ----------------------------------------------------------------------------------------
     # Linearization
 
+    def _blockdiag_buffer(self, name: str, blocks: Tensor) -> Tensor:
+        """`_embed_blockdiag(blocks)` written into a buffer this problem reuses.
+
+        The coupled blocks are the largest tensors of an iteration (96 MB each at T = 1024);
+        a fresh allocation of that size pays its page faults every time. So the system
+        `linearize` returns is only valid until the next `linearize` (as the LM uses it).
+        """
+        J = blocks.shape[-3]
+        shape = blocks.shape[:-3] + (3 * J, 3 * J)
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != shape or buf.dtype != blocks.dtype:
+            buf = blocks.new_empty(shape)
+            self._buffers[name] = buf
+        buf.zero_()
+        buf.view(blocks.shape[:-3] + (J, 3, J, 3)).diagonal(dim1=-4, dim2=-2).copy_(
+            blocks.movedim(-3, -1))
+        return buf
+
     def _dependencies(self, targets: list[int]) -> tuple[list[int], Tensor]:
         """The coupled joints that move any of `targets`, and their coupled-block columns.
 
@@ -477,7 +496,7 @@ class GuidanceProblem:
         return Rv_row * self._signs(targets, variables)
 
     def linearize(self, ev: Evaluation) -> LinearSystem:
-        """JᵀJ (banded) and g = Jᵀr at `ev`."""
+        """JᵀJ (banded) and g = Jᵀr at `ev`; valid until the next call (shared buffers)."""
         P = self.params
         S, T, J = self.S, self.T, self.J
         nb = NUM_BODY
@@ -547,8 +566,8 @@ class GuidanceProblem:
         # and Gram matrix are built on those columns and scattered into the coupled blocks.
         cj = self.coupled_joints
         n = 3 * len(cj)
-        Dk = _embed_blockdiag(jd[:, :, cj])
-        B1k = _embed_blockdiag(j1[:, :, cj])
+        Dk = self._blockdiag_buffer("Dk", jd[:, :, cj])
+        B1k = self._blockdiag_buffer("B1k", j1[:, :, cj])
         gk = torch.zeros(S, T, n, dtype=dt, device=dev)
         rows: list[tuple[Tensor, Tensor, Tensor]] = []  # unary (J (S,T,m,k), r (S,T,m), cols)
 
