@@ -16,6 +16,9 @@ reliable. Two runs with one seed then give the same messages. The estimator emit
 while poses arrive and the rest once the stream has been idle for its `idle_flush_s`, so every
 CPF pose after the first gets a frame.
 
+With `--hands` the image node runs too (MediaPipe on the bag's RGB frames, into the estimator's
+hand guidance).
+
 Outputs of the command: `estimate.mcap` (inputs as received and every output; log time = header
 stamp), `estimate.npz` (`Estimate.to_npz_dict` keys, from the frames the node published) and
 `demo.png` (`egoallo render` of the recording: the body on the floor under the head path).
@@ -241,6 +244,8 @@ class ReplayResult:
     estimator_counts: dict[str, int]
     seconds: float
     output_topics: dict[str, str] = field(default_factory=dict)
+    #: The image node's counts (received, processed, left, right, ...); empty without hands.
+    image_counts: dict[str, int] = field(default_factory=dict)
 
 
 class _CapturingEstimator:
@@ -270,13 +275,14 @@ def _wait(pred: Callable[[], bool], timeout_s: float, what: Callable[[], str]) -
 
 def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int = 10,
                seed: int = 0, window: int = 128, hop: int = 16, rate: float = 1.0,
-               body_model: str = "", timeout_s: float = 600.0,
+               body_model: str = "", timeout_s: float = 600.0, hands: bool = False,
                log: Callable[[str], None] = lambda s: None) -> ReplayResult:
     """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
 
-    The DDS environment must already be loopback-only (tools/ros_env.sh, the test conftest or
-    `ensure_loopback_env`). Raises ValueError for an unreadable bag, TimeoutError if the graph
-    stalls.
+    `hands`: also run the image node (MediaPipe on the bag's RGB frames) and let the estimator
+    guide with its hands (`use_hands`, post guidance). The DDS environment must already be
+    loopback-only (tools/ros_env.sh, the test conftest or `ensure_loopback_env`). Raises
+    ValueError for an unreadable bag, TimeoutError if the graph stalls.
     """
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
@@ -285,6 +291,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
     from egoallo_ros.io import ros_convert as rc
     from egoallo_ros.nodes.bag_player import BagPlayer
     from egoallo_ros.nodes.estimator_node import default_estimator_factory, EstimatorNode
+    from egoallo_ros.nodes.image_node import ImageNode
     from egoallo_ros.nodes.pose_node import PoseNode
 
     t_start = time.perf_counter()
@@ -302,6 +309,9 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             raise ValueError(f"{bag}: input topic {topic} is {topics[topic][0]}, but the "
                              f"estimator publishes {msgtype} there")
         topics.setdefault(topic, (msgtype, topic in names.latched()))
+    if hands:
+        for side in ("left", "right"):
+            topics[f"/egoallo/hands/{side}"] = ("geometry_msgs/msg/PoseArray", False)
     latched_in = sorted(t for t, (_, _, latched) in info.topics.items() if latched)
     streams_in = sorted(t for t, (_, _, latched) in info.topics.items() if not latched)
     frames: list[Any] = []
@@ -313,6 +323,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
     rclpy.init(context=context)
     executors = [SingleThreadedExecutor(context=context), SingleThreadedExecutor(context=context),
                  MultiThreadedExecutor(num_threads=2, context=context)]
+    if hands:  # the detector gets threads of its own, so it never holds up the estimator
+        executors.append(MultiThreadedExecutor(num_threads=2, context=context))
     nodes: list[Any] = []
     threads: list[threading.Thread] = []
     try:
@@ -328,8 +340,16 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             Parameter("checkpoint", value=checkpoint), Parameter("body_model", value=body_model),
             Parameter("steps", value=steps), Parameter("seed", value=seed),
             Parameter("window", value=window), Parameter("hop", value=hop),
-            Parameter("diagnostics_period_s", value=0.2)])
+            Parameter("diagnostics_period_s", value=0.2),
+            *([Parameter("use_hands", value=True), Parameter("guidance", value="post")]
+              if hands else [])])
         nodes.append(est)
+        image = None
+        if hands:
+            image = ImageNode(context=context)
+            if image.detector is None:
+                raise ValueError(f"hands requested, but {image.detector_note}")
+            nodes.append(image)
         players = [BagPlayer(context=context, node_name=f"egoallo_demo_{kind}_player",
                              parameter_overrides=[
                                  Parameter("bag", value=str(bag)),
@@ -343,6 +363,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
         for node in players:
             executors[1].add_node(node)
         executors[2].add_node(est)
+        if image is not None:
+            executors[3].add_node(image)
         threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
         for thread in threads:
             thread.start()
@@ -351,10 +373,18 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
         out_pubs = [p for p in (est.joint_pub, est.tf_pub, est.root_pub, est.head_pub,
                                 est.urdf_pub, est.marker_pub, est.betas_pub, est.height_pub,
                                 est.contacts_pub, *est.teleop_pubs.values()) if p is not None]
-        _wait(lambda: pose.cpf_pub.get_subscription_count() >= 2
-              and all(p.get_subscription_count() >= 1 for p in out_pubs)
-              and players[1].count_subscribers(info.pose_topic) >= 2,
-              30.0, lambda: "the nodes to match")
+
+        def matched() -> bool:
+            # With hands: the estimator and the recorder take them, the image node the frames.
+            if image is not None and (
+                    any(p.get_subscription_count() < 2 for p in image.hand_pubs.values())
+                    or players[1].count_subscribers(image.image_topic) < 2):
+                return False
+            return (pose.cpf_pub.get_subscription_count() >= 2
+                    and all(p.get_subscription_count() >= 1 for p in out_pubs)
+                    and players[1].count_subscribers(info.pose_topic) >= 2)
+
+        _wait(matched, 30.0, lambda: "the nodes to match")
         log_t(f"replaying {bag}: latched {latched_in}")
         players[0].play()
         _wait(lambda: _graph_ready(recorder, info), 30.0,
@@ -384,7 +414,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
         return ReplayResult(recorder=recorder, frames=frames, bag=info, checkpoint=checkpoint,
                             cpf_published=pose.published, pose_drops=dict(pose.drop_counts),
                             estimator_counts=dict(est.counts),
-                            seconds=time.perf_counter() - t_start, output_topics=outputs)
+                            seconds=time.perf_counter() - t_start, output_topics=outputs,
+                            image_counts={} if image is None else dict(image.counts))
     finally:
         for ex in executors:
             ex.shutdown(timeout_sec=5.0)
@@ -456,6 +487,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="give up when the graph has not drained S seconds after playing")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (1: the estimator shares small machines)")
+    p.add_argument("--hands", action="store_true",
+                   help="also run the image node on the bag's RGB frames (MediaPipe) and guide "
+                   "the estimator with its hands (post guidance)")
     p.set_defaults(func=_demo)
 
 
@@ -473,7 +507,7 @@ def _demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = run_replay(args.bag, checkpoint=checkpoint, steps=args.steps, seed=args.seed,
                         rate=args.rate, body_model=args.body_model, timeout_s=args.timeout,
-                        log=lambda s: print(s, file=sys.stderr))
+                        hands=args.hands, log=lambda s: print(s, file=sys.stderr))
     t_replay = time.perf_counter() - t0
     counts = result.recorder.write(out / "estimate.mcap", (result.bag.start_ns,
                                                            result.bag.end_ns))
@@ -491,6 +525,9 @@ def _demo(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - t0:.1f} s")
     for topic, n in sorted(counts.items()):
         print(f"  {topic}: {n}")
+    if result.image_counts:
+        print(f"image node: {result.image_counts}; estimator hands: "
+              f"{ {k: v for k, v in result.estimator_counts.items() if k.startswith('hands')} }")
     return 0
 
 
