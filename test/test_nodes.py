@@ -429,7 +429,8 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
 
     The observation is the rest pose's left wrist (reachable by construction) seen from the RGB
     camera, whose extrinsic comes from /tf_static as `aria-to-bag` writes it (the real demo
-    recording's values). A malformed message and one from an unknown camera are counted drops.
+    recording's values). A malformed message is a counted drop; one from a camera with no
+    extrinsic is held until /tf_static gives one (here never).
     """
     pose, est = make_pipeline(graph, body_npz, guidance="post", use_hands=True)
     wrists = graph.collect(PoseStamped, "teleop/left_wrist_pose")
@@ -482,7 +483,8 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
     time.sleep(0.2)
     assert len(wrists) == n_cpf - 1
     c = est.counts
-    assert c["hands_dropped_invalid"] == 1 and c["hands_dropped_no_extrinsic"] == 1, c
+    assert c["hands_dropped_invalid"] == 1 and c["hands_dropped_no_extrinsic"] == 0, c
+    assert len(est._hands_waiting) == 1 and est._hands_waiting[0][0] == "some_other_camera"
     assert c["hands_used"] == n_cpf, c
     wait_for(lambda: any(int(d.get("window_hand_frames", 0)) > 0
                          for d in diag_values(diags, "estimator")), 5, "window_hand_frames")
@@ -497,6 +499,38 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
     # Measured: 0.15 m with the observations, 0.37 m when they go to an unknown camera (the
     # random denoiser's priors and the post phase's 20 iterations leave part of the way).
     assert np.mean(errors) < 0.25, errors
+
+
+def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
+        ros_context: Any, body_npz: Path) -> None:
+    """max_queue bounds the backlog: the oldest pose or hand goes, counted.
+
+    Floor and /tf_static items never do (the node is not spinning here, so nothing drains).
+    """
+    est = EstimatorNode(context=ros_context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "body_model": str(body_npz), "max_queue": 4,
+            "guidance": "post", "use_hands": True}.items()])
+    try:
+        est._on_floor(Float64(data=0.0))
+        est._on_tf_static(TFMessage(transforms=[TransformStamped(child_frame_id="aria_cpf")]))
+        stamps = [BASE_NS + round(k * PERIOD_NS) for k in range(5)]
+        for s in stamps:
+            est._on_cpf_pose(pose_msg(s, T_world_device(0.0)))
+        hand = hand_to_pose_array(None, np.full((21, 3), 0.3), np.array([1.0, 0, 0, 0]), None)
+        hand.header.frame_id = "aria_camera_rgb_optical"
+        est._on_hand(hand, "left")
+        est._on_hand(hand, "left")
+        kinds = [k for k, _ in est._queue]
+        # 5 poses into 2 free slots: 3 dropped; each hand then pushes out the oldest left.
+        assert kinds == ["floor", "tf_static", "hand", "hand"]
+        assert est.counts["dropped_queue_full"] == 3 + 2
+        assert est.counts["hands_dropped_queue_full"] == 0
+        est._on_hand(hand, "left")
+        assert [k for k, _ in est._queue] == ["floor", "tf_static", "hand", "hand"]
+        assert est.counts["hands_dropped_queue_full"] == 1
+    finally:
+        est.destroy_node()
 
 
 # -- parameters -------------------------------------------------------------------------------

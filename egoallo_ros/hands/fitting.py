@@ -261,8 +261,8 @@ class FitConfig:
     iterations: int = 15
     #: Rescale the detected 3-D keypoints about the camera centre so that their bone lengths
     #: sum to the model hand's (projections unchanged). A detector's metric hand has its own
-    #: size (MediaPipe's is ~15 % smaller than the body model's), and monocular depth scales
-    #: with it; the body's hand is the size the guidance assumes.
+    #: size (MediaPipe's: 0.87–1.02× the body model's on the sample frames, varying per
+    #: frame), and monocular depth scales with it; the body's hand is what the guidance uses.
     match_model_scale: bool = True
     lambda_init: float = 1e-2
     tolerance: float = 1e-8

@@ -153,8 +153,10 @@ class EstimatorNode(Node):
                        "dropped_queue_full": 0, "dropped_invalid": 0, "idle_flushes": 0}
         if self.use_hands:
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
-                            "hands_dropped_no_extrinsic": 0}
+                            "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
         self._tf_static = StaticTfTree()
+        #: Hands whose camera has no extrinsic yet (oldest dropped, counted, beyond 256).
+        self._hands_waiting: deque[tuple[str, Any]] = deque(maxlen=256)
         self._camera_frame: str | None = None
         self._hand_frames = 0
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
@@ -285,7 +287,8 @@ class EstimatorNode(Node):
             "Republish the URDF when any beta moves by more than this.",
             float_range=(0.0, 100.0))
         self.max_queue: int = declare(self, "max_queue", 4096,
-                                      "Bound on queued CPF poses (oldest dropped, counted).",
+                                      "Bound on queued inputs (the oldest pose or hand is "
+                                      "dropped, counted).",
                                       int_range=(1, 1_000_000))
         self.idle_flush_s: float = declare(
             self, "idle_flush_s", 1.0,
@@ -339,10 +342,19 @@ class EstimatorNode(Node):
             if not np.all(np.isfinite(T)) or (frame and frame != self.world_frame):
                 self.counts["dropped_invalid"] += 1
                 return
-            if len(self._queue) >= self.max_queue:
-                self._queue.popleft()
-                self.counts["dropped_queue_full"] += 1
+            self._make_room()
             self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
+
+    def _make_room(self) -> None:
+        """At `max_queue`, drop the oldest pose or hand (counted); floor and /tf_static stay."""
+        if len(self._queue) < self.max_queue:
+            return
+        for i, (kind, _) in enumerate(self._queue):
+            if kind in ("pose", "hand"):
+                del self._queue[i]
+                self.counts["dropped_queue_full" if kind == "pose"
+                            else "hands_dropped_queue_full"] += 1
+                return
 
     def _on_hand(self, msg: PoseArray, side: str) -> None:
         with self._lock:
@@ -353,6 +365,7 @@ class EstimatorNode(Node):
                 self.counts["hands_dropped_invalid"] += 1
                 self.get_logger().warn(f"dropping {side} hand: {exc}", throttle_duration_sec=5.0)
                 return
+            self._make_room()
             self._queue.append(("hand", item))
 
     def _on_tf_static(self, msg: Any) -> None:
@@ -424,14 +437,21 @@ class EstimatorNode(Node):
             except ValueError as exc:
                 self.get_logger().warn(f"ignoring a /tf_static transform: {exc}")
         self._camera_frame = None  # look the extrinsic up again
+        waiting = list(self._hands_waiting)
+        self._hands_waiting.clear()
+        for frame, hand in waiting:
+            self._add_hand(frame, hand)
 
     def _add_hand(self, frame: str, hand: Any) -> None:
         if frame != self._camera_frame:
             T_camera_cpf = self._tf_static.lookup(frame, self.cpf_frame)
             if T_camera_cpf is None:
-                self.counts["hands_dropped_no_extrinsic"] += 1
+                # /tf_static may still be on its way: hold the hand (bounded) until it comes.
+                if len(self._hands_waiting) == self._hands_waiting.maxlen:
+                    self.counts["hands_dropped_no_extrinsic"] += 1
+                self._hands_waiting.append((frame, hand))
                 self.get_logger().warn(
-                    f"no /tf_static path from {self.cpf_frame} to {frame}: hand dropped",
+                    f"no /tf_static path from {self.cpf_frame} to {frame} yet: hand held",
                     throttle_duration_sec=5.0)
                 return
             self.estimator.set_T_camera_cpf(T_camera_cpf)
@@ -508,6 +528,7 @@ class EstimatorNode(Node):
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
              ("window_time_s_max", float(np.max(win)) if win else 0.0),
              ("window_hand_frames", self._hand_frames),
+             ("hands_waiting_extrinsic", len(self._hands_waiting)),
              ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
         self.diag_pub.publish(diagnostic_array(self, status))
 
