@@ -144,21 +144,22 @@ class BlockBanded:
         B, T, n, _ = self.diag.shape
         dtype, device = self.diag.dtype, self.diag.device
         damping = torch.as_tensor(damping, dtype=dtype, device=device).expand(B)
-        if 0 < self.off2.shape[-1] < n:
+        m = self.off2.shape[-1]
+        if 0 < m < n:
             return block_pentadiagonal_solve(self.diag, self.off1, self.off2, rhs, damping)
-        eye = torch.eye(n, dtype=dtype, device=device)
-        diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
-        if self.off2.shape[-1] == 0:
-            return block_tridiagonal_solve(diag, self.off1, rhs)
-        a = self.off2.abs()
-        touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
+        touched = torch.zeros(n, dtype=torch.bool, device=device)
+        if m:
+            a = self.off2.abs()
+            touched = (a.amax(dim=(0, 1, 2)) > 0) | (a.amax(dim=(0, 1, 3)) > 0)
+        if not bool(touched.any()):  # no second band after all: block-tridiagonal
+            eye = torch.eye(n, dtype=dtype, device=device)
+            return block_tridiagonal_solve(self.diag + damping.reshape(-1, 1, 1, 1) * eye,
+                                           self.off1, rhs)
         perm = torch.cat((torch.nonzero(~touched)[:, 0], torch.nonzero(touched)[:, 0]))
-        if not bool(touched.any()):
-            return block_tridiagonal_solve(diag, self.off1, rhs)
         tail = perm[n - int(touched.sum()):]
         x = block_pentadiagonal_solve(
-            diag[:, :, perm][:, :, :, perm], self.off1[:, :, perm][:, :, :, perm],
-            self.off2[:, :, tail][:, :, :, tail], rhs[:, :, perm])
+            self.diag[:, :, perm][:, :, :, perm], self.off1[:, :, perm][:, :, :, perm],
+            self.off2[:, :, tail][:, :, :, tail], rhs[:, :, perm], damping)
         out = torch.empty_like(x)
         out[:, :, perm] = x
         return out

@@ -85,12 +85,14 @@ def _log_of_matrix(R: Tensor) -> Tensor:
     return so3_log(matrix_to_quat(R))
 
 
-def _embed_blockdiag(blocks: Tensor) -> Tensor:
-    """(..., J, 3, 3) per-joint blocks -> (..., 3J, 3J) block-diagonal matrix."""
+def _embed_blockdiag(blocks: Tensor, out: Tensor | None = None) -> Tensor:
+    """(..., J, 3, 3) per-joint blocks -> (..., 3J, 3J) block-diagonal matrix (into `out`)."""
     J = blocks.shape[-3]
-    out = blocks.new_zeros(blocks.shape[:-3] + (J, 3, J, 3))
-    out.diagonal(dim1=-4, dim2=-2).copy_(blocks.movedim(-3, -1))
-    return out.reshape(blocks.shape[:-3] + (3 * J, 3 * J))
+    shape = blocks.shape[:-3] + (3 * J, 3 * J)
+    out = blocks.new_zeros(shape) if out is None else out.zero_()
+    out.view(blocks.shape[:-3] + (J, 3, J, 3)).diagonal(dim1=-4, dim2=-2).copy_(
+        blocks.movedim(-3, -1))
+    return out
 
 
 def _tt(a: Tensor, b: Tensor) -> Tensor:
@@ -240,13 +242,14 @@ class GuidanceProblem:
         self.parents = parents[:J]
         self.levels = _levels(parents, J)
         self.head_chain = _ancestors(parents, HEAD)[::-1]
-        self.sign = torch.as_tensor(_sign_matrix(parents, J), dtype=dtype, device=device)
+        sign = _sign_matrix(parents, J)
+        self.sign = torch.as_tensor(sign, dtype=dtype, device=device)
         targets = list(TORSO_JOINTS) + list(FOOT_JOINTS)
         if self.use_hamer_wrist or self.use_aria:
             targets += list(WRISTS)
         if self.use_reproj:
             targets += [j for side in REPROJ_JOINTS for j in side]
-        touched = np.abs(_sign_matrix(parents, J)[targets]).sum(0) > 0
+        touched = np.abs(sign[targets]).sum(0) > 0
         # Hand joints first: only body joints carry the velocity term (the second band), and
         # the banded solver wants those variables last (`BlockBanded.off2` holds just them).
         self.coupled_joints = sorted((j for j in range(J) if touched[j]),
@@ -441,12 +444,8 @@ class GuidanceProblem:
         shape = blocks.shape[:-3] + (3 * J, 3 * J)
         buf = self._buffers.get(name)
         if buf is None or buf.shape != shape or buf.dtype != blocks.dtype:
-            buf = blocks.new_empty(shape)
-            self._buffers[name] = buf
-        buf.zero_()
-        buf.view(blocks.shape[:-3] + (J, 3, J, 3)).diagonal(dim1=-4, dim2=-2).copy_(
-            blocks.movedim(-3, -1))
-        return buf
+            buf = self._buffers[name] = blocks.new_empty(shape)
+        return _embed_blockdiag(blocks, buf)
 
     def _dependencies(self, targets: list[int]) -> tuple[list[int], Tensor]:
         """The coupled joints that move any of `targets`, and their coupled-block columns.
