@@ -340,10 +340,7 @@ def test_image_hands_guide_the_estimator(hands_run: Run, runs: list[Run]) -> Non
 
     tree = StaticTfTree()
     for msg in hands_run.messages("/tf_static"):
-        for t in msg.transforms:
-            tr, r = t.transform.translation, t.transform.rotation
-            tree.add(t.header.frame_id, t.child_frame_id,
-                     pose_to_wxyz_xyz((tr.x, tr.y, tr.z), (r.x, r.y, r.z, r.w)))
+        assert not tree.add_transforms(msg.transforms)
     stamps = hands_run.npz["timestamps_ns"]
     np.testing.assert_array_equal(stamps, runs[0].npz["timestamps_ns"])
     errors: dict[str, list[float]] = {"hands": [], "none": []}

@@ -79,25 +79,21 @@ def _frames_bag(path: Path) -> tuple[Iterator[tuple[int, np.ndarray]], PinholeCa
     """Images, the CameraInfo pinhole and T_camera_cpf from /tf_static (the ROS path)."""
     import cv2
 
-    from egoallo_ros.hands.camera import T_camera_cpf
     from egoallo_ros.io import bags
-    from egoallo_ros.io import ros_convert as rc
+    from egoallo_ros.io.tf_tree import StaticTfTree
 
     cam = None
-    statics: dict[str, np.ndarray] = {}
+    statics = StaticTfTree()
     with bags.open_bag(path) as reader:
         for conn, _, raw in bags.iter_messages(reader, [bags.RGB_INFO, bags.TF_STATIC]):
             msg = bags.deserialize(raw, conn.msgtype, path)
             if conn.topic == bags.RGB_INFO and cam is None:
                 cam = PinholeCamera.from_camera_info(msg)
             elif conn.topic == bags.TF_STATIC:
-                for tf in msg.transforms:
-                    statics[tf.child_frame_id] = rc.transform_from_msg(tf.transform)
+                statics.add_transforms(msg.transforms)
     if cam is None:
         raise ValueError(f"{path}: no {bags.RGB_INFO} messages")
-    T_cc = None
-    if bags.CPF_FRAME in statics and bags.RGB_FRAME in statics:
-        T_cc = T_camera_cpf(statics[bags.RGB_FRAME], statics[bags.CPF_FRAME])
+    T_cc = statics.lookup(bags.RGB_FRAME, bags.CPF_FRAME)
 
     def gen() -> Iterator[tuple[int, np.ndarray]]:
         with bags.open_bag(path) as reader:

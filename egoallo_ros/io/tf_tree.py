@@ -7,9 +7,13 @@ lookups (the CPF → camera extrinsic of the Aria glasses: `aria_device` → `ar
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import Any
+
 import numpy as np
 
 from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+from egoallo_ros.geometry.ros_quat import pose_to_wxyz_xyz
 
 
 class StaticTfTree:
@@ -30,6 +34,21 @@ class StaticTfTree:
         if not np.all(np.isfinite(T)):
             raise ValueError(f"transform {parent!r} -> {child!r} has NaN or Inf")
         self._parent[child] = (parent, T)
+
+    def add_transforms(self, transforms: Iterable[Any]) -> list[str]:
+        """Add geometry_msgs/TransformStamped messages (rclpy or rosbags alike).
+
+        Returns one error text per transform that was rejected (the others are kept).
+        """
+        errors = []
+        for t in transforms:
+            tr, r = t.transform.translation, t.transform.rotation
+            try:
+                self.add(t.header.frame_id, t.child_frame_id,
+                         pose_to_wxyz_xyz((tr.x, tr.y, tr.z), (r.x, r.y, r.z, r.w)))
+            except ValueError as exc:
+                errors.append(str(exc))
+        return errors
 
     def _to_root(self, frame: str) -> tuple[str, np.ndarray]:
         """(root, T_root_frame), walking up at most len(self) edges (a cycle stops the walk)."""

@@ -369,13 +369,8 @@ class EstimatorNode(Node):
             self._queue.append(("hand", item))
 
     def _on_tf_static(self, msg: Any) -> None:
-        edges = []
-        for t in msg.transforms:
-            tr, r = t.transform.translation, t.transform.rotation
-            edges.append((t.header.frame_id, t.child_frame_id,
-                          pose_to_wxyz_xyz((tr.x, tr.y, tr.z), (r.x, r.y, r.z, r.w))))
         with self._lock:
-            self._queue.append(("tf_static", edges))
+            self._queue.append(("tf_static", list(msg.transforms)))
 
     def _on_floor(self, msg: Float64) -> None:
         if np.isfinite(msg.data):
@@ -430,12 +425,9 @@ class EstimatorNode(Node):
             self._flush()
             self.counts["idle_flushes"] += 1
 
-    def _add_tf_static(self, edges: list[tuple[str, str, np.ndarray]]) -> None:
-        for parent, child, T in edges:
-            try:
-                self._tf_static.add(parent, child, T)
-            except ValueError as exc:
-                self.get_logger().warn(f"ignoring a /tf_static transform: {exc}")
+    def _add_tf_static(self, transforms: list[Any]) -> None:
+        for error in self._tf_static.add_transforms(transforms):
+            self.get_logger().warn(f"ignoring a /tf_static transform: {error}")
         self._camera_frame = None  # look the extrinsic up again
         waiting = list(self._hands_waiting)
         self._hands_waiting.clear()
