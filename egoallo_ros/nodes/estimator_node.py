@@ -421,8 +421,7 @@ class EstimatorNode(Node):
                 self._hand_frames = getattr(self.estimator, "last_hand_frames", 0)
                 if frames:
                     self._publish_frames(frames)
-        if idle and self.idle_flush_s > 0 and self.estimator.pending_frames:
-            self._flush()
+        if idle and self.idle_flush_s > 0 and self._flush():
             self.counts["idle_flushes"] += 1
 
     def _add_tf_static(self, transforms: list[Any]) -> None:
@@ -456,14 +455,16 @@ class EstimatorNode(Node):
             return
         self.counts["hands_used"] += 1
 
-    def _flush(self) -> None:
-        """Emit the buffered frames no window has covered yet (before a reset loses them)."""
-        if self.estimator.buffer_fill >= 2 and self.estimator.pending_frames:
-            t0 = time.monotonic()
-            frames = self.estimator.run_window()
-            self._window_s.append(time.monotonic() - t0)
-            if frames:
-                self._publish_frames(frames)
+    def _flush(self) -> bool:
+        """Emit the buffered frames no window has covered yet; False when there were none."""
+        if self.estimator.buffer_fill < 2 or not self.estimator.pending_frames:
+            return False
+        t0 = time.monotonic()
+        frames = self.estimator.run_window()
+        self._window_s.append(time.monotonic() - t0)
+        if frames:
+            self._publish_frames(frames)
+        return True
 
     def _reset(self, why: str) -> None:
         self.counts["resets"] += 1
