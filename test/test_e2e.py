@@ -298,27 +298,35 @@ def test_truncated_or_corrupt_bags_give_clear_errors(tmp_path: Path, ros_context
 # --- hands: image node → estimator ----------------------------------------------------------
 
 
+#: Hop of the hands runs: the first window then waits for 64 poses (2.1 s at real time), so
+#: the detections of the first frames are in before it, however busy the CPU is (a window
+#: pins the frames it emits: a later detection cannot change them).
+HANDS_HOP = 64
+
+
 @pytest.fixture(scope="module")
-def hands_run(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Iterator[Run]:
-    """The demo bag with the image node (MediaPipe on its 8 real RGB frames) and use_hands."""
+def hands_runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Iterator[list[Run]]:
+    """The demo bag with post guidance, with and without the image node's hands (use_hands)."""
     pytest.importorskip("mediapipe", reason="the hands extra is not installed")
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        # Real time: a window pins the frames it emits, so a detection must reach the
-        # estimator before the first window (16 frames, 0.53 s) to guide the frames it sees.
-        result = demo.run_replay(demo.DEMO_BAG, checkpoint=checkpoint, steps=2, seed=5,
-                                 hop=HOP, rate=1.0, timeout_s=180.0, hands=True)
-        path = tmp_path_factory.mktemp("e2e_hands") / "estimate.mcap"
-        result.recorder.write(path, (result.bag.start_ns, result.bag.end_ns))
-        yield Run(result, path, demo.estimate_npz(result.frames))
+        out = []
+        for hands in (True, False):
+            result = demo.run_replay(demo.DEMO_BAG, checkpoint=checkpoint, steps=2, seed=5,
+                                     hop=HANDS_HOP, rate=1.0, timeout_s=180.0,
+                                     guidance="post", hands=hands)
+            path = tmp_path_factory.mktemp("e2e_hands") / "estimate.mcap"
+            result.recorder.write(path, (result.bag.start_ns, result.bag.end_ns))
+            out.append(Run(result, path, demo.estimate_npz(result.frames)))
+        yield out
     finally:
         torch.set_num_threads(threads)
 
 
-def test_image_hands_guide_the_estimator(hands_run: Run, runs: list[Run]) -> None:
+def test_image_hands_guide_the_estimator(hands_runs: list[Run]) -> None:
     """Real frames → MediaPipe + fit → PoseArrays over DDS → the estimator's wrist follows them.
 
     The frames come from another recording than the walk (data/demo/ATTRIBUTION.md), so the
@@ -328,6 +336,7 @@ def test_image_hands_guide_the_estimator(hands_run: Run, runs: list[Run]) -> Non
     from egoallo_ros.geometry.ros_quat import pose_to_wxyz_xyz
     from egoallo_ros.io.tf_tree import StaticTfTree
 
+    hands_run, plain = hands_runs
     res = hands_run.result
     img, est = res.image_counts, res.estimator_counts
     assert img["received"] == 8 and img["processed"] >= 1 and img["left"] >= 1
@@ -336,23 +345,25 @@ def test_image_hands_guide_the_estimator(hands_run: Run, runs: list[Run]) -> Non
     assert len(hands) == img["left"] and est["hands_received"] == img["left"] + img["right"]
     assert est["hands_used"] == est["hands_received"]
     assert est["hands_dropped_invalid"] == est["hands_dropped_no_extrinsic"] == 0
-    assert len(res.frames) == len(runs[0].result.frames) and est["resets"] == 0
+    assert len(res.frames) == len(plain.result.frames) and est["resets"] == 0
+    assert not plain.result.image_counts and "hands_received" not in plain.result.estimator_counts
 
     tree = StaticTfTree()
     for msg in hands_run.messages("/tf_static"):
         assert not tree.add_transforms(msg.transforms)
     stamps = hands_run.npz["timestamps_ns"]
-    np.testing.assert_array_equal(stamps, runs[0].npz["timestamps_ns"])
+    np.testing.assert_array_equal(stamps, plain.npz["timestamps_ns"])
     errors: dict[str, list[float]] = {"hands": [], "none": []}
     for msg in hands:
         p, o = msg.poses[0].position, msg.poses[0].orientation
         T_camera_wrist = pose_to_wxyz_xyz((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
         T_cpf_camera = tree.lookup("aria_cpf", msg.header.frame_id)
         k = int(np.argmin(np.abs(stamps - rc.stamp_ns(msg.header.stamp))))
-        for name, run in (("hands", hands_run), ("none", runs[0])):
+        for name, run in (("hands", hands_run), ("none", plain)):
             T_world_cpf = run.npz["Ts_world_cpf"][k].astype(np.float64)
             seen = se3_compose(se3_compose(T_world_cpf, T_cpf_camera), T_camera_wrist)[4:]
             wrist = run.npz["joints_world"][0, k, 20]  # left wrist, 52-joint indexing
             errors[name].append(float(np.linalg.norm(wrist - seen)))
-    # Measured: 0.06 m with the hands, 0.34 m without (one left-hand detection in the frames).
+    # Measured: 0.07 m with the hands, 0.40 m without (one left-hand detection in the frames),
+    # both with post guidance and the same hop.
     assert np.mean(errors["hands"]) < 0.5 * np.mean(errors["none"]), errors

@@ -275,12 +275,14 @@ def _wait(pred: Callable[[], bool], timeout_s: float, what: Callable[[], str]) -
 
 def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int = 10,
                seed: int = 0, window: int = 128, hop: int = 16, rate: float = 1.0,
-               body_model: str = "", timeout_s: float = 600.0, hands: bool = False,
+               body_model: str = "", timeout_s: float = 600.0, guidance: str = "off",
+               hands: bool = False,
                log: Callable[[str], None] = lambda s: None) -> ReplayResult:
     """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
 
-    `hands`: also run the image node (MediaPipe on the bag's RGB frames) and let the estimator
-    guide with its hands (`use_hands`, post guidance). The DDS environment must already be
+    `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
+    (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
+    (`use_hands`; guidance "off" then means "post"). The DDS environment must already be
     loopback-only (tools/ros_env.sh, the test conftest or `ensure_loopback_env`). Raises
     ValueError for an unreadable bag, TimeoutError if the graph stalls.
     """
@@ -341,8 +343,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             Parameter("steps", value=steps), Parameter("seed", value=seed),
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
-            *([Parameter("use_hands", value=True), Parameter("guidance", value="post")]
-              if hands else [])])
+            Parameter("guidance", value="post" if hands and guidance == "off" else guidance),
+            Parameter("use_hands", value=hands)])
         nodes.append(est)
         image = None
         if hands:
