@@ -10,7 +10,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*", "bench", "tools"]),
-    package_data={PACKAGE: ["assets/*.npz", "assets/*.md", "assets/*/*.yaml",
+    package_data={PACKAGE: ["assets/*.npz", "assets/*.md", "assets/*.json", "assets/*/*.yaml",
                             "assets/*/*/*.safetensors", "assets/*/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -1,9 +1,11 @@
-"""Training the motion prior: AdamW, warm-up then constant LR, grad clipping, resumable.
+"""Training the motion prior: AdamW, warm-up then constant or cosine LR, EMA, resumable.
 
 CPU by default; CUDA with bf16 autocast when a GPU is present; data parallel under `torchrun`
 (each process draws its own windows; gradients are averaged by DDP). Checkpoints are written in
 the official layout, and the optimizer state in a safetensors file beside them (no pickles),
-so a run stopped at any time resumes from its last checkpoint.
+so a run stopped at any time resumes from its last checkpoint. The EMA of the weights is its
+own experiment dir in the official layout (`OUT/ema/`), so evaluation, export and the
+estimator read it like any checkpoint.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
 
 OPTIMIZER_FILE = "optimizer.safetensors"
+EMA_DIR = "ema"
 
 
 @dataclass(frozen=True)
@@ -42,11 +45,22 @@ class TrainConfig:
     learning_rate: float = 1e-4
     weight_decay: float = 1e-4
     warmup_steps: int = 1000
+    #: "constant" after warm-up (the reference), or "cosine": decays to
+    #: `min_lr_ratio`·lr at `max_steps`, so a fixed budget ends on small steps.
+    lr_schedule: str = "constant"
+    min_lr_ratio: float = 0.05
+    #: The step the schedule starts from (a run initialized from a step-N checkpoint warms up
+    #: again from N: its optimizer moments are new).
+    schedule_origin: int = 0
+    #: Decay of the exponential moving average of the weights (0 disables it).
+    ema_decay: float = 0.0
     max_grad_norm: float = 1.0
     subseq_len: int = 128
     max_steps: int = 1_000_000
     max_minutes: float = math.inf
     checkpoint_every: int = 500
+    #: Newest checkpoints kept (0: all, e.g. for a learning curve); older ones only cost disk.
+    keep_checkpoints: int = 3
     log_every: int = 10
     val_every: int = 500
     val_windows: int = 64
@@ -56,6 +70,15 @@ class TrainConfig:
     #: The paper's NoShape ablation: the β target is the mean shape (zeros), so the model never
     #: learns body shape and every estimate has the mean body's height.
     no_shape: bool = False
+
+    def __post_init__(self) -> None:
+        """Reject settings the loop cannot run with, naming the field."""
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be constant or cosine, not {self.lr_schedule!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -87,8 +110,37 @@ def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = 
 
 
 def lr_at(step: int, config: TrainConfig) -> float:
-    """Linear warm-up, then constant."""
-    return config.learning_rate * min(1.0, (step + 1) / max(config.warmup_steps, 1))
+    """Linear warm-up from `schedule_origin`, then constant or cosine down to `max_steps`."""
+    since = max(step - config.schedule_origin, 0)
+    warm = min(1.0, (since + 1) / max(config.warmup_steps, 1))
+    if config.lr_schedule == "constant":
+        return config.learning_rate * warm
+    span = max(config.max_steps - config.schedule_origin - config.warmup_steps, 1)
+    progress = min(max((since - config.warmup_steps) / span, 0.0), 1.0)
+    r = config.min_lr_ratio
+    return config.learning_rate * warm * (r + (1 - r) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+class WeightAverage:
+    """Exponential moving average of a model's floating-point weights (fp32, same device)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        """Start the average at the model's current weights."""
+        self.decay = decay
+        self.shadow = {k: v.detach().clone().float() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        """shadow ← d·shadow + (1 − d)·weights."""
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.shadow[k].lerp_(v.detach().float(), 1.0 - self.decay)
+
+    def copy_to(self, model: EgoDenoiser) -> EgoDenoiser:
+        """A copy of `model` holding the averaged weights."""
+        averaged = EgoDenoiser(model.config).to(next(model.parameters()).device)
+        averaged.load_state_dict(self.shadow)
+        return averaged.eval()
 
 
 def save_optimizer(path: Path, optimizer: torch.optim.AdamW, model: torch.nn.Module,
@@ -141,8 +193,13 @@ def validation_loss(model: EgoDenoiser, schedule: NoiseSchedule,
 
 
 def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConfig | str = "small",
-          config: TrainConfig = TrainConfig(), device: str = "auto", resume: bool = True) -> Path:
-    """Train (or resume) a denoiser on a prepared training set; returns the experiment dir."""
+          config: TrainConfig = TrainConfig(), device: str = "auto", resume: bool = True,
+          init: str | Path | None = None) -> Path:
+    """Train (or resume) a denoiser on a prepared training set; returns the experiment dir.
+
+    `init`: a checkpoint to start from when `out_dir` has none yet (its weights, its step and,
+    if it has one beside it, its EMA); the optimizer moments start fresh.
+    """
     from egoallo_ros.motion.dataset import TrainingSet
 
     ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -165,15 +222,26 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     step = 0
-    if resume and any(out_dir.glob("checkpoints_*")):
-        ckpt = resolve_checkpoint_dir(out_dir)
+    ema_source: Path | None = None
+    resuming = resume and any(out_dir.glob("checkpoints_*"))
+    if resuming or init is not None:
+        ckpt = resolve_checkpoint_dir(out_dir if resuming or init is None else Path(init))
         loaded = load_denoiser(ckpt, device)
         if loaded.config != model_config:
-            raise ValueError(f"{out_dir} holds a different model config; use a new --out")
+            raise ValueError(f"{ckpt} holds a different model config than --config; "
+                             "use a new --out or the matching --config")
         model.load_state_dict(loaded.state_dict())
-        if (ckpt / OPTIMIZER_FILE).is_file():
+        if resuming and (ckpt / OPTIMIZER_FILE).is_file():
             load_optimizer(ckpt / OPTIMIZER_FILE, optimizer, model)
         step = int(ckpt.name.split("_")[-1])
+        ema_ckpt = ckpt.parent / EMA_DIR / ckpt.name
+        ema_source = ema_ckpt if (ema_ckpt / "model.safetensors").is_file() else None
+    ema: WeightAverage | None = None
+    if config.ema_decay > 0 and rank == 0:
+        ema = WeightAverage(model, config.ema_decay)
+        if ema_source is not None:
+            ema.shadow = {k: v.float() for k, v in
+                          load_denoiser(ema_source, device).state_dict().items()}
     net: torch.nn.Module = model
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(model)
@@ -227,6 +295,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
             optimizer.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             bar.update(1)
             val = ""
@@ -243,12 +313,12 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
                 log_file.flush()
                 bar.set_postfix(loss=f"{loss.item():.4f}")
             if rank == 0 and step % config.checkpoint_every == 0:
-                _checkpoint(out_dir, step, model, optimizer)
+                _checkpoint(out_dir, step, model, optimizer, ema, config.keep_checkpoints)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if rank == 0:
-            _checkpoint(out_dir, step, model, optimizer)
+            _checkpoint(out_dir, step, model, optimizer, ema, config.keep_checkpoints)
         log_file.close()
         bar.close()
         if ddp:
@@ -256,13 +326,19 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     return out_dir
 
 
-def _checkpoint(out_dir: Path, step: int, model: EgoDenoiser,
-                optimizer: torch.optim.AdamW) -> None:
+def _checkpoint(out_dir: Path, step: int, model: EgoDenoiser, optimizer: torch.optim.AdamW,
+                ema: WeightAverage | None, keep: int) -> None:
     ckpt = save_checkpoint(out_dir, step, model)
     save_optimizer(ckpt / OPTIMIZER_FILE, optimizer, model, step)
-    # Keep the newest three checkpoints; older ones only cost disk.
-    older = sorted((int(p.name.split("_")[-1]), p) for p in out_dir.glob("checkpoints_*"))
-    for _, p in older[:-3]:
-        for f in p.iterdir():
-            f.unlink()
-        p.rmdir()
+    dirs = [out_dir]
+    if ema is not None:
+        save_checkpoint(out_dir / EMA_DIR, step, ema.copy_to(model))
+        dirs.append(out_dir / EMA_DIR)
+    if keep <= 0:
+        return
+    for d in dirs:
+        older = sorted((int(p.name.split("_")[-1]), p) for p in d.glob("checkpoints_*"))
+        for _, p in older[:-keep]:
+            for f in p.iterdir():
+                f.unlink()
+            p.rmdir()

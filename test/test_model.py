@@ -21,7 +21,12 @@ from egoallo_ros.geometry import (
     se3_exp,
     yaw_quat,
 )
-from egoallo_ros.model.checkpoint import config_from_yaml, load_denoiser, save_checkpoint
+from egoallo_ros.model.checkpoint import (
+    config_from_yaml,
+    config_to_yaml,
+    load_denoiser,
+    save_checkpoint,
+)
 from egoallo_ros.model.conditioning import fourier_encode, make_cond_raw, relative_cpf_motion
 from egoallo_ros.model.config import DenoiserConfig, OFFICIAL, TINY
 from egoallo_ros.model.network import EgoDenoiser
@@ -165,6 +170,20 @@ def test_yaml_loader_is_safe() -> None:
     with pytest.raises(ValueError, match="unknown config fields"):
         config_from_yaml("d_latent: 64\nnot_a_field: 1\n")
     assert config_from_yaml("d_latent: 64\nnum_heads: 4\n").d_latent == 64
+
+
+def test_official_dump_with_cached_d_cond_loads(tmp_path: Path) -> None:
+    # The official training code dumps the config after building the model, so the cached
+    # property d_cond sits beside the fields; the value must agree with the fields.
+    official = config_to_yaml(OFFICIAL) + "d_cond: 154\n"
+    assert config_from_yaml(official) == OFFICIAL
+    absrel = config_to_yaml(TINY.replace(cond_param="absrel")) + "d_cond: 168\n"
+    assert config_from_yaml(absrel).d_cond == 168
+    with pytest.raises(ValueError, match="d_cond: 155 disagrees with the 154"):
+        config_from_yaml(config_to_yaml(OFFICIAL) + "d_cond: 155\n")
+    _write_official_layout(tmp_path, TINY)
+    (tmp_path / "model_config.yaml").write_text(config_to_yaml(TINY) + f"d_cond: {TINY.d_cond}\n")
+    assert load_denoiser(tmp_path).config == TINY
 
 
 def test_save_load_round_trip_fp16(tmp_path: Path) -> None:

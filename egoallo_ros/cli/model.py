@@ -21,6 +21,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--warmup-steps", type=int, default=1000)
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="after warm-up: constant (the reference) or cosine decay to --steps")
+    p.add_argument("--min-lr-ratio", type=float, default=0.05,
+                   help="cosine: the final LR as a fraction of --lr")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="keep an EMA of the weights in OUT/ema/ (e.g. 0.999; 0: off)")
+    p.add_argument("--init", default=None,
+                   help="start a new run from this checkpoint (weights, step, its EMA); the "
+                        "schedule warms up again from its step")
+    p.add_argument("--keep", type=int, default=3, help="checkpoints kept (0: all)")
     p.add_argument("--steps", type=int, default=1_000_000, help="stop at this optimizer step")
     p.add_argument("--minutes", type=float, default=math.inf, help="stop after this long")
     p.add_argument("--checkpoint-every", type=int, default=500)
@@ -66,28 +76,59 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--windows", type=int, default=64)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--guidance", choices=("off", "post"), default="post")
+    p.add_argument("--samples", type=int, default=1,
+                   help="samples per window (>1 also scores the mean of the samples)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.set_defaults(func=_evaluate_set)
+
+    p = subparsers.add_parser("mean-pose",
+                              help="the constant-body baseline's pose from a training set")
+    p.add_argument("--data", required=True, help="training set from `egoallo prepare-data`")
+    p.add_argument("--split", default="train")
+    p.add_argument("--body-model", default=None)
+    p.add_argument("--out", required=True, help="JSON file (the shipped one: "
+                   "egoallo_ros/assets/constant_body.json)")
+    p.set_defaults(func=_mean_pose)
+
+    p = subparsers.add_parser("learning-curve",
+                              help="val and train MPJPE of every checkpoint of training runs")
+    p.add_argument("runs", nargs="+", help="experiment dirs (their checkpoints_*/; results are "
+                   "cached in each as eval_<split>_<step>.json)")
+    p.add_argument("--data", required=True, help="training set from `egoallo prepare-data`")
+    p.add_argument("--body-model", default=None)
+    p.add_argument("--length", type=int, default=128)
+    p.add_argument("--windows", type=int, default=16)
+    p.add_argument("--splits", nargs="+", default=["val", "train"])
+    p.add_argument("--out", required=True, help="PNG of the curve (JSON of the points beside)")
+    p.set_defaults(func=_learning_curve)
 
     p = subparsers.add_parser("evaluate", help="score a prediction against ground truth")
     p.add_argument("--pred", required=True, help="npz from `egoallo estimate`")
     p.add_argument("--gt", required=True, help="npz from `egoallo cpf-from-bvh`")
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.add_argument("--plot", default=None, help="PNG of the per-joint error over time")
+    p.add_argument("--mean-pose", default=None,
+                   help="constant-body baseline pose (`egoallo mean-pose`; default: shipped)")
     p.set_defaults(func=_evaluate)
 
 
 def _train(args: argparse.Namespace) -> int:
+    from egoallo_ros.model.checkpoint import resolve_checkpoint_dir
     from egoallo_ros.train import train, TrainConfig
 
+    origin = 0
+    if args.init:
+        origin = int(resolve_checkpoint_dir(args.init).name.split("_")[-1])
     config = TrainConfig(
         batch_size=args.batch_size, learning_rate=args.lr, warmup_steps=args.warmup_steps,
-        max_steps=args.steps, max_minutes=args.minutes, checkpoint_every=args.checkpoint_every,
+        lr_schedule=args.lr_schedule, min_lr_ratio=args.min_lr_ratio, schedule_origin=origin,
+        ema_decay=args.ema, max_steps=args.steps, max_minutes=args.minutes,
+        checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep,
         val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
     )
     out = train(args.data, args.out, args.config, config, args.device,
-                resume=not args.no_resume)
+                resume=not args.no_resume, init=args.init)
     print(f"checkpoints in {out}")
     return 0
 
@@ -147,17 +188,23 @@ def _estimate(args: argparse.Namespace) -> int:
 
 def _evaluate_set(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.pipeline.baseline import mean_pose_in_cpf_yaw
     from egoallo_ros.pipeline.estimate import load_default_denoiser
     from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
 
+    if args.samples < 1:
+        raise ValueError(f"--samples must be at least 1, got {args.samples}")
     denoiser = load_default_denoiser(args.checkpoint)
     body_model = BodyModel.load(args.body_model)
+    # The baseline's pose always comes from the train split of the same data.
+    mean_pose = mean_pose_in_cpf_yaw(args.data, body_model, split="train")
     results = {}
     for length in args.lengths:
         cfg = EvalConfig(length=length, max_windows=args.windows, steps=args.steps,
-                         seed=args.seed)
+                         seed=args.seed, samples=args.samples)
         results[str(length)] = evaluate_on_set(denoiser, body_model, args.data, args.split,
-                                               cfg, guidance_post=args.guidance == "post")
+                                               cfg, guidance_post=args.guidance == "post",
+                                               mean_pose=mean_pose)
     text = json.dumps(results, indent=2)
     print(text)
     if args.out:
@@ -165,8 +212,63 @@ def _evaluate_set(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mean_pose(args: argparse.Namespace) -> int:
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.pipeline.baseline import mean_pose_in_cpf_yaw, save_mean_pose
+
+    pose = mean_pose_in_cpf_yaw(args.data, BodyModel.load(args.body_model), split=args.split)
+    save_mean_pose(args.out, pose, f"{Path(args.data).name}, {args.split} split")
+    print(f"mean pose ({args.split} split of {args.data}) → {args.out}; "
+          f"pelvis {np.round(pose[0], 3).tolist()} m below the CPF (CPF-yaw frame)")
+    return 0
+
+
+def _learning_curve(args: argparse.Namespace) -> int:
+    import csv
+
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.model.checkpoint import load_denoiser
+    from egoallo_ros.pipeline.baseline import mean_pose_in_cpf_yaw
+    from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
+    from egoallo_ros.viz.plots import plot_learning_curve
+
+    body_model = BodyModel.load(args.body_model)
+    mean_pose = mean_pose_in_cpf_yaw(args.data, body_model, split="train")
+    cfg = EvalConfig(length=args.length, max_windows=args.windows)
+    curve: dict[str, list[tuple[int, float]]] = {s: [] for s in args.splits}
+    baselines: dict[str, float] = {}
+    loss: list[tuple[int, float]] = []
+    for run in map(Path, args.runs):
+        for ckpt in sorted(run.glob("checkpoints_*"), key=lambda p: int(p.name.split("_")[-1])):
+            step = int(ckpt.name.split("_")[-1])
+            for split in args.splits:
+                cache = run / f"eval_{split}_L{args.length}_w{args.windows}_{step}.json"
+                if cache.is_file():
+                    result = json.loads(cache.read_text())
+                else:
+                    result = evaluate_on_set(load_denoiser(ckpt), body_model, args.data, split,
+                                             cfg, mean_pose=mean_pose)
+                    cache.write_text(json.dumps(result, indent=2) + "\n")
+                curve[split].append((step, result["mpjpe_mm"]))
+                baselines[split] = result["baseline/mpjpe_mm"]
+                print(f"{run} step {step} {split}: MPJPE {result['mpjpe_mm']:.1f} mm "
+                      f"(baseline {result['baseline/mpjpe_mm']:.1f})", flush=True)
+        log = run / "trainlog.csv"
+        if log.is_file():
+            with open(log, newline="") as f:
+                loss += [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+    out = plot_learning_curve(curve, loss, baselines, args.out,
+                              title=f"{args.windows} windows per split, L = {args.length}")
+    Path(out).with_suffix(".json").write_text(json.dumps(
+        {"curve": curve, "baselines": baselines}, indent=2) + "\n")
+    print(f"learning curve → {out}")
+    return 0
+
+
 def _evaluate(args: argparse.Namespace) -> int:
-    from egoallo_ros.pipeline.metrics import body_metrics
+    from egoallo_ros.pipeline.baseline import constant_body, load_mean_pose
+    from egoallo_ros.pipeline.evaluate import summarize
+    from egoallo_ros.pipeline.metrics import body_metrics, foot_skate
 
     pred = np.load(args.pred)
     gt = np.load(args.gt)
@@ -179,10 +281,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     idx = np.array([gt_index[int(s)] for s in pred_stamps])
     gt_joints = gt["joints_world"][idx]
     floor_z = float(gt["floor_z"]) if "floor_z" in gt else 0.0
-    per_sample = [body_metrics(j, gt_joints, floor_z) for j in pred["joints_world"]]
-    summary = {k: float(np.mean([m[k] for m in per_sample])) for k in per_sample[0]}
+    mean_pose = load_mean_pose(args.mean_pose) if args.mean_pose else load_mean_pose()
+    joints = pred["joints_world"]  # (S, T, 52, 3)
+    row = body_metrics(joints[0], gt_joints, floor_z)
+    if joints.shape[0] > 1:
+        mean = body_metrics(joints.mean(0), gt_joints, floor_z)
+        row.update({"mean_of_samples/" + k: v for k, v in mean.items()})
+    base = body_metrics(constant_body(mean_pose, gt["Ts_world_cpf"][idx]), gt_joints, floor_z)
+    row.update({"baseline/" + k: v for k, v in base.items()})
+    row["gt_foot_skate"] = foot_skate(gt_joints)
+    summary = {k: v for k, v in summarize([row]).items() if not k.endswith("_sem")}
     summary["num_frames"] = int(len(idx))
-    summary["num_samples"] = len(per_sample)
+    summary["num_samples"] = int(joints.shape[0])
     text = json.dumps(summary, indent=2)
     print(text)
     if args.out:

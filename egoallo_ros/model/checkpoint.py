@@ -3,6 +3,8 @@
 The YAML is a PyYAML dump tagged `!!python/object:egoallo.network.EgoDenoiserConfig`. It is read
 with a *safe* loader that knows only that one tag (mapped onto `DenoiserConfig`); nothing is
 ever unpickled. Weights load strictly: a missing, unexpected or mis-shaped key is an error.
+A dump made after the official model was built also holds its cached property `d_cond`: it is
+accepted when it equals the width the other fields imply, and a clear error otherwise.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ OFFICIAL_CONFIG_TAG = "tag:yaml.org,2002:python/object:egoallo.network.EgoDenois
 CONFIG_FILE = "model_config.yaml"
 WEIGHTS_FILE = "model.safetensors"
 _STEP_DIR = re.compile(r"^checkpoints_(\d+)$")
+#: Cached properties the official code may have dumped beside the fields.
+DERIVED_FIELDS = ("d_cond",)
 
 
 class _ConfigLoader(yaml.SafeLoader):
@@ -45,10 +49,20 @@ def config_from_yaml(text: str, source: str = "<string>") -> DenoiserConfig:
     if not isinstance(fields, dict):
         raise ValueError(f"{source}: expected a mapping of config fields, got {type(fields)}")
     known = {f.name for f in dataclasses.fields(DenoiserConfig)}
+    derived = {k: fields.pop(k) for k in list(fields) if k in DERIVED_FIELDS}
     unknown = sorted(set(fields) - known)
     if unknown:
         raise ValueError(f"{source}: unknown config fields {unknown}")
-    return DenoiserConfig(**fields)
+    try:
+        config = DenoiserConfig(**fields)
+    except TypeError as exc:  # e.g. a field given as a mapping or list
+        raise ValueError(f"{source}: {exc}") from exc
+    for name, value in derived.items():
+        implied = getattr(config, name)
+        if value != implied:
+            raise ValueError(f"{source}: {name}: {value!r} disagrees with the {implied} that "
+                             "the other fields imply")
+    return config
 
 
 def config_to_yaml(config: DenoiserConfig) -> str:

@@ -2,7 +2,9 @@
 
 Deterministic slices of L+1 frames; N+1 CPF poses give predictions for the last L frames, which
 are compared with the ground truth posed from the stored root, rotations and betas. The floor
-of the training data is at z = 0.
+of the training data is at z = 0. Beside the model's metrics it scores the constant-body
+baseline (`pipeline.baseline`) on the same frames, the ratio model / baseline, the mean of the
+S samples' joints, and the ground truth's own foot skate.
 """
 
 from __future__ import annotations
@@ -18,8 +20,12 @@ from egoallo_ros.diffusion.sampler import sample, SamplerConfig
 from egoallo_ros.guidance.optimizer import make_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.pipeline.baseline import constant_body
 from egoallo_ros.pipeline.estimate import pose_bodies
-from egoallo_ros.pipeline.metrics import body_metrics
+from egoallo_ros.pipeline.metrics import body_metrics, foot_skate
+
+#: Metrics whose ratio to the baseline is reported (lower is better for each).
+RATIO_KEYS = ("mpjpe_mm", "mpjpe_legs_mm", "mpjpe_arms_mm", "mpjpe_torso_mm", "pa_mpjpe_mm")
 
 
 @dataclass(frozen=True)
@@ -31,6 +37,9 @@ class EvalConfig:
     steps: int = 30
     variant: int = 0
     seed: int = 0
+    #: Samples per window: metrics of the first (`…`) and of the samples' mean joints
+    #: (`mean_of_samples/…`, only when samples > 1).
+    samples: int = 1
 
 
 def deterministic_slices(lengths: np.ndarray, length: int,
@@ -52,12 +61,30 @@ def deterministic_slices(lengths: np.ndarray, length: int,
     return out
 
 
+def summarize(per_window: list[dict[str, float]]) -> dict[str, float]:
+    """Means and standard errors (`…_sem`) of per-window metrics, and the baseline ratios."""
+    summary: dict[str, float] = {}
+    for key in per_window[0]:
+        values = np.array([m[key] for m in per_window])
+        summary[key] = float(values.mean())
+        summary[key + "_sem"] = float(values.std() / np.sqrt(len(values)))
+    for prefix in ("", "mean_of_samples/"):
+        for key in RATIO_KEYS:
+            if prefix + key in summary and "baseline/" + key in summary:
+                summary["ratio/" + prefix + key] = (summary[prefix + key]
+                                                    / max(summary["baseline/" + key], 1e-9))
+    return summary
+
+
 def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str | Path,
                     split: str = "val", config: EvalConfig = EvalConfig(),
-                    guidance_post: bool = True) -> dict[str, float]:
+                    guidance_post: bool = True,
+                    mean_pose: np.ndarray | None = None) -> dict[str, float]:
     """Mean metrics (and their standard errors) over deterministic held-out slices.
 
     `guidance_post` runs the body-only LM guidance after sampling, as the reference's eval does.
+    `mean_pose` (52, 3), the train split's mean pose in the CPF-yaw frame, adds the
+    constant-body baseline (`baseline/…`) and the ratios model / baseline (`ratio/…`).
     """
     from egoallo_ros.motion.dataset import TrainingSet
 
@@ -76,21 +103,27 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
             stamps = np.arange(config.length + 1, dtype=np.int64) * 33_333_333
             trajectory = CpfTrajectory(stamps, w["T_world_cpf"].astype(np.float64), 0.0)
             guidance = make_guidance(body_model, trajectory, mode="no_hands")
-        state = sample(denoiser, Ts_world_cpf, 0.0, 1, SamplerConfig(steps=config.steps),
-                       generator, guidance=guidance, guidance_post=guidance_post)
+        state = sample(denoiser, Ts_world_cpf, 0.0, config.samples,
+                       SamplerConfig(steps=config.steps), generator, guidance=guidance,
+                       guidance_post=guidance_post)
         with torch.inference_mode():
-            pred = pose_bodies(body_model, state, Ts_world_cpf[1:]).joints_world()[0].numpy()
+            preds = pose_bodies(body_model, state, Ts_world_cpf[1:]).joints_world().numpy()
             gt_posed = body_model.with_shape(torch.as_tensor(w["betas"])[None]).with_pose(
                 torch.as_tensor(w["T_world_root"][1:]),
                 torch.cat((torch.as_tensor(w["body_quats"][1:]),
                            torch.as_tensor(w["hand_quats"][1:])), dim=-2))
             gt = gt_posed.joints_world().numpy()
-        per_window.append(body_metrics(pred, gt, floor_z=0.0))
-    summary: dict[str, float] = {}
-    for key in per_window[0]:
-        values = np.array([m[key] for m in per_window])
-        summary[key] = float(values.mean())
-        summary[key + "_sem"] = float(values.std() / np.sqrt(len(values)))
+        row = body_metrics(preds[0], gt, floor_z=0.0)
+        if config.samples > 1:
+            mean = body_metrics(preds.mean(0), gt, floor_z=0.0)
+            row.update({"mean_of_samples/" + k: v for k, v in mean.items()})
+        if mean_pose is not None:
+            base = body_metrics(constant_body(mean_pose, w["T_world_cpf"][1:]), gt, floor_z=0.0)
+            row.update({"baseline/" + k: v for k, v in base.items()})
+        row["gt_foot_skate"] = foot_skate(gt)
+        per_window.append(row)
+    summary = summarize(per_window)
     summary["windows"] = len(per_window)
+    summary["samples"] = config.samples
     summary["length"] = config.length
     return summary

@@ -13,6 +13,12 @@ import numpy as np
 FOOT_JOINTS_52 = (7, 8, 10, 11)
 FOOT_HEIGHTS = (0.08, 0.08, 0.04, 0.04)
 HEAD_52 = 15
+#: The 22 scored points (pelvis + 21 body joints, SMPL-H order) by body part.
+BODY_PARTS: dict[str, tuple[int, ...]] = {
+    "legs": (1, 2, 4, 5, 7, 8, 10, 11),
+    "arms": (16, 17, 18, 19, 20, 21),
+    "torso": (0, 3, 6, 9, 12, 13, 14, 15),
+}
 
 
 def umeyama(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,6 +47,13 @@ def _apply_similarity(s: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray
 def mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
     """Mean over frames and the 22 points of the world-frame error, in mm. Inputs (T, 52, 3)."""
     return float(np.linalg.norm(pred[:, :22] - gt[:, :22], axis=-1).mean() * 1000.0)
+
+
+def part_mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """MPJPE (mm) of each body part in `BODY_PARTS`: `mpjpe_legs_mm`, …; inputs (T, 52, 3)."""
+    return {f"mpjpe_{name}_mm": float(np.linalg.norm(pred[:, idx] - gt[:, idx], axis=-1).mean()
+                                      * 1000.0)
+            for name, idx in BODY_PARTS.items()}
 
 
 def pa_mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -90,6 +103,7 @@ def body_metrics(pred_joints: np.ndarray, gt_joints: np.ndarray,
                          "cover different frames or joints")
     return {
         "mpjpe_mm": mpjpe_mm(pred_joints, gt_joints),
+        **part_mpjpe_mm(pred_joints, gt_joints),
         "pa_mpjpe_mm": pa_mpjpe_mm(pred_joints, gt_joints),
         "pa_mpjpe_official_mm": pa_mpjpe_official_mm(pred_joints, gt_joints),
         "t_head_m": head_translation_error_m(pred_joints, gt_joints),

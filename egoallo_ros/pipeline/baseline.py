@@ -1,0 +1,76 @@
+"""The constant-body baseline: the mean training pose hung under each frame's CPF.
+
+A motion prior earns its place only if it beats this. The mean is taken over the *train* split's
+joint positions in the CPF-yaw frame (origin at the CPF, +Z up, heading of the CPF's forward
+axis), which is the constant that minimizes MPJPE among poses that follow the head's position
+and heading; the baseline places it under every frame's CPF with that frame's heading.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.geometry import forward_yaw, quat_to_matrix, rot_z
+
+#: The shipped mean pose (computed by `mean_pose_in_cpf_yaw` on the Bandai train split).
+DEFAULT_MEAN_POSE = Path(__file__).resolve().parents[1] / "assets" / "constant_body.json"
+
+
+def cpf_yaw_frames(T_world_cpf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Heading-only rotations R (T, 3, 3) and origins p (T, 3) of CPF poses (T, 7) wxyz_xyz."""
+    T = torch.as_tensor(np.asarray(T_world_cpf), dtype=torch.float64)
+    R_yaw = rot_z(forward_yaw(quat_to_matrix(T[..., :4])))
+    return R_yaw.numpy(), T[..., 4:].numpy()
+
+
+def mean_pose_in_cpf_yaw(data_path: str | Path, body_model: BodyModel, split: str = "train",
+                         windows: int = 256, length: int = 64, seed: int = 0) -> np.ndarray:
+    """Mean joint positions (52, 3) in the CPF-yaw frame over random windows of a split."""
+    from egoallo_ros.motion.dataset import TrainingSet
+
+    data = TrainingSet(data_path, split=split)
+    rng = np.random.default_rng(seed)
+    total = np.zeros((52, 3))
+    count = 0
+    with torch.inference_mode():
+        for _ in range(windows):
+            w = data.sample_window(rng, length)
+            m = w["mask"]
+            posed = body_model.with_shape(torch.as_tensor(w["betas"])[None]).with_pose(
+                torch.as_tensor(w["T_world_root"][m]),
+                torch.cat((torch.as_tensor(w["body_quats"][m]),
+                           torch.as_tensor(w["hand_quats"][m])), dim=-2))
+            joints = posed.joints_world().double().numpy()  # (n, 52, 3)
+            R, p = cpf_yaw_frames(w["T_world_cpf"][m])
+            local = np.einsum("tji,tkj->tki", R, joints - p[:, None])  # Rᵀ (x − p)
+            total += local.sum(0)
+            count += local.shape[0]
+    return total / max(count, 1)
+
+
+def constant_body(mean_pose: np.ndarray, T_world_cpf: np.ndarray) -> np.ndarray:
+    """Baseline joints (T, 52, 3): `mean_pose` (52, 3) under each CPF pose (T, 7)."""
+    R, p = cpf_yaw_frames(T_world_cpf)
+    return np.einsum("tij,kj->tki", R, mean_pose) + p[:, None]
+
+
+def save_mean_pose(path: str | Path, mean_pose: np.ndarray, source: str) -> None:
+    """Write a mean pose as JSON (readable, and nothing in it can execute)."""
+    Path(path).write_text(json.dumps({"source": source, "frame": "cpf_yaw",
+                                      "joints": np.round(mean_pose, 6).tolist()}) + "\n")
+
+
+def load_mean_pose(path: str | Path = DEFAULT_MEAN_POSE) -> np.ndarray:
+    """Read a mean pose written by `save_mean_pose`: (52, 3) float64."""
+    try:
+        joints = np.asarray(json.loads(Path(path).read_text())["joints"], dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a mean-pose file ({exc})") from exc
+    if joints.shape != (52, 3) or not np.isfinite(joints).all():
+        raise ValueError(f"{path}: expected 52 finite 3-D joints, got shape {joints.shape}")
+    return joints

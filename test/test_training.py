@@ -1,0 +1,158 @@
+"""Training loop (schedule, EMA, init and resume) and the evaluation's constant-body baseline."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir
+from egoallo_ros.model.config import TINY
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.motion.dataset import prepare, TrainingSet
+from egoallo_ros.pipeline.baseline import constant_body, load_mean_pose, mean_pose_in_cpf_yaw
+from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
+from egoallo_ros.pipeline.metrics import mpjpe_mm
+from egoallo_ros.train import EMA_DIR, lr_at, train, TrainConfig, WeightAverage
+
+BANDAI = Path(__file__).resolve().parents[2] / "shared" / "data" / "motion" / "bandai"
+CLIPS = [BANDAI / "dataset-1" / "dataset-1_walk_normal_001.bvh.gz",
+         BANDAI / "dataset-1" / "dataset-1_bow_active_001.bvh.gz",
+         BANDAI / "dataset-2" / "dataset-2_wave-left-hand_normal_001.bvh.gz"]
+needs_data = pytest.mark.skipif(not CLIPS[0].exists(), reason="shared Bandai data not present")
+
+
+@pytest.fixture(scope="module")
+def body_model() -> BodyModel:
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory, body_model: BodyModel) -> Path:
+    out = tmp_path_factory.mktemp("data") / "train.h5"
+    prepare([str(p) for p in CLIPS], out, body_model, seed=3, n_shapes=1, val_fraction=0.34,
+            progress=False)
+    return out
+
+
+def test_lr_schedules() -> None:
+    const = TrainConfig(learning_rate=1e-3, warmup_steps=10, max_steps=110)
+    assert lr_at(0, const) == pytest.approx(1e-4)
+    assert lr_at(50, const) == lr_at(109, const) == pytest.approx(1e-3)
+    cos = TrainConfig(learning_rate=1e-3, warmup_steps=10, max_steps=1110, lr_schedule="cosine",
+                      min_lr_ratio=0.1, schedule_origin=1000)
+    assert lr_at(1000, cos) == pytest.approx(1e-4)  # warm-up again from the origin
+    assert lr_at(1009, cos) == pytest.approx(1e-3)
+    half_way = 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi / 2))
+    assert lr_at(1060, cos) == pytest.approx(1e-3 * half_way)
+    assert lr_at(1110, cos) == pytest.approx(1e-4) == lr_at(5000, cos)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="linear")
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+def test_weight_average_is_an_exponential_moving_average() -> None:
+    torch.manual_seed(0)
+    model = EgoDenoiser(TINY)
+    first = {k: v.clone() for k, v in model.state_dict().items()}
+    ema = WeightAverage(model, decay=0.9)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    ema.update(model)
+    name = "latent_from_cond.weight"
+    torch.testing.assert_close(ema.shadow[name], first[name] + 0.1)
+    averaged = ema.copy_to(model)
+    torch.testing.assert_close(averaged.state_dict()[name], first[name] + 0.1)
+
+
+@needs_data
+def test_train_init_ema_and_resume(tmp_path: Path, data: Path) -> None:
+    init_dir = tmp_path / "init"
+    first = TrainConfig(batch_size=2, subseq_len=32, max_steps=3, warmup_steps=1, val_every=3,
+                        val_windows=2)
+    train(data, init_dir, TINY, first)
+    assert resolve_checkpoint_dir(init_dir).name == "checkpoints_3"
+    config = TrainConfig(batch_size=2, subseq_len=32, max_steps=7, warmup_steps=2,
+                         lr_schedule="cosine", schedule_origin=3, ema_decay=0.5,
+                         checkpoint_every=2, keep_checkpoints=0, val_every=100, log_every=1)
+    run = tmp_path / "run"
+    train(data, run, TINY, config, init=init_dir)
+    steps = sorted(int(p.name.split("_")[-1]) for p in run.glob("checkpoints_*"))
+    assert steps == [4, 6, 7]  # counted on from the init's step; keep=0 keeps them all
+    assert sorted(int(p.name.split("_")[-1]) for p in (run / EMA_DIR).glob("checkpoints_*")) \
+        == steps
+    raw, avg = load_denoiser(run), load_denoiser(run / EMA_DIR)
+    assert not torch.equal(raw.state_dict()["latent_from_cond.weight"],
+                           avg.state_dict()["latent_from_cond.weight"])
+    with open(run / "trainlog.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [4, 5, 6, 7]
+    assert float(rows[0]["lr"]) == pytest.approx(lr_at(4, config), rel=1e-2)
+    # Resuming goes on from step 7 with the saved EMA, not a fresh one.
+    train(data, run, TINY, dataclasses.replace(config, max_steps=8))
+    assert resolve_checkpoint_dir(run).name == "checkpoints_8"
+    assert resolve_checkpoint_dir(run / EMA_DIR).name == "checkpoints_8"
+
+
+@needs_data
+def test_constant_body_baseline(tmp_path: Path, data: Path, body_model: BodyModel) -> None:
+    mean_pose = mean_pose_in_cpf_yaw(data, body_model, windows=8, length=32)
+    assert mean_pose.shape == (52, 3)
+    assert -1.0 < mean_pose[0, 2] < -0.4  # the pelvis hangs well below the eyes
+    assert mean_pose[7, 2] < mean_pose[4, 2] < mean_pose[0, 2]  # ankle below knee below pelvis
+    # Independent placement: rotate by the CPF's heading (forward = its +Z axis) and shift.
+    psi, p = 0.7, np.array([1.0, -2.0, 1.6])
+    fwd = np.array([np.cos(psi), np.sin(psi), -0.3])
+    fwd /= np.linalg.norm(fwd)
+    left = np.cross([0.0, 0.0, 1.0], fwd)
+    left /= np.linalg.norm(left)
+    R = np.stack((left, np.cross(fwd, left), fwd), axis=1)  # columns x, y, z of the CPF
+    w = (1 + np.trace(R)) ** 0.5 / 2
+    q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
+                  (R[1, 0] - R[0, 1]) / (4 * w)])
+    placed = constant_body(mean_pose, np.concatenate((q, p))[None])[0]
+    Rz = np.array([[np.cos(psi), -np.sin(psi), 0], [np.sin(psi), np.cos(psi), 0], [0, 0, 1]])
+    np.testing.assert_allclose(placed, mean_pose @ Rz.T + p, atol=1e-6)
+    # The shipped pose file is the same kind of pose.
+    shipped = load_mean_pose()
+    assert shipped.shape == (52, 3) and shipped[7, 2] < shipped[0, 2] < 0
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"joints": [[0, 0]]}')
+    with pytest.raises(ValueError, match="expected 52 finite"):
+        load_mean_pose(bad)
+
+
+@needs_data
+def test_evaluate_on_set_reports_the_baseline(data: Path, body_model: BodyModel) -> None:
+    torch.manual_seed(0)
+    denoiser = EgoDenoiser(TINY).eval()
+    mean_pose = mean_pose_in_cpf_yaw(data, body_model, windows=8, length=32)
+    cfg = EvalConfig(length=32, max_windows=2, steps=3, samples=2)
+    result = evaluate_on_set(denoiser, body_model, data, "val", cfg, guidance_post=False,
+                             mean_pose=mean_pose)
+    assert result["windows"] == 2 and result["samples"] == 2
+    for key in ("mpjpe_legs_mm", "mean_of_samples/mpjpe_mm", "baseline/mpjpe_arms_mm",
+                "gt_foot_skate"):
+        assert np.isfinite(result[key]), key
+    assert result["ratio/mpjpe_mm"] == pytest.approx(
+        result["mpjpe_mm"] / result["baseline/mpjpe_mm"])
+    # The baseline recomputed here on the first window's frames.
+    ts = TrainingSet(data, "val")
+    w = ts.window(int(ts.indices[0]), 0, 0, 33)
+    gt = body_model.with_shape(torch.as_tensor(w["betas"])[None]).with_pose(
+        torch.as_tensor(w["T_world_root"][1:]),
+        torch.cat((torch.as_tensor(w["body_quats"][1:]), torch.as_tensor(w["hand_quats"][1:])),
+                  dim=-2)).joints_world().numpy()
+    single = evaluate_on_set(denoiser, body_model, data, "val",
+                             EvalConfig(length=32, max_windows=1, steps=3),
+                             guidance_post=False, mean_pose=mean_pose)
+    assert single["baseline/mpjpe_mm"] == pytest.approx(
+        mpjpe_mm(constant_body(mean_pose, w["T_world_cpf"][1:]), gt), rel=1e-5)
