@@ -242,7 +242,7 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         if ema_source is not None:
             ema.shadow = {k: v.float() for k, v in
                           load_denoiser(ema_source, device).state_dict().items()}
-    net: torch.nn.Module = model
+    net: EgoDenoiser | torch.nn.parallel.DistributedDataParallel = model
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(model)
 
@@ -281,16 +281,15 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        while (step < config.max_steps and not stop["requested"]
-               and (time.time() - start) / 60 < config.max_minutes):
+        while not _any_rank(step >= config.max_steps or stop["requested"]
+                            or (time.time() - start) / 60 >= config.max_minutes, ddp, device):
             batch = arrays_to_batch(
                 train_set.sample_batch(rng, config.batch_size, config.subseq_len), device,
                 config.no_shape)
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-                loss, terms = diffusion_loss(net, schedule, batch,  # type: ignore[arg-type]
-                                             loss_config)
+                loss, terms = diffusion_loss(net, schedule, batch, loss_config)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
@@ -324,6 +323,18 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         if ddp:
             torch.distributed.destroy_process_group()
     return out_dir
+
+
+def _any_rank(flag: bool, ddp: bool, device: str) -> bool:
+    """Whether any process raised `flag` (all ranks stop at the same step).
+
+    A clock or a signal reaches one process first; the others would hang in DDP's all-reduce.
+    """
+    if not ddp:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+    return bool(t.item() > 0)
 
 
 def _checkpoint(out_dir: Path, step: int, model: EgoDenoiser, optimizer: torch.optim.AdamW,

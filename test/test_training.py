@@ -5,7 +5,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import os
 from pathlib import Path
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -17,7 +20,7 @@ from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.motion.dataset import prepare, TrainingSet
 from egoallo_ros.pipeline.baseline import constant_body, load_mean_pose, mean_pose_in_cpf_yaw
-from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
+from egoallo_ros.pipeline.evaluate import deterministic_slices, EvalConfig, evaluate_on_set
 from egoallo_ros.pipeline.metrics import mpjpe_mm
 from egoallo_ros.train import EMA_DIR, lr_at, train, TrainConfig, WeightAverage
 
@@ -156,3 +159,32 @@ def test_evaluate_on_set_reports_the_baseline(data: Path, body_model: BodyModel)
                              guidance_post=False, mean_pose=mean_pose)
     assert single["baseline/mpjpe_mm"] == pytest.approx(
         mpjpe_mm(constant_body(mean_pose, w["T_world_cpf"][1:]), gt), rel=1e-5)
+
+
+def test_deterministic_slices_spread_over_the_split() -> None:
+    lengths = np.array([200] * 10 + [50] + [300] * 9)  # 19 long-enough sequences, one short
+    few = deterministic_slices(lengths, 128, 4)
+    assert [i for i, _ in few] == [0, 6, 13, 19]  # spread, first and last included
+    assert all(start == 0 for _, start in few)
+    many = deterministic_slices(lengths, 128, 25)  # all 19, then second slices from each
+    assert [i for i, _ in many[:19]] == [i for i in range(20) if i != 10]
+    assert many[19] == (0, 128 % (200 - 129))
+
+
+@needs_data
+def test_data_parallel_training_on_two_cpu_processes(tmp_path: Path, data: Path) -> None:
+    # Two gloo processes on loopback; a time limit reaches the ranks at different moments, and
+    # they must still stop at the same step (a rank left in the all-reduce would hang).
+    egoallo = Path(sys.executable).with_name("egoallo")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           str(egoallo), "train", "--data", str(data), "--out", str(out), "--config", "tiny",
+           "--batch-size", "2", "--steps", "100000", "--minutes", "0.05", "--ema", "0.9",
+           "--val-every", "100000", "--checkpoint-every", "100000"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1",
+           "GLOO_SOCKET_IFNAME": "lo"}  # loopback only
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    step = int(resolve_checkpoint_dir(out).name.split("_")[-1])
+    assert step > 0
+    assert resolve_checkpoint_dir(out / EMA_DIR).name == f"checkpoints_{step}"

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+from torch.nn.parallel import DistributedDataParallel
 
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.model.network import EgoDenoiser
@@ -49,10 +50,15 @@ def noise_level_weights(schedule: NoiseSchedule) -> Tensor:
     return (0.99 * w / w[1] + 0.01).float()
 
 
-def diffusion_loss(model: EgoDenoiser, schedule: NoiseSchedule, batch: TrainingBatch,
-                   config: LossConfig = LossConfig(),
+def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: NoiseSchedule,
+                   batch: TrainingBatch, config: LossConfig = LossConfig(),
                    generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
-    """Total loss and its weighted terms for one batch (t ~ U{1..max_t} per sample)."""
+    """Total loss and its weighted terms for one batch (t ~ U{1..max_t} per sample).
+
+    `model` may be wrapped in DDP (data-parallel training); its config is read from the module.
+    """
+    include_hands = (model.module if isinstance(model, DistributedDataParallel)
+                     else model).config.include_hands
     x_0, mask = batch.x_0, batch.mask
     B, T, _ = x_0.shape
     device = x_0.device
@@ -63,8 +69,8 @@ def diffusion_loss(model: EgoDenoiser, schedule: NoiseSchedule, batch: TrainingB
     x_0_hat = model(x_t, t, batch.T_world_cpf, batch.T_cpf_tm1_cpf_t, mask=mask)
 
     w_t = noise_level_weights(schedule).to(device)[t]
-    pred = DenoiseState.unpack(x_0_hat, model.config.include_hands)
-    gt = DenoiseState.unpack(x_0, model.config.include_hands)
+    pred = DenoiseState.unpack(x_0_hat, include_hands)
+    gt = DenoiseState.unpack(x_0, include_hands)
     maskf = mask.to(x_0.dtype)
 
     def masked(err: Tensor, frame_mask: Tensor, denom: Tensor) -> Tensor:

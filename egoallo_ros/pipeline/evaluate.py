@@ -46,11 +46,16 @@ def deterministic_slices(lengths: np.ndarray, length: int,
                          max_windows: int) -> list[tuple[int, int]]:
     """(sequence index, start) pairs: one slice per long-enough sequence, then more from each.
 
-    Starts follow the reference's deterministic rule start = (k·L) mod (n − L).
+    Starts follow the reference's deterministic rule start = (k·L) mod (n − L). When there are
+    more long-enough sequences than windows, the sequences are spread evenly over the split
+    (its order is by name, so the first ones would all be the same motion).
     """
     out: list[tuple[int, int]] = []
     k = 0
     eligible = [i for i, n in enumerate(lengths) if n >= length + 1]
+    if len(eligible) > max_windows:
+        pick = np.linspace(0, len(eligible) - 1, max_windows).round().astype(int)
+        eligible = [eligible[i] for i in pick]
     while eligible and len(out) < max_windows:
         for i in eligible:
             span = int(lengths[i]) - (length + 1)
