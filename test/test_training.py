@@ -159,6 +159,16 @@ def test_evaluate_on_set_reports_the_baseline(data: Path, body_model: BodyModel)
                              guidance_post=False, mean_pose=mean_pose)
     assert single["baseline/mpjpe_mm"] == pytest.approx(
         mpjpe_mm(constant_body(mean_pose, w["T_world_cpf"][1:]), gt), rel=1e-5)
+    name = ts.names[int(ts.indices[0])]
+    mirrored = evaluate_on_set(denoiser, body_model, data, "val",
+                               EvalConfig(length=32, max_windows=4, steps=3, only="_mirror"),
+                               guidance_post=False, mean_pose=mean_pose)
+    assert mirrored["windows"] == 4 and not name.endswith("_mirror")
+    assert mirrored["baseline/mpjpe_mm"] != pytest.approx(single["baseline/mpjpe_mm"])
+    with pytest.raises(ValueError, match="whose name contains 'no-such-motion'"):
+        evaluate_on_set(denoiser, body_model, data, "val",
+                        EvalConfig(length=32, max_windows=1, only="no-such-motion"),
+                        mean_pose=mean_pose)
 
 
 def test_deterministic_slices_spread_over_the_split() -> None:

@@ -78,6 +78,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--guidance", choices=("off", "post"), default="post")
     p.add_argument("--samples", type=int, default=1,
                    help="samples per window (>1 also scores the mean of the samples)")
+    p.add_argument("--only", default="", metavar="TEXT",
+                   help="only clips whose name contains TEXT (e.g. walk)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.set_defaults(func=_evaluate_set)
@@ -100,6 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--length", type=int, default=128)
     p.add_argument("--windows", type=int, default=16)
     p.add_argument("--splits", nargs="+", default=["val", "train"])
+    p.add_argument("--every", type=int, default=1,
+                   help="skip checkpoints closer than this many steps to the last one scored")
     p.add_argument("--out", required=True, help="PNG of the curve (JSON of the points beside)")
     p.set_defaults(func=_learning_curve)
 
@@ -201,7 +205,7 @@ def _evaluate_set(args: argparse.Namespace) -> int:
     results = {}
     for length in args.lengths:
         cfg = EvalConfig(length=length, max_windows=args.windows, steps=args.steps,
-                         seed=args.seed, samples=args.samples)
+                         seed=args.seed, samples=args.samples, only=args.only)
         results[str(length)] = evaluate_on_set(denoiser, body_model, args.data, args.split,
                                                cfg, guidance_post=args.guidance == "post",
                                                mean_pose=mean_pose)
@@ -235,12 +239,17 @@ def _learning_curve(args: argparse.Namespace) -> int:
     body_model = BodyModel.load(args.body_model)
     mean_pose = mean_pose_in_cpf_yaw(args.data, body_model, split="train")
     cfg = EvalConfig(length=args.length, max_windows=args.windows)
-    curve: dict[str, list[tuple[int, float]]] = {s: [] for s in args.splits}
+    curve: dict[str, list[tuple[int, float]]] = {}
     baselines: dict[str, float] = {}
-    loss: list[tuple[int, float]] = []
+    losses: dict[str, list[tuple[int, float]]] = {}
     for run in map(Path, args.runs):
-        for ckpt in sorted(run.glob("checkpoints_*"), key=lambda p: int(p.name.split("_")[-1])):
+        scored = -args.every
+        ckpts = sorted(run.glob("checkpoints_*"), key=lambda p: int(p.name.split("_")[-1]))
+        for ckpt in ckpts:
             step = int(ckpt.name.split("_")[-1])
+            if step - scored < args.every and ckpt != ckpts[-1]:
+                continue
+            scored = step
             for split in args.splits:
                 cache = run / f"eval_{split}_L{args.length}_w{args.windows}_{step}.json"
                 if cache.is_file():
@@ -249,15 +258,16 @@ def _learning_curve(args: argparse.Namespace) -> int:
                     result = evaluate_on_set(load_denoiser(ckpt), body_model, args.data, split,
                                              cfg, mean_pose=mean_pose)
                     cache.write_text(json.dumps(result, indent=2) + "\n")
-                curve[split].append((step, result["mpjpe_mm"]))
+                curve.setdefault(f"{run.name}, {split}", []).append((step, result["mpjpe_mm"]))
                 baselines[split] = result["baseline/mpjpe_mm"]
                 print(f"{run} step {step} {split}: MPJPE {result['mpjpe_mm']:.1f} mm "
                       f"(baseline {result['baseline/mpjpe_mm']:.1f})", flush=True)
         log = run / "trainlog.csv"
         if log.is_file():
             with open(log, newline="") as f:
-                loss += [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
-    out = plot_learning_curve(curve, loss, baselines, args.out,
+                losses[run.name] = [(int(r["step"]), float(r["loss"]))
+                                    for r in csv.DictReader(f)]
+    out = plot_learning_curve(curve, losses, baselines, args.out,
                               title=f"{args.windows} windows per split, L = {args.length}")
     Path(out).with_suffix(".json").write_text(json.dumps(
         {"curve": curve, "baselines": baselines}, indent=2) + "\n")

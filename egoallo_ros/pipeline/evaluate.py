@@ -40,6 +40,8 @@ class EvalConfig:
     #: Samples per window: metrics of the first (`…`) and of the samples' mean joints
     #: (`mean_of_samples/…`, only when samples > 1).
     samples: int = 1
+    #: Only sequences whose name contains this (e.g. "walk"); empty: all.
+    only: str = ""
 
 
 def deterministic_slices(lengths: np.ndarray, length: int,
@@ -95,9 +97,14 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
 
     data = TrainingSet(data_path, split=split)
     seqs = data.indices
-    slices = deterministic_slices(data.sequence_lengths, config.length, config.max_windows)
+    lengths = data.sequence_lengths
+    if config.only:
+        named = np.array([config.only in data.names[i] for i in seqs], dtype=bool)
+        seqs, lengths = seqs[named], lengths[named]
+    slices = deterministic_slices(lengths, config.length, config.max_windows)
     if not slices:
-        raise ValueError(f"no {split} sequence has {config.length + 1} frames")
+        which = f" whose name contains {config.only!r}" if config.only else ""
+        raise ValueError(f"no {split} sequence{which} has {config.length + 1} frames")
     generator = torch.Generator().manual_seed(config.seed)
     per_window: list[dict[str, float]] = []
     for j, start in slices:

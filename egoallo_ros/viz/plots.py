@@ -137,45 +137,42 @@ def _save(fig, out_png: str | Path) -> Path:
     return out
 
 
-def plot_learning_curve(curve: dict[str, list[tuple[int, float]]],
-                        loss: list[tuple[int, float]], baselines: dict[str, float],
-                        path: str | Path, title: str = "") -> Path:
-    """MPJPE per split against optimizer step, the loss below it, each baseline a line.
+def plot_learning_curve(curves: dict[str, list[tuple[int, float]]],
+                        losses: dict[str, list[tuple[int, float]]],
+                        baselines: dict[str, float], path: str | Path, title: str = "") -> Path:
+    """MPJPE against optimizer step, one line per curve, the loss below, each baseline a line.
 
-    `curve`: split → [(step, MPJPE mm)]; `loss`: [(step, training loss)] (smoothed here);
-    `baselines`: split → the constant-body baseline's MPJPE (mm) on the same windows.
+    `curves`: "run, split" → [(step, MPJPE mm)] (train splits dashed); `losses`: run →
+    [(step, training loss)] (smoothed here); `baselines`: split → the constant-body
+    baseline's MPJPE (mm) on the same windows.
     """
     plt = _pyplot()
     fig, (ax, ax_loss) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True,
                                       gridspec_kw={"height_ratios": (2, 1)})
-    colors = {"val": "tab:blue", "train": "tab:orange"}
-    for split, points in curve.items():
+    for label, points in curves.items():
         if not points:
             continue
         steps, values = zip(*sorted(points))
-        c = colors.get(split)
-        ax.plot(steps, values, "o-", color=c, label=f"model, {split} split")
-        if split in baselines:
-            ax.axhline(baselines[split], color=c, ls="--", lw=1,
-                       label=f"constant body, {split} split")
-    ax.set_ylabel("MPJPE (mm), L = 128")
+        ax.plot(steps, values, "o--" if label.endswith("train") else "o-", label=label)
+    for (split, value), color in zip(sorted(baselines.items()), ("0.2", "0.55")):
+        ax.axhline(value, color=color, ls=":", lw=1.5, label=f"constant body, {split}")
+    ax.set_ylabel("MPJPE (mm)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     if title:
         ax.set_title(title)
-    if loss:
+    for run, loss in losses.items():
+        if not loss:
+            continue
         steps_l, values_l = (np.asarray(v, np.float64) for v in zip(*sorted(loss)))
-        k = max(1, len(values_l) // 50)
+        k = max(1, len(values_l) // 30)
         smooth = np.convolve(values_l, np.ones(k) / k, mode="valid")
-        ax_loss.plot(steps_l, values_l, color="0.8", lw=0.5)
-        ax_loss.plot(steps_l[k - 1:], smooth, color="k", lw=1)
+        ax_loss.plot(steps_l[k - 1:], smooth, lw=1, label=run)
+    if losses:
         ax_loss.set_yscale("log")
+        ax_loss.legend(fontsize=7)
     ax_loss.set_ylabel("training loss")
     ax_loss.set_xlabel("optimizer step")
     ax_loss.grid(alpha=0.3)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
