@@ -24,8 +24,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from egoallo_ros.hands.camera import AriaRgbRig  # noqa: E402
 from egoallo_ros.hands.fitting import FitConfig, HandFitter, HandSkeleton  # noqa: E402
+from egoallo_ros.io.camera import AriaRgbRig  # noqa: E402
 
 DEFAULT_VRS = Path(__file__).resolve().parents[2] / "shared/data/aria/aea/recording.vrs"
 

@@ -21,7 +21,9 @@ import pytest
 from egoallo_ros.geometry import numpy_se3 as np_se3
 from egoallo_ros.io import aria, bags
 from egoallo_ros.io import ros_convert as rc
+from egoallo_ros.io.aria_bag import aria_to_bag, AriaBagReport
 from egoallo_ros.io.floor import find_points_file, fit_floor
+from egoallo_ros.pipeline.process_bag import process_bag
 
 MAX_SECONDS = 1.0
 
@@ -37,11 +39,11 @@ def aria_paths(aria_dir: Path) -> tuple[Path, Path]:
 
 @pytest.fixture(scope="module")
 def aria_bag(aria_paths: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory,
-             ) -> tuple[Path, bags.AriaBagReport]:
+             ) -> tuple[Path, AriaBagReport]:
     """A one-second MCAP bag from the real sample (all 8 RGB frames fit in it)."""
     mps, vrs = aria_paths
     out = tmp_path_factory.mktemp("aria") / "aria.mcap"
-    report = bags.aria_to_bag(mps, out, vrs=vrs, max_seconds=MAX_SECONDS, progress=False)
+    report = aria_to_bag(mps, out, vrs=vrs, max_seconds=MAX_SECONDS, progress=False)
     return out, report
 
 
@@ -60,7 +62,7 @@ def _expected_device_rows(mps: Path) -> pd.DataFrame:
     return df.iloc[::max(1, int(fps // 30))]
 
 
-def test_aria_to_bag_round_trip(aria_bag: tuple[Path, bags.AriaBagReport],
+def test_aria_to_bag_round_trip(aria_bag: tuple[Path, AriaBagReport],
                                 aria_paths: tuple[Path, Path]) -> None:
     path, report = aria_bag
     mps, vrs = aria_paths
@@ -192,7 +194,7 @@ def test_read_cpf_trajectory_from_device_and_full_rate(tmp_path: Path) -> None:
     np.testing.assert_allclose(t.T_world_cpf[1], [0, 0, 0, 1, 1, 2, 3])  # wxyz after the flip
 
 
-def test_bad_bags_give_clear_errors(aria_bag: tuple[Path, bags.AriaBagReport],
+def test_bad_bags_give_clear_errors(aria_bag: tuple[Path, AriaBagReport],
                                     tmp_path: Path) -> None:
     path, _ = aria_bag
     data = path.read_bytes()
@@ -281,7 +283,7 @@ def _wait_for(pred, timeout: float) -> bool:
 
 
 def test_player_delivers_every_message(ros_context: object,
-                                       aria_bag: tuple[Path, bags.AriaBagReport]) -> None:
+                                       aria_bag: tuple[Path, AriaBagReport]) -> None:
     from rclpy.parameter import Parameter
 
     from egoallo_ros.nodes.bag_player import BagPlayer
@@ -320,7 +322,7 @@ def test_player_delivers_every_message(ros_context: object,
 
 
 def test_player_topic_filter_and_start_offset(ros_context: object,
-                                              aria_bag: tuple[Path, bags.AriaBagReport]) -> None:
+                                              aria_bag: tuple[Path, AriaBagReport]) -> None:
     from rclpy.parameter import Parameter
 
     from egoallo_ros.nodes.bag_player import BagPlayer
@@ -370,7 +372,7 @@ def one_torch_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def test_process_bag(aria_bag: tuple[Path, bags.AriaBagReport], tmp_path: Path,
+def test_process_bag(aria_bag: tuple[Path, AriaBagReport], tmp_path: Path,
                      one_torch_thread: None) -> None:
     import torch
 
@@ -386,7 +388,7 @@ def test_process_bag(aria_bag: tuple[Path, bags.AriaBagReport], tmp_path: Path,
     kw = {"steps": 2, "seed": 3, "denoiser": denoiser, "body_model": body, "window": 16,
           "hop": 8, "progress": False}
     out = tmp_path / "out.mcap"
-    report = bags.process_bag(path, out, **kw)
+    report = process_bag(path, out, **kw)
     traj = load_trajectory(path)  # what `egoallo estimate BAG` reads
     n_in = bags.bag_summary(path)
     summary = bags.bag_summary(out)
@@ -431,7 +433,7 @@ def test_process_bag(aria_bag: tuple[Path, bags.AriaBagReport], tmp_path: Path,
 
     # Same seed → identical outputs (diagnostics hold wall-clock timings, so not compared).
     again = tmp_path / "again.mcap"
-    bags.process_bag(path, again, **kw)
+    process_bag(path, again, **kw)
     for topic in rc.OUTPUT_TOPICS:
         if topic != "/diagnostics":
             assert [r for _, _, r in _messages(out, topic)] == \

@@ -22,10 +22,10 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
 
+from egoallo_ros.body import urdf  # noqa: E402
 from egoallo_ros.cli import demo  # noqa: E402
 from egoallo_ros.io import bags  # noqa: E402
 from egoallo_ros.io import ros_convert as rc  # noqa: E402
-from egoallo_ros.nodes import urdf  # noqa: E402
 
 P = "/humans/bodies/wearer"
 PER_FRAME = [f"{P}/joint_states", f"{P}/root_pose", f"{P}/head_pose", f"{P}/foot_contacts",

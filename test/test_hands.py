@@ -15,7 +15,6 @@ import pytest
 import torch
 
 from egoallo_ros.geometry import quat_inverse, quat_multiply, so3_exp, so3_log
-from egoallo_ros.hands.camera import PinholeCamera, T_camera_cpf
 from egoallo_ros.hands.detector import egocentric_side, MANO_TO_OPENPOSE, OPENPOSE_TO_MANO
 from egoallo_ros.hands.fitting import FitConfig, HandFitter, HandSkeleton, MANO_BONES
 from egoallo_ros.hands.observations import (
@@ -26,6 +25,7 @@ from egoallo_ros.hands.observations import (
     TimedHand,
     to_guidance,
 )
+from egoallo_ros.io.camera import PinholeCamera, T_camera_cpf
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "aria"
 VRS = DATA / "aea" / "recording.vrs"
@@ -63,7 +63,7 @@ def test_pinhole_from_camera_info_roundtrip() -> None:
 @pytest.fixture(scope="module")
 def rig():
     _need_vrs()
-    from egoallo_ros.hands.camera import AriaRgbRig
+    from egoallo_ros.io.camera import AriaRgbRig
 
     return AriaRgbRig.from_vrs(VRS)
 
@@ -111,7 +111,7 @@ def test_T_camera_cpf_matches_calibration(rig) -> None:
 
 
 def test_online_calibration_rescaled(rig) -> None:
-    from egoallo_ros.hands.camera import AriaFisheyeCamera
+    from egoallo_ros.io.camera import AriaFisheyeCamera
 
     if not ONLINE.is_file():
         pytest.skip(f"no {ONLINE}")

@@ -37,6 +37,7 @@ from std_msgs.msg import Float64, String  # noqa: E402
 import torch  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
+from egoallo_ros.body import urdf  # noqa: E402
 from egoallo_ros.body.joints import JOINT_NAMES, LEFT_WRIST, SMPLH_PARENT_INDICES  # noqa: E402
 from egoallo_ros.body.model import BodyModel  # noqa: E402
 from egoallo_ros.geometry import numpy_se3  # noqa: E402
@@ -46,7 +47,6 @@ from egoallo_ros.geometry import (  # noqa: E402
     se3_compose,
     xyzw_to_wxyz,
 )
-from egoallo_ros.nodes import urdf  # noqa: E402
 from egoallo_ros.nodes.common import (  # noqa: E402
     best_effort_qos,
     BURST_QOS,

@@ -10,8 +10,8 @@ import torch
 
 from egoallo_ros.body.joints import JOINT_NAMES
 from egoallo_ros.body.model import BodyModel
+from egoallo_ros.body.urdf import dof_names, link_name, urdf_for_shape, xyz_angles
 from egoallo_ros.geometry import quat_to_matrix, se3_to_matrix, so3_exp
-from egoallo_ros.nodes.urdf import dof_names, link_name, urdf_for_shape, xyz_angles
 
 
 def _axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:

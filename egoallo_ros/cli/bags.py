@@ -60,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _aria_to_bag(args: argparse.Namespace) -> int:
-    from egoallo_ros.io.bags import aria_to_bag
+    from egoallo_ros.io.aria_bag import aria_to_bag
 
     report = aria_to_bag(args.mps, args.out, vrs=args.vrs, storage=args.storage,
                          rate=args.rate, max_seconds=args.max_seconds,
@@ -92,9 +92,9 @@ def _play(args: argparse.Namespace) -> int:
 
 def _process_bag(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
-    from egoallo_ros.io.bags import process_bag
     from egoallo_ros.io.ros_convert import OutputNames
     from egoallo_ros.pipeline.estimate import load_default_denoiser
+    from egoallo_ros.pipeline.process_bag import process_bag
 
     report = process_bag(args.input, args.out, steps=args.steps, seed=args.seed,
                          denoiser=load_default_denoiser(args.checkpoint),

@@ -17,7 +17,7 @@ from typing import Iterator
 
 import numpy as np
 
-from egoallo_ros.hands.camera import PinholeCamera, RECTIFIED_FOCAL
+from egoallo_ros.io.camera import PinholeCamera, RECTIFIED_FOCAL
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
@@ -46,7 +46,7 @@ def _frames_vrs(path: Path) -> tuple[Iterator[tuple[int, np.ndarray]], PinholeCa
                                      np.ndarray]:
     from projectaria_tools.core import data_provider
 
-    from egoallo_ros.hands.camera import AriaRgbRig
+    from egoallo_ros.io.camera import AriaRgbRig
 
     rig = AriaRgbRig.from_vrs(path)
     rect = rig.rectifier()

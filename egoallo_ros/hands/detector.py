@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from egoallo_ros.hands.camera import PinholeCamera
+from egoallo_ros.io.camera import PinholeCamera
 
 #: HaMeR's mano_to_openpose: openpose[i] = mano[MANO_TO_OPENPOSE[i]] (§6.1 of the spec).
 MANO_TO_OPENPOSE: tuple[int, ...] = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12,

@@ -22,6 +22,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 from rosbags.typesys import get_typestore, Stores
 
+from egoallo_ros.body import urdf
 from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES, LEFT_WRIST, RIGHT_WRIST
 from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
 from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
@@ -231,27 +232,22 @@ OUTPUT_TOPICS = OutputNames().topics()
 
 
 def _parents() -> list[int]:
-    from egoallo_ros.nodes.urdf import parent_of
-
-    return [parent_of(j) for j in range(1, 52)]
+    return [urdf.parent_of(j) for j in range(1, 52)]
 
 
 def joint_state(stamp: int, local_quats: np.ndarray, body_id: str) -> Any:
     """JointState: 3 revolute DOF per joint (x-y-z angles), names and values matching the URDF."""
-    from egoallo_ros.nodes.urdf import dof_names, root_frame, xyz_angles
-
-    angles = xyz_angles(np.asarray(local_quats, dtype=np.float64)).reshape(-1)
-    return T[JOINT_STATE](header=header(stamp, root_frame(body_id)), name=dof_names(body_id),
+    angles = urdf.xyz_angles(np.asarray(local_quats, dtype=np.float64)).reshape(-1)
+    return T[JOINT_STATE](header=header(stamp, urdf.root_frame(body_id)),
+                          name=urdf.dof_names(body_id),
                           position=angles, velocity=np.zeros(0), effort=np.zeros(0))
 
 
 def foot_contacts(stamp: int, contacts: np.ndarray, body_id: str) -> Any:
     """JointState of the 4 foot contact joints (links `<joint>_<id>`), position = contact value."""
-    from egoallo_ros.nodes.urdf import link_name, root_frame
-
     c = np.asarray(contacts, dtype=np.float64)
-    return T[JOINT_STATE](header=header(stamp, root_frame(body_id)),
-                          name=[link_name(j + 1, body_id) for j in FOOT_JOINTS],
+    return T[JOINT_STATE](header=header(stamp, urdf.root_frame(body_id)),
+                          name=[urdf.link_name(j + 1, body_id) for j in FOOT_JOINTS],
                           position=c[list(FOOT_JOINTS)], velocity=np.zeros(0),
                           effort=np.zeros(0))
 
@@ -342,16 +338,14 @@ def diagnostics(stamp: int, name: str, hardware_id: str, level: int, message: st
 def body_urdf(names: OutputNames, T_world_root: np.ndarray, Ts_world_joint: np.ndarray,
               ) -> tuple[str, float]:
     """URDF text and the standing-height proxy (m) at one frame's shape."""
-    from egoallo_ros.nodes.urdf import height_proxy, make_urdf, rest_offsets
-
-    offsets = rest_offsets(T_world_root, Ts_world_joint)
-    return make_urdf(names.body_id, offsets), height_proxy(offsets)
+    offsets = urdf.rest_offsets(T_world_root, Ts_world_joint)
+    return urdf.make_urdf(names.body_id, offsets), urdf.height_proxy(offsets)
 
 
 def shape_outputs(frame: Any, names: OutputNames = OutputNames()) -> dict[str, Any]:
     """The latched outputs (`SHAPE_KEYS`) at one `FrameEstimate`'s shape: URDF, β, height."""
-    urdf, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
-    return {"urdf": string(urdf), "betas": float64_array(frame.betas, "betas"),
+    text, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
+    return {"urdf": string(text), "betas": float64_array(frame.betas, "betas"),
             "height": float64(height)}
 
 

@@ -44,11 +44,11 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 import torch
 from visualization_msgs.msg import MarkerArray
 
+from egoallo_ros.body import urdf
 from egoallo_ros.body.joints import FOOT_JOINTS
 from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.tf_tree import StaticTfTree
-from egoallo_ros.nodes import urdf
 from egoallo_ros.nodes.common import (
     BURST_QOS,
     check_frame_id,

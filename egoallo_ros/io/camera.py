@@ -1,4 +1,7 @@
-"""Hand-pipeline cameras: pinhole, the Aria RGB fisheye, rectification, CPF extrinsic.
+"""Aria RGB cameras: pinhole, the fisheye model, rectification, CPF extrinsic.
+
+Why in io: the camera is part of what an Aria recording is (its calibration), and both the
+Aria → bag conversion (`io.aria_bag`) and the hand pipeline (`hands/`, above io) rectify with it.
 
 Why a numpy copy of the Aria model: projectaria-tools loads the calibration and is the
 reference, but it projects one point per call and its ``distort_by_calibration`` takes about a
