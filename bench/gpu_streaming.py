@@ -26,18 +26,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from egoallo_ros.bench import (  # noqa: E402
-    DEMO_BAG,
-    FastStreamingEstimator,
-    machine_info,
-    simulate_stream,
-    write_json,
-)
-from egoallo_ros.diffusion.fast import DeviceDenoiser, fast_sampler, FastSamplerConfig  # noqa
-from egoallo_ros.diffusion.sampler import sample  # noqa: E402
+from egoallo_ros.bench import DEMO_BAG, machine_info, simulate_stream, write_json  # noqa: E402
+from egoallo_ros.diffusion.fast import DeviceDenoiser  # noqa: E402
 from egoallo_ros.model.config import NAMED_CONFIGS  # noqa: E402
 from egoallo_ros.model.network import EgoDenoiser  # noqa: E402
-from egoallo_ros.pipeline.stream import StreamConfig  # noqa: E402
+from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator  # noqa: E402
 
 
 def _forward_ms(model: DeviceDenoiser, repeats: int) -> float:
@@ -108,19 +101,17 @@ def main(argv: list[str] | None = None) -> int:
     traj = read_cpf_trajectory(args.bag)
     body_model = BodyModel.load()
     variants = {
-        "bf16_cold10": (bf16, 10, sample),
-        "bf16_warm4": (bf16, 4, fast_sampler(FastSamplerConfig(steps=4, t_restart=400))),
-        "fp32_cold10": (fp32, 10, sample),
+        "bf16_cold10": (bf16, StreamConfig(hop=args.hop, steps=10, warm_start=False)),
+        "bf16_warm4": (bf16, StreamConfig(hop=args.hop, steps=10, warm_steps=4,
+                                          t_restart=400)),
+        "fp32_cold10": (fp32, StreamConfig(hop=args.hop, steps=10, warm_start=False)),
     }
     report["streaming"] = {}
-    for name, (model, steps, sampler) in variants.items():
-        cfg = StreamConfig(hop=args.hop, steps=steps)
-        warm = FastStreamingEstimator(model, body_model, cfg, sampler)
+    for name, (model, cfg) in variants.items():
+        warm = StreamingEstimator(model, body_model, cfg)
         for s, T in zip(traj.timestamps_ns[:40], traj.T_world_cpf[:40]):
-            warm.push(int(s), T)
-            if warm.ready():
-                warm.run_window()
-        r = simulate_stream(FastStreamingEstimator(model, body_model, cfg, sampler), traj)
+            warm.feed(int(s), T)
+        r = simulate_stream(StreamingEstimator(model, body_model, cfg), traj)
         r.pop("latencies_s")
         report["streaming"][name] = r
     main_r = report["streaming"]["bf16_cold10"]

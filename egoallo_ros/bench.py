@@ -39,7 +39,7 @@ from egoallo_ros.diffusion.sampler import sample, SamplerConfig
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.config import NAMED_CONFIGS
 from egoallo_ros.model.network import EgoDenoiser
-from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator, WindowRun
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_BAG = REPO_ROOT / "data" / "demo" / "aria_sample.mcap"
@@ -52,14 +52,11 @@ REQUIRED_KEYS = ("streaming_rtf", "latency_p50_s", "latency_p95_s", "forward_ms"
 
 @dataclass(frozen=True)
 class StreamVariant:
-    """One streaming setting to simulate: the stream config, the sampler and the backend."""
+    """One streaming setting to simulate: the stream config and the backend it runs on."""
 
     name: str
-    hop: int = 16
-    steps: int = 10
+    stream: StreamConfig = StreamConfig()
     backend: str = "eager"
-    fast: FastSamplerConfig | None = None
-    window: int = 128
     #: torch / ONNX Runtime intra-op threads for this variant (None: torch's default).
     threads: int | None = None
     #: Stream at most this much of the clip (slow variants; their latency then grows less).
@@ -69,15 +66,16 @@ class StreamVariant:
 #: The recommended real-time setting on a 2-core CPU (what `streaming_rtf` etc. report): one
 #: intra-op thread (two OpenMP threads collapse when the cores are shared), ONNX Runtime, warm
 #: starts with 4 network calls per window.
-FAST_VARIANT = StreamVariant("fast", hop=16, steps=4, backend="onnx", threads=1,
-                             fast=FastSamplerConfig(steps=4, t_restart=400, cold_steps=10))
+FAST_VARIANT = StreamVariant("fast", StreamConfig(hop=16, steps=10, warm_steps=4,
+                                                  t_restart=400), backend="onnx", threads=1)
 #: The same without ONNX Runtime (what the warm start alone gives).
 FAST_EAGER_VARIANT = replace(FAST_VARIANT, name="fast_eager", backend="eager")
-#: Today's StreamConfig defaults (10 cold steps, hop 16, eager) on one thread.
-COLD_1T_VARIANT = StreamVariant("cold10_1t", hop=16, steps=10, backend="eager", threads=1)
-#: Today's StreamConfig defaults exactly (10 cold steps, hop 16, eager, torch's threads).
-BASELINE_VARIANT = StreamVariant("baseline", hop=16, steps=10, backend="eager",
-                                 max_seconds=6.0)
+#: 10 cold steps, hop 16, eager (no warm start) on one thread.
+COLD_1T_VARIANT = StreamVariant("cold10_1t", StreamConfig(hop=16, steps=10, warm_start=False),
+                                backend="eager", threads=1)
+#: The same on torch's threads, over 6 s of the clip.
+BASELINE_VARIANT = StreamVariant("baseline", StreamConfig(hop=16, steps=10, warm_start=False),
+                                 backend="eager", max_seconds=6.0)
 
 
 @dataclass
@@ -357,14 +355,7 @@ def make_estimator(variant: StreamVariant, backends: dict[str, Any], body_model:
             from egoallo_ros.model.onnx import OnnxDenoiser
 
             model = OnnxDenoiser(model.onnx_path, model.config, threads=variant.threads)
-    if variant.fast is None:
-        cfg = StreamConfig(window=variant.window, hop=variant.hop, steps=variant.steps,
-                           seed=seed, warm_start=False)
-    else:
-        cfg = StreamConfig(window=variant.window, hop=variant.hop, steps=variant.fast.cold_steps,
-                           seed=seed, warm_start=variant.fast.warm_start,
-                           warm_steps=variant.fast.steps, t_restart=variant.fast.t_restart)
-    return StreamingEstimator(model, body_model, cfg)
+    return StreamingEstimator(model, body_model, replace(variant.stream, seed=seed))
 
 
 def simulate_stream(estimator: StreamingEstimator, traj: CpfTrajectory,
@@ -372,37 +363,40 @@ def simulate_stream(estimator: StreamingEstimator, traj: CpfTrajectory,
     """Feed poses at their recorded pacing to one worker, as the estimator node does.
 
     Simulated time: pose i arrives at (stamp_i − stamp_0); the worker (polling every `poll_s`
-    when idle) pushes each pose once it has arrived and runs a window whenever `ready()`; a
-    window occupies it for its measured wall time. A frame's latency is its emission time minus
-    its pose's arrival, so it counts the wait for the hop, any backlog and the window itself.
-    RTF = stream duration / total processing time.
+    when idle) feeds each pose once it has arrived; a window occupies it for its measured wall
+    time. When the stream ends the frames short of a hop are flushed (the node does so once
+    its input has been idle for `idle_flush_s`; here the end is known at once), so every frame
+    is emitted. A frame's latency is its emission time minus its pose's arrival, so it counts
+    the wait for the hop, any backlog and the window itself. RTF = stream duration / total
+    processing time.
     """
     stamps = np.asarray(traj.timestamps_ns, dtype=np.int64)
     arrival = (stamps - stamps[0]) * 1e-9
     estimator.set_floor_z(traj.floor_z)
     arrival_of = {int(s): float(a) for s, a in zip(stamps, arrival)}
     now = 0.0
-    windows: list[dict[str, float]] = []
+    windows: list[WindowRun] = []
     latencies: list[float] = []
+
+    def emitted(frames: list[Any]) -> None:
+        nonlocal now
+        if not frames or estimator.last_window is None:
+            return
+        windows.append(estimator.last_window)
+        now += estimator.last_window.wall_s
+        latencies.extend(now - arrival_of[f.timestamp_ns] for f in frames)
+
     for i in range(len(stamps)):
         if arrival[i] > now:
             now = math.ceil(arrival[i] / poll_s - 1e-9) * poll_s
-        estimator.push(int(stamps[i]), traj.T_world_cpf[i])
-        if not estimator.ready():
-            continue
-        w0, c0 = time.perf_counter(), time.process_time()
-        frames = estimator.run_window()
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        now += wall
-        windows.append({"start_pose": i, "frames": len(frames), "wall_s": wall, "cpu_s": cpu,
-                        "buffer": estimator.buffer_fill})
-        latencies.extend(now - arrival_of[f.timestamp_ns] for f in frames)
+        emitted(estimator.feed(int(stamps[i]), traj.T_world_cpf[i]))
+    emitted(estimator.flush())
     duration = float(arrival[-1] - arrival[0]) + (float(np.median(np.diff(arrival)))
                                                   if len(arrival) > 1 else 0.0)
-    busy = sum(w["wall_s"] for w in windows)
-    busy_cpu = sum(w["cpu_s"] for w in windows)
+    busy = sum(w.wall_s for w in windows)
+    busy_cpu = sum(w.cpu_s for w in windows)
     lat = np.asarray(latencies) if latencies else np.zeros(1)
-    full = [w["wall_s"] for w in windows if w["buffer"] == estimator.config.window + 1]
+    full = [w.wall_s for w in windows if w.buffer_fill == estimator.config.window + 1]
     return {
         "duration_s": duration, "poses": int(len(stamps)), "frames_emitted": len(latencies),
         "windows": len(windows), "processing_s": busy, "processing_cpu_s": busy_cpu,
@@ -411,11 +405,11 @@ def simulate_stream(estimator: StreamingEstimator, traj: CpfTrajectory,
         "latency_p50_s": float(np.percentile(lat, 50)),
         "latency_p95_s": float(np.percentile(lat, 95)),
         "latency_max_s": float(lat.max()),
-        "window_wall_s_median": float(np.median([w["wall_s"] for w in windows]))
+        "window_wall_s_median": float(np.median([w.wall_s for w in windows]))
         if windows else None,
         "full_window_wall_s_median": float(np.median(full)) if full else None,
         "latencies_s": [float(v) for v in latencies],
-        "window_wall_s": [w["wall_s"] for w in windows],
+        "window_wall_s": [w.wall_s for w in windows],
     }
 
 
@@ -462,16 +456,12 @@ def bench_offline(backends: dict[str, Any], body_model: Any, traj: CpfTrajectory
 
 
 def _stream_frames(estimator: StreamingEstimator, traj: CpfTrajectory) -> dict[int, np.ndarray]:
-    """Joints (52, 3) per stamp of every frame, with a final window for the remainder."""
+    """Joints (52, 3) per stamp of every frame (the remainder flushed at the end)."""
     estimator.set_floor_z(traj.floor_z)
-    out: dict[int, np.ndarray] = {}
-    for s, T in zip(traj.timestamps_ns, traj.T_world_cpf):
-        estimator.push(int(s), T)
-        if estimator.ready():
-            out.update({f.timestamp_ns: f.joints_world for f in estimator.run_window()})
-    if any(int(s) not in out for s in traj.timestamps_ns[1:]):
-        out.update({f.timestamp_ns: f.joints_world for f in estimator.run_window()})
-    return out
+    frames = [f for s, T in zip(traj.timestamps_ns, traj.T_world_cpf)
+              for f in estimator.feed(int(s), T)]
+    frames += estimator.flush()
+    return {f.timestamp_ns: f.joints_world for f in frames}
 
 
 def bench_accuracy(model: EgoDenoiser, backends: dict[str, Any], body_model: Any,
@@ -548,8 +538,8 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
         backends["onnx"] = OnnxDenoiser(backends["onnx"].onnx_path, model.config,
                                         threads=best_threads)
 
-    fast_cfg = next((v.fast for v in settings.variants if v.fast is not None),
-                    FAST_VARIANT.fast) or FastSamplerConfig()
+    fast_cfg = next((v.stream.fast for v in settings.variants if v.stream.warm_start),
+                    FAST_VARIANT.stream.fast)
     report["sampler_s_per_window"] = bench_sampler(backends, traj, settings.sampler_steps,
                                                    fast_cfg, settings.repeats)
     log(f"sampler done ({time.perf_counter() - t_start:.0f} s)")
@@ -568,19 +558,19 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
         torch.set_num_threads(variant.threads or default_threads)
         warm = make_estimator(variant, backends, body_model)
         for s, T in zip(traj.timestamps_ns[:40], traj.T_world_cpf[:40]):
-            warm.push(int(s), T)
-            if warm.ready():
-                warm.run_window()
+            warm.feed(int(s), T)
         can_reset = _reset_peak_rss()
         seconds = min(settings.stream_seconds or math.inf, variant.max_seconds or math.inf)
         result = simulate_stream(make_estimator(variant, backends, body_model),
                                  _prefix_of(traj, None if math.isinf(seconds) else seconds))
         torch.set_num_threads(best_threads)
         result["backend"] = variant.backend if variant.backend in backends else "eager"
-        result["settings"] = {"hop": variant.hop, "steps": variant.steps,
+        stream = variant.stream
+        result["settings"] = {"hop": stream.hop,
+                              "steps": stream.warm_steps if stream.warm_start else stream.steps,
                               "threads": variant.threads or default_threads,
-                              "window": variant.window,
-                              "fast": None if variant.fast is None else asdict(variant.fast)}
+                              "window": stream.window,
+                              "fast": asdict(stream.fast) if stream.warm_start else None}
         report["streaming"][variant.name] = result
         memory[f"stream_{variant.name}_peak_rss_mb"] = _peak_rss_mb() if can_reset else None
         log(f"stream {variant.name}: RTF {result['rtf']:.2f}, latency p50 "
@@ -593,12 +583,15 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
     report["latency_p50_s"] = main["latency_p50_s"]
     report["latency_p95_s"] = main["latency_p95_s"]
 
-    # Python-heap peak of one streamed window (tracemalloc does not see torch's allocator).
-    est = make_estimator(settings.variants[0], backends, body_model)
-    for s, T in zip(traj.timestamps_ns[:129], traj.T_world_cpf[:129]):
-        est.push(int(s), T)
+    # Python-heap peak of one streamed window (tracemalloc does not see torch's allocator):
+    # hop = window, so the 129th pose runs the first, full window.
+    first = settings.variants[0]
+    est = make_estimator(replace(first, stream=replace(first.stream, hop=first.stream.window)),
+                         backends, body_model)
+    for s, T in zip(traj.timestamps_ns[:128], traj.T_world_cpf[:128]):
+        est.feed(int(s), T)
     tracemalloc.start()
-    est.run_window()
+    est.feed(int(traj.timestamps_ns[128]), traj.T_world_cpf[128])
     memory["python_heap_peak_mb_one_window"] = tracemalloc.get_traced_memory()[1] / 2 ** 20
     tracemalloc.stop()
     torch.set_num_threads(best_threads)

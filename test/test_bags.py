@@ -380,13 +380,14 @@ def test_process_bag(aria_bag: tuple[Path, AriaBagReport], tmp_path: Path,
     from egoallo_ros.io.inputs import load_trajectory
     from egoallo_ros.model.config import TINY
     from egoallo_ros.model.network import EgoDenoiser
+    from egoallo_ros.pipeline.stream import StreamConfig
 
     path, _ = aria_bag
     torch.manual_seed(0)
     denoiser = EgoDenoiser(TINY).eval()
     body = BodyModel.load()
-    kw = {"steps": 2, "seed": 3, "denoiser": denoiser, "body_model": body, "window": 16,
-          "hop": 8, "progress": False}
+    kw = {"config": StreamConfig(window=16, hop=8, steps=2, seed=3), "denoiser": denoiser,
+          "body_model": body, "progress": False}
     out = tmp_path / "out.mcap"
     report = process_bag(path, out, **kw)
     traj = load_trajectory(path)  # what `egoallo estimate BAG` reads

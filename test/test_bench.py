@@ -98,11 +98,11 @@ def test_simulated_stream_accounts_latency(tiny: EgoDenoiser) -> None:
     traj = CpfTrajectory(stamps, _poses(n).double().numpy(), floor_z=0.0)
     est = StreamingEstimator(tiny, BodyModel.load(), StreamConfig(hop=16, steps=2))
     r = simulate_stream(est, traj)
-    # Windows after 16, 32, 48, 64 new frames: 64 frames out of 69.
-    assert r["windows"] == 4 and r["frames_emitted"] == 64
+    # Windows after 16, 32, 48, 64 new frames, and the last 5 flushed when the stream ends.
+    assert r["windows"] == 5 and r["frames_emitted"] == 69
     # A window's first frame waited at least 15 periods for its hop to fill.
     assert r["latency_max_s"] >= 15 / 30
-    assert r["rtf"] > 0 and len(r["latencies_s"]) == 64
+    assert r["rtf"] > 0 and len(r["latencies_s"]) == 69
 
 
 def test_onnx_matches_eager(tiny: EgoDenoiser, tmp_path: Path) -> None:

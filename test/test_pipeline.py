@@ -64,12 +64,17 @@ def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDe
     traj = _walk(80)
     stream = StreamingEstimator(denoiser, body_model, StreamConfig(window=32, hop=8, steps=2))
     stream.set_floor_z(traj.floor_z)
-    emitted = []
+    emitted, windows = [], []
     for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
-        stream.push(int(stamp), pose)
-        if stream.ready():
-            emitted.extend(stream.run_window())
-    emitted.extend(stream.run_window())
+        frames = stream.feed(int(stamp), pose)
+        emitted.extend(frames)
+        windows += [len(frames)] if frames else []
+    # Whole hops while poses arrive, then the 79 - 72 frames short of a hop when flushed.
+    assert windows == [8] * 9
+    rest = stream.flush()
+    assert len(rest) == 7 and stream.last_window is not None and stream.last_window.frames == 7
+    assert stream.flush() == []
+    emitted += rest
     stamps = [f.timestamp_ns for f in emitted]
     assert stamps == list(traj.timestamps_ns[1:])
     joints = np.stack([f.joints_world for f in emitted])
@@ -77,7 +82,7 @@ def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDe
     # Betas vary per frame, so bones may vary a little, never wildly.
     assert np.all(np.abs(lengths - lengths.mean(0)) < 0.05)
     with pytest.raises(ValueError, match="does not follow"):
-        stream.push(int(traj.timestamps_ns[-1]), traj.T_world_cpf[-1])
+        stream.feed(int(traj.timestamps_ns[-1]), traj.T_world_cpf[-1])
 
 
 def test_streaming_post_guidance_reduces_skating(body_model: BodyModel,
@@ -91,9 +96,8 @@ def test_streaming_post_guidance_reduces_skating(body_model: BodyModel,
         stream = StreamingEstimator(denoiser, body_model,
                                     StreamConfig(window=40, hop=39, steps=2, guidance=mode))
         stream.set_floor_z(traj.floor_z)
-        for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
-            stream.push(int(stamp), pose)
-        runs[mode] = stream.run_window()
+        runs[mode] = [f for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf)
+                      for f in stream.feed(int(stamp), pose)]  # one window: 39 = hop frames
     for frames in runs.values():
         head = np.stack([f.T_world_cpf[4:] for f in frames])
         np.testing.assert_allclose(head, traj.T_world_cpf[1:, 4:], atol=1e-5)
@@ -121,14 +125,14 @@ def test_streaming_hand_observations_pull_the_wrist(body_model: BodyModel,
 
     def run(hands: list[TimedHand]) -> tuple[list, StreamingEstimator]:
         stream = StreamingEstimator(denoiser, body_model, StreamConfig(
-            window=48, hop=47, steps=2, guidance="post", hand_mode="hamer_wrist"))
+            window=48, hop=48, steps=2, guidance="post", hand_mode="hamer_wrist"))
         stream.set_floor_z(traj.floor_z)
         stream.set_T_camera_cpf(T_camera_cpf)
         for h in hands:
             stream.push_hand(h)
-        for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf):
-            stream.push(int(stamp), pose)
-        return stream.run_window(), stream
+        frames = [f for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf)
+                  for f in stream.feed(int(stamp), pose)]  # one window: 48 = hop frames
+        return frames, stream
 
     before, _ = run([])
     observed = list(range(0, 48, 3))
@@ -142,7 +146,7 @@ def test_streaming_hand_observations_pull_the_wrist(body_model: BodyModel,
         hands.append(TimedHand(int(traj.timestamps_ns[k + 1]), "left", T_camera_wrist,
                                before[k].local_quats[21:36], np.zeros((21, 3)), 1.0))
     after, stream = run(hands)
-    assert stream.last_hand_frames == len(observed)
+    assert stream.last_window is not None and stream.last_window.hand_frames == len(observed)
 
     def error(frames: list) -> float:
         return float(np.mean([np.linalg.norm(frames[k].Ts_world_joint[LEFT_WRIST, 4:]

@@ -95,11 +95,13 @@ def _process_bag(args: argparse.Namespace) -> int:
     from egoallo_ros.io.ros_convert import OutputNames
     from egoallo_ros.pipeline.estimate import load_default_denoiser
     from egoallo_ros.pipeline.process_bag import process_bag
+    from egoallo_ros.pipeline.stream import StreamConfig
 
-    report = process_bag(args.input, args.out, steps=args.steps, seed=args.seed,
+    config = StreamConfig(window=args.window, hop=args.hop, steps=args.steps, seed=args.seed)
+    report = process_bag(args.input, args.out, config,
                          denoiser=load_default_denoiser(args.checkpoint),
-                         body_model=BodyModel.load(args.body_model), window=args.window,
-                         hop=args.hop, names=OutputNames(body_id=args.body_id),
+                         body_model=BodyModel.load(args.body_model),
+                         names=OutputNames(body_id=args.body_id),
                          progress=not args.no_progress, overwrite=args.overwrite)
     print(f"wrote {report.path}: {report.frames} frames in {report.windows} windows, "
           f"{report.seconds:.1f} s")

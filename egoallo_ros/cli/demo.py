@@ -255,8 +255,13 @@ class _CapturingEstimator:
         self._inner = inner
         self._sink = sink
 
-    def run_window(self) -> list[Any]:
-        frames = self._inner.run_window()
+    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[Any]:
+        frames = self._inner.feed(timestamp_ns, T_world_cpf)
+        self._sink.extend(frames)
+        return frames
+
+    def flush(self) -> list[Any]:
+        frames = self._inner.flush()
         self._sink.extend(frames)
         return frames
 

@@ -3,7 +3,7 @@
 Why this shape: a diffusion window takes tens to hundreds of milliseconds, far longer than a
 33 ms frame. Subscriptions only queue (one lock, no model work) in their own callback group;
 a worker timer in a MutuallyExclusiveCallbackGroup drains that queue into the
-`StreamingEstimator` and runs `run_window()` whenever it is `ready()`. Under a
+`StreamingEstimator` (`feed`, which runs a window whenever a hop is full). Under a
 MultiThreadedExecutor inputs, diagnostics and the window never block each other. All estimator
 calls happen on the worker, so the estimator needs no locking of its own.
 
@@ -413,14 +413,9 @@ class EstimatorNode(Node):
             self._last_stamp = stamp
             self._last_recv = recv
             self._recv_wall[stamp] = recv
-            self.estimator.push(stamp, T)
-            if self.estimator.ready():
-                t0 = time.monotonic()
-                frames = self.estimator.run_window()
-                self._window_s.append(time.monotonic() - t0)
-                self._hand_frames = getattr(self.estimator, "last_hand_frames", 0)
-                if frames:
-                    self._publish_frames(frames)
+            frames = self.estimator.feed(stamp, T)
+            if frames:
+                self._publish_frames(frames)
         if idle and self.idle_flush_s > 0 and self._flush():
             self.counts["idle_flushes"] += 1
 
@@ -457,14 +452,10 @@ class EstimatorNode(Node):
 
     def _flush(self) -> bool:
         """Emit the buffered frames no window has covered yet; False when there were none."""
-        if self.estimator.buffer_fill < 2 or not self.estimator.pending_frames:
-            return False
-        t0 = time.monotonic()
-        frames = self.estimator.run_window()
-        self._window_s.append(time.monotonic() - t0)
+        frames = self.estimator.flush()
         if frames:
             self._publish_frames(frames)
-        return True
+        return bool(frames)
 
     def _reset(self, why: str) -> None:
         self.counts["resets"] += 1
@@ -482,8 +473,12 @@ class EstimatorNode(Node):
         self._out_pubs[key].publish(rc.to_cdr(msg))
 
     def _publish_frames(self, frames: list[Any]) -> None:
-        """Publish every output for each frame; latched ones when they change."""
+        """Publish every output for each frame (one window's); latched ones when they change."""
         self.counts["windows"] += 1
+        window = self.estimator.last_window
+        if window is not None:
+            self._window_s.append(window.wall_s)
+            self._hand_frames = window.hand_frames
         self.window_first_stamps.append(frames[0].timestamp_ns)
         if self._shape_latch(frames[-1].betas):
             for key, msg in rc.shape_outputs(frames[-1], self._names).items():

@@ -17,9 +17,20 @@ from typing import Any, Iterator
 from tqdm import tqdm
 
 from egoallo_ros.io import ros_convert as rc
-from egoallo_ros.io.bags import BagWriter, iter_messages, open_bag, read_cpf_trajectory, STREAM_QOS
+from egoallo_ros.io.bags import (
+    BagWriter,
+    iter_messages,
+    open_bag,
+    read_cpf_trajectory,
+    STREAM_QOS,
+)
 from egoallo_ros.io.trajectory import CpfTrajectory
-from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+from egoallo_ros.pipeline.stream import (
+    FrameEstimate,
+    StreamConfig,
+    StreamingEstimator,
+    WindowRun,
+)
 
 
 @dataclass
@@ -33,46 +44,36 @@ class ProcessReport:
     seconds: float
 
 
-def estimate_frames(traj: CpfTrajectory, steps: int = 10, seed: int = 0,
-                    denoiser: Any = None, body_model: Any = None, window: int = 128,
-                    hop: int = 16, progress: bool = False,
-                    ) -> tuple[list[Any], list[tuple[int, float, int]]]:
+def estimate_frames(traj: CpfTrajectory, config: StreamConfig = StreamConfig(),
+                    denoiser: Any = None, body_model: Any = None, progress: bool = False,
+                    ) -> tuple[list[FrameEstimate], list[WindowRun]]:
     """Stream a CPF trajectory through `StreamingEstimator` exactly as the node would.
 
-    Returns the frames and, per window, (stamp of its last pose, seconds, buffer fill). The
-    frames left after the last full hop are flushed with one final window, so every pose but
-    the first (which only anchors the first relative motion) gets an estimate.
+    Returns the frames and what each window did. The frames left after the last full hop are
+    flushed at the end, as the node does once its input goes idle, so every pose but the first
+    (which only anchors the first relative motion) gets an estimate.
     """
-    est = StreamingEstimator(denoiser=denoiser, body_model=body_model,
-                             config=StreamConfig(window=window, hop=hop, steps=steps, seed=seed))
+    est = StreamingEstimator(denoiser=denoiser, body_model=body_model, config=config)
     est.set_floor_z(traj.floor_z)
-    frames: list[Any] = []
-    windows: list[tuple[int, float, int]] = []
-    pending = 0
+    frames: list[FrameEstimate] = []
+    windows: list[WindowRun] = []
 
-    def run(stamp: int) -> None:
-        t = time.perf_counter()
-        out = est.run_window()
-        windows.append((stamp, time.perf_counter() - t, est.buffer_fill))
-        frames.extend(out)
+    def keep(out: list[FrameEstimate]) -> None:
+        if out and est.last_window is not None:
+            frames.extend(out)
+            windows.append(est.last_window)
 
     for s, T in tqdm(zip(traj.timestamps_ns.tolist(), traj.T_world_cpf), total=len(traj),
                      desc="process-bag", unit="pose", disable=not progress, file=sys.stderr):
-        est.push(s, T)
-        pending += 1
-        if est.ready():
-            run(s)
-            pending = 0
-    last = int(traj.timestamps_ns[-1])
-    if pending and est.buffer_fill >= 2 and (not frames or frames[-1].timestamp_ns < last):
-        run(last)
+        keep(est.feed(s, T))
+    keep(est.flush())
     return frames, windows
 
 
-def process_bag(inp: Path | str, out: Path | str, steps: int = 10, seed: int = 0,
-                denoiser: Any = None, body_model: Any = None, window: int = 128,
-                hop: int = 16, names: rc.OutputNames = rc.OutputNames(),
-                progress: bool = True, overwrite: bool = False) -> ProcessReport:
+def process_bag(inp: Path | str, out: Path | str, config: StreamConfig = StreamConfig(),
+                denoiser: Any = None, body_model: Any = None,
+                names: rc.OutputNames = rc.OutputNames(), progress: bool = True,
+                overwrite: bool = False) -> ProcessReport:
     """Run the estimator on a bag's CPF poses without DDS and write inputs + outputs to MCAP.
 
     Deterministic for a given seed (the sampler's generator is seeded; no wall clock reaches the
@@ -82,19 +83,19 @@ def process_bag(inp: Path | str, out: Path | str, steps: int = 10, seed: int = 0
     inp, out = Path(inp), Path(out)
     t_start = time.perf_counter()
     traj = read_cpf_trajectory(inp)
-    frames, windows = estimate_frames(traj, steps=steps, seed=seed, denoiser=denoiser,
-                                      body_model=body_model, window=window, hop=hop,
+    frames, windows = estimate_frames(traj, config, denoiser=denoiser, body_model=body_model,
                                       progress=progress)
     outputs: list[tuple[int, int, str, Any]] = []
     latch = rc.ShapeLatch()
     for k, fr in enumerate(frames):
         for j, (topic, msg) in enumerate(rc.frame_messages(fr, names, shape=latch(fr.betas))):
             outputs.append((int(fr.timestamp_ns), k * 100 + j, topic, msg))
-    for w, (stamp, secs, fill) in enumerate(windows):
-        outputs.append((stamp, 10**9 + w, "/diagnostics", rc.diagnostics(
-            stamp, "egoallo_estimator: windows", names.body_id, 0, "ok",
-            [("window_index", w + 1), ("seconds_per_window", secs), ("buffer_fill", fill),
-             ("steps", steps), ("seed", seed), ("source", "process-bag")])))
+    for w, run in enumerate(windows):
+        outputs.append((run.stamp_ns, 10**9 + w, "/diagnostics", rc.diagnostics(
+            run.stamp_ns, "egoallo_estimator: windows", names.body_id, 0, "ok",
+            [("window_index", w + 1), ("seconds_per_window", run.wall_s),
+             ("buffer_fill", run.buffer_fill), ("steps", config.steps), ("seed", config.seed),
+             ("source", "process-bag")])))
     outputs.sort(key=lambda e: (e[0], e[1]))
     latched_out = names.latched()
     topic_types = names.topics()

@@ -4,6 +4,11 @@ Every `hop` new frames the last `window` frames are sampled again. The frames al
 that window are pinned (inpainting in the sampler), so new frames continue the published ones
 without a jump; only frames not yet emitted are returned. Nothing here knows about ROS.
 
+The loop lives here, once: `feed` one pose at a time (it runs the window when a hop is full and
+returns the new frames) and `flush` when the stream ends or breaks, so the frames short of a hop
+are emitted too and no accepted pose is left without its frame. The estimator node, process-bag
+and the benchmarks all drive it this way.
+
 Hand observations (`push_hand`, camera frame, with `set_T_camera_cpf`) join the guidance of
 every window they fall in, matched to its frames as offline does (§8.2,
 `hands.observations.correspond`).
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+import time
 
 import numpy as np
 import torch
@@ -100,6 +106,21 @@ class FrameEstimate:
     window_index: int
 
 
+@dataclass(frozen=True)
+class WindowRun:
+    """What the last window did: for diagnostics and benchmarks, never for the estimates."""
+
+    #: Stamp of the newest pose in the buffer when it ran.
+    stamp_ns: int
+    wall_s: float
+    cpu_s: float
+    #: Poses in the buffer (window + 1 once full).
+    buffer_fill: int
+    frames: int
+    #: Frames of the window that had a hand observation (either side).
+    hand_frames: int
+
+
 class StreamingEstimator:
     """A sliding buffer of CPF poses and the windowed sampler over it."""
 
@@ -123,8 +144,9 @@ class StreamingEstimator:
         self._window_index = 0
         self._hands: deque[TimedHand] = deque(maxlen=4 * (config.window + 1))
         self._T_camera_cpf: np.ndarray | None = None
-        #: Frames of the last window that had a hand observation (either side).
-        self.last_hand_frames = 0
+        self._hand_frames = 0
+        #: The last window run (None before the first).
+        self.last_window: WindowRun | None = None
 
     @property
     def body_model(self) -> BodyModel:
@@ -135,11 +157,6 @@ class StreamingEstimator:
     def buffer_fill(self) -> int:
         """Poses in the buffer (at most window + 1)."""
         return len(self._poses)
-
-    @property
-    def pending_frames(self) -> int:
-        """Frames pushed that no window has emitted yet."""
-        return self._new_frames
 
     def set_floor_z(self, z: float) -> None:
         """Floor height in the world frame (subtracted for conditioning only)."""
@@ -178,7 +195,6 @@ class StreamingEstimator:
 
     def _hand_observations(self, stamps: list[int]) -> HandObservations | None:
         """The window's hand observations (T frames), or None when no frame has one."""
-        self.last_hand_frames = 0
         if self._T_camera_cpf is None or not self._hands:
             return None
         lo, hi = stamps[0] - _HAND_MAX_DT_NS, stamps[-1] + _HAND_MAX_DT_NS
@@ -187,13 +203,29 @@ class StreamingEstimator:
         if not hands:
             return None
         frames = correspond(np.asarray(stamps, dtype=np.int64), hands, check_rate=False)
-        self.last_hand_frames = sum(a is not None or b is not None for a, b in frames)
-        if not self.last_hand_frames:
+        self._hand_frames = sum(a is not None or b is not None for a, b in frames)
+        if not self._hand_frames:
             return None
         return to_guidance(frames, self._T_camera_cpf)  # type: ignore[return-value]
 
-    def push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
-        """Append one 30 Hz CPF pose (7,) wxyz_xyz; stamps must increase."""
+    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[FrameEstimate]:
+        """Append one 30 Hz CPF pose (7,) wxyz_xyz; the frames of the window it completes.
+
+        Stamps must increase. Usually no window is due and the list is empty.
+        """
+        self._push(timestamp_ns, T_world_cpf)
+        return self._run_window() if self._due() else []
+
+    def flush(self) -> list[FrameEstimate]:
+        """Emit the frames no window has covered yet (end of a stream, or before a reset).
+
+        Empty when there are none; a later `feed` continues from them as from any window.
+        """
+        if len(self._poses) < 2 or not self._new_frames:
+            return []
+        return self._run_window()
+
+    def _push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
         T = np.asarray(T_world_cpf, dtype=np.float64).reshape(7)
         if not np.all(np.isfinite(T)):
             raise ValueError("CPF pose has NaN or Inf")
@@ -204,7 +236,7 @@ class StreamingEstimator:
         if len(self._poses) >= 2:
             self._new_frames += 1
 
-    def ready(self) -> bool:
+    def _due(self) -> bool:
         """A window is due: `hop` new frames, or the first frames of a fresh buffer."""
         if len(self._poses) < 2:
             return False
@@ -212,10 +244,10 @@ class StreamingEstimator:
             return self._new_frames >= min(self.config.hop, self.config.window)
         return self._new_frames >= self.config.hop
 
-    def run_window(self) -> list[FrameEstimate]:
+    def _run_window(self) -> list[FrameEstimate]:
         """Sample the buffer's window and return the frames not emitted before, in order."""
-        if len(self._poses) < 2:
-            return []
+        wall, cpu = time.perf_counter(), time.process_time()
+        self._hand_frames = 0
         stamps = list(self._stamps)[1:]
         Ts = torch.as_tensor(np.stack(self._poses), dtype=torch.float32)
         prefix_rows = []
@@ -253,7 +285,7 @@ class StreamingEstimator:
         self._emitted = {s: v for s, v in self._emitted.items() if s in live}
         self._new_frames = 0
         self._window_index += 1
-        return [
+        frames = [
             FrameEstimate(
                 timestamp_ns=stamps[first_new + k],
                 T_world_cpf=Ts[1 + first_new + k].double().numpy(),
@@ -267,3 +299,7 @@ class StreamingEstimator:
             )
             for k in range(len(stamps) - first_new)
         ]
+        self.last_window = WindowRun(stamps[-1], time.perf_counter() - wall,
+                                     time.process_time() - cpu, len(self._poses), len(frames),
+                                     self._hand_frames)
+        return frames
