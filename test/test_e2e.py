@@ -3,9 +3,8 @@
 The real nodes run in-process (`egoallo_ros.cli.demo.run_replay`, what `make demo` runs) with
 the conftest's loopback-only DDS environment; the recorder takes the raw CDR off DDS and writes
 it with rosbags, and every assertion reads that bag back. The replay runs twice with one seed
-and the two recordings must hold the same messages. The denoiser is the shipped checkpoint
-when it exists, else `demo.FALLBACK_CHECKPOINT` (random weights: the feet check is then only a
-sanity bound, see `test_feet_near_the_floor`).
+and the two recordings must hold the same messages. The denoiser is the shipped motion prior
+(`demo.demo_checkpoint()`).
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 from typing import Any, Iterator
-import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -74,7 +72,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def checkpoint() -> str:
-    """The shipped motion prior if it exists, else the fallback (random weights)."""
+    """The shipped motion prior (a missing one fails here)."""
     return demo.demo_checkpoint()
 
 
@@ -219,13 +217,8 @@ def test_cpf_is_the_input_pose(runs: list[Run]) -> None:
         atol=1e-5)
 
 
-def test_feet_near_the_floor(runs: list[Run], checkpoint: str) -> None:
-    """The lowest ankle/foot joint stays near the floor (`/aria/floor_height`) while walking.
-
-    With random weights (no shipped checkpoint yet) the body is not an estimate, so only a
-    bound holds: the feet lie within a body length below the head. The strict check runs as
-    soon as `demo_checkpoint()` returns the shipped prior.
-    """
+def test_feet_near_the_floor(runs: list[Run]) -> None:
+    """The lowest ankle/foot joint stays near the floor (`/aria/floor_height`) while walking."""
     run = runs[0]
     floor = run.result.bag.floor_z
     J = np.stack([np.array([[p.x, p.y, p.z] for p in m.markers[0].points])
@@ -234,11 +227,6 @@ def test_feet_near_the_floor(runs: list[Run], checkpoint: str) -> None:
     feet = J[:, list(demo.FOOT_JOINTS_52), 2].min(axis=1) - floor
     head = run.npz["Ts_world_cpf"][:, 6] - floor
     assert 1.2 < np.median(head) < 1.9  # the wearer's eyes above the fitted floor
-    if checkpoint.startswith("random:"):
-        warnings.warn(f"{checkpoint}: feet-near-floor checked only as a bound until the "
-                      "shipped motion prior exists", stacklevel=1)
-        assert np.all(np.abs(head - feet) < 2.0)
-        return
     # The wearer sits down in the last second (eyes 1.45 → 1.05 m); the Bandai training mocap
     # has no sitting, so only the walking frames (eyes near their standing height) are held
     # to the floor.

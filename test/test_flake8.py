@@ -6,7 +6,7 @@ from ament_flake8.main import main_with_errors
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "config" / "flake8.ini"
+CONFIG = ROOT / ".flake8"  # the one flake8 config (plain `flake8` finds it too)
 
 
 @pytest.mark.flake8

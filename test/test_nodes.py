@@ -549,6 +549,7 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
      r"'hand_guidance_mode'.*hamer_wrist or hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
+    (ImageNode, {"camera_info_topic": ""}, r"'camera_info_topic' = '' must not be empty"),
 ])
 def test_bad_parameters_rejected(ros_context: Any, cls: type, params: dict, match: str) -> None:
     """Bad values fail at construction with a message naming the parameter."""

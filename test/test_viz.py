@@ -182,8 +182,11 @@ def test_render_rejects_bad_requests(pred: tuple[Path, dict], tmp_path: Path) ->
     _not_blank(np.asarray(Image.open(tmp_path / "gt.png").convert("RGB")))
 
 
-def _write_processed_bag(path: Path, d: dict[str, np.ndarray]) -> None:
-    """What `process-bag` writes for these frames (sample 0), plus the Aria floor topic."""
+def _write_processed_bag(path: Path, d: dict[str, np.ndarray], markers: bool = True) -> None:
+    """What `process-bag` writes for these frames (sample 0), plus the Aria floor topic.
+
+    `markers=False`: as recorded from a node with `publish_markers: false`.
+    """
     from egoallo_ros.io import ros_convert as rc
     from egoallo_ros.io.bags import BagWriter, FLOOR_HEIGHT
     from egoallo_ros.pipeline.stream import FrameEstimate
@@ -205,6 +208,8 @@ def _write_processed_bag(path: Path, d: dict[str, np.ndarray]) -> None:
                 betas=d["betas"][0, t].astype(np.float64),
                 contacts=d["contacts"][0, t].astype(np.float64), window_index=0)
             for topic, msg in rc.frame_messages(fr, names, shape=latch(fr.betas)):
+                if not markers and topic == names.topic("markers"):
+                    continue
                 writer.write(topic, fr.timestamp_ns, msg, latched=topic in names.latched())
 
 
@@ -226,6 +231,21 @@ def test_bag_input_matches_the_npz(pred: tuple[Path, dict], tmp_path: Path) -> N
     out = tmp_path / "bag.png"
     vr.render(bag, out, opts=OPTS, tiles=2)
     _not_blank(np.asarray(Image.open(out).convert("RGB")))
+
+
+def test_bag_without_markers_is_posed_by_forward_kinematics(pred: tuple[Path, dict],
+                                                            tmp_path: Path) -> None:
+    _, d = pred
+    bag = tmp_path / "no_markers.mcap"
+    _write_processed_bag(bag, d, markers=False)
+    from egoallo_ros.io.bags import bag_summary
+
+    assert "/humans/bodies/wearer/markers" not in bag_summary(bag)
+    inp = vin.load_input(bag)
+    ref = vin.load_input(pred[0], sample=0)
+    assert inp.num_frames == T_FRAMES and inp.has_mesh
+    np.testing.assert_array_equal(inp.timestamps_ns, ref.timestamps_ns)
+    np.testing.assert_allclose(inp.joints_world, ref.joints_world, atol=1e-4)
 
 
 def test_cli_render(pred: tuple[Path, dict], tmp_path: Path) -> None:

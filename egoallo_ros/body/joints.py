@@ -33,7 +33,6 @@ JOINT_NAMES: tuple[str, ...] = (
 )
 
 NUM_JOINTS = 52  # including the pelvis
-NUM_ROTATED_JOINTS = 51  # joints 1..51, each with a local rotation
 NUM_BODY_JOINTS = 21  # joints 1..21 (body_quats)
 NUM_HAND_JOINTS = 15  # per hand
 

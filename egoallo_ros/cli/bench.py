@@ -23,8 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="few repetitions, a 5.5 s clip, no ONNX export, no compile (< 1 min)")
     p.add_argument("--checkpoint", default=None, metavar="DIR",
-                   help="denoiser checkpoint (default: runs/small if trained, else random "
-                        "weights of --model-config; timings do not depend on the weights)")
+                   help="denoiser checkpoint (default: the shipped motion prior with "
+                        "--model-config small, else random weights of --model-config; "
+                        "timings do not depend on the weights)")
     p.add_argument("--model-config", default="small", choices=("tiny", "small", "official"),
                    help="config for random weights when there is no checkpoint")
     p.add_argument("--plot", default=None, metavar="PNG", help="write a plot")

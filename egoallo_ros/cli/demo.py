@@ -44,10 +44,6 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: The embedded demo bag (real Aria sample, Apache-2.0: data/demo/ATTRIBUTION.md).
 DEMO_BAG = REPO_ROOT / "data" / "demo" / "aria_sample.mcap"
-#: The denoiser used while the shipped motion prior (`egoallo_ros/assets/motion_prior/`) does
-#: not exist yet. Set it to None once the checkpoint ships: its absence is then an error, not a
-#: silent switch to random weights (the demo and test/test_e2e.py both follow this constant).
-FALLBACK_CHECKPOINT: str | None = None
 #: The pose node's output as the recorder names it.
 CPF_TOPIC = "/egoallo/cpf_pose"
 #: Ankles and feet (52-joint indexing, pelvis = 0): what stands on the floor.
@@ -55,17 +51,18 @@ FOOT_JOINTS_52 = (7, 8, 10, 11)
 
 
 def demo_checkpoint(explicit: str | None = None) -> str:
-    """The estimator's `checkpoint` parameter: `explicit`, else "" (shipped), else the fallback."""
+    """The estimator's `checkpoint` parameter: `explicit`, else "" (the shipped motion prior).
+
+    A missing shipped prior is an error, never a silent switch to random weights.
+    """
     if explicit:
         return explicit
     from egoallo_ros.model.checkpoint import CONFIG_FILE
     from egoallo_ros.pipeline.estimate import DEFAULT_CHECKPOINT
 
-    if (DEFAULT_CHECKPOINT / CONFIG_FILE).is_file():
-        return ""
-    if FALLBACK_CHECKPOINT is None:
+    if not (DEFAULT_CHECKPOINT / CONFIG_FILE).is_file():
         raise FileNotFoundError(f"the shipped motion prior {DEFAULT_CHECKPOINT} is missing")
-    return FALLBACK_CHECKPOINT
+    return ""
 
 
 def ensure_loopback_env() -> None:
@@ -485,7 +482,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
     p.add_argument("--bag", type=Path, default=DEMO_BAG, help="input bag (default: the demo)")
     p.add_argument("--checkpoint", default=None,
-                   help="denoiser checkpoint (default: shipped; random:tiny until it exists)")
+                   help="denoiser checkpoint (default: the shipped motion prior; "
+                   "random:<tiny|small|official> = random weights, plumbing only)")
     p.add_argument("--body-model", default="", help="SMPL-H-layout npz (default: shipped)")
     p.add_argument("--steps", type=int, default=10, help="sampler steps per window")
     p.add_argument("--seed", type=int, default=0, help="sampler seed")
@@ -507,8 +505,8 @@ def _demo(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     checkpoint = demo_checkpoint(args.checkpoint)
     if checkpoint.startswith("random:"):
-        print(f"egoallo demo: the shipped motion prior is not there yet: {checkpoint} weights, "
-              "so the body is plumbing, not an estimate", file=sys.stderr)
+        print(f"egoallo demo: {checkpoint} weights, so the body is plumbing, not an estimate",
+              file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -536,19 +534,3 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"image node: {result.image_counts}; estimator hands: "
               f"{ {k: v for k, v in result.estimator_counts.items() if k.startswith('hands')} }")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m egoallo_ros.cli.demo` (until `demo` is registered in `egoallo`)."""
-    parser = argparse.ArgumentParser(prog="egoallo")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["demo", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError, TimeoutError) as exc:
-        print(f"egoallo demo: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -5,8 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-GuidanceMode = Literal["no_hands", "aria_wrist_only", "aria_hamer", "hamer_wrist",
-                       "hamer_reproj2"]
 Phase = Literal["inner", "post"]
 
 #: Friendly names for the three modes the CLI documents.

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from egoallo_ros.body.joints import LEFT_HAND_SLICE, LEFT_WRIST, RIGHT_HAND_SLICE, RIGHT_WRIST
+from egoallo_ros.body.joints import LEFT_HAND_SLICE, RIGHT_HAND_SLICE
 from egoallo_ros.body.model import BodyModel, ShapedBody
 from egoallo_ros.geometry import matrix_to_quat, quat_to_matrix, so3_exp, so3_log
 from egoallo_ros.guidance.lie import skew, so3_jr
@@ -460,8 +460,3 @@ class HandFitter:
             if bool(((better & (rel < c.tolerance)) | (~better & (lam >= 1e7))).all()):
                 break
         return x, it
-
-
-def wrist_joint_index(side: str) -> int:
-    """The body model's wrist joint (51-indexing) of a side."""
-    return LEFT_WRIST if side == "left" else RIGHT_WRIST

@@ -55,7 +55,13 @@ class DeviceTrajectory:
     @property
     def fps(self) -> float:
         """Pose rate as the reference computes it: number of poses / (last - first) stamp."""
-        return len(self) / ((self.timestamps_ns[-1] - self.timestamps_ns[0]) * 1e-9)
+        return pose_rate(self.timestamps_ns)
+
+
+def pose_rate(timestamps_ns: np.ndarray) -> float:
+    """The reference's rate of a pose stream: number of poses / (last - first) stamp, Hz."""
+    t = timestamps_ns
+    return len(t) / ((t[-1] - t[0]) * 1e-9)
 
 
 def read_closed_loop_trajectory(path: Path | str) -> DeviceTrajectory:
@@ -84,10 +90,15 @@ def read_closed_loop_trajectory(path: Path | str) -> DeviceTrajectory:
     return DeviceTrajectory(t_ns, np.concatenate([q, t], axis=1))
 
 
+def stride(timestamps_ns: np.ndarray, target_hz: float = 30.0) -> int:
+    """The reference's subsampling stride ``int(fps // target_hz)`` (fps: `pose_rate`)."""
+    return max(1, int(pose_rate(timestamps_ns) // target_hz))
+
+
 def subsample_stride(traj: DeviceTrajectory, target_hz: float = 30.0) -> DeviceTrajectory:
-    """Subsample like the reference: every ``int(fps // target_hz)``-th pose, no interpolation."""
-    stride = max(1, int(traj.fps // target_hz))
-    return DeviceTrajectory(traj.timestamps_ns[::stride], traj.T_world_device[::stride])
+    """Subsample like the reference: every `stride`-th pose, no interpolation."""
+    step = stride(traj.timestamps_ns, target_hz)
+    return DeviceTrajectory(traj.timestamps_ns[::step], traj.T_world_device[::step])
 
 
 def resample_slerp(traj: DeviceTrajectory, rate_hz: float = 30.0) -> DeviceTrajectory:

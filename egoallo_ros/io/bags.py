@@ -33,7 +33,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from egoallo_ros.io import ros_convert as rc
-from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.io.trajectory import CpfTrajectory, validate_timestamps
 
 TYPESTORE = rc.TYPESTORE
 
@@ -241,7 +241,7 @@ def read_cpf_trajectory(bag: Path | str, floor_z: float | None = None,
     full-rate bag) are subsampled with the reference's stride rule (``int(fps // 30)``, no
     interpolation) when above ``max_rate_hz``.
     """
-    from egoallo_ros.io.aria import cpf_from_device, DeviceTrajectory, subsample_stride
+    from egoallo_ros.io.aria import cpf_from_device, DeviceTrajectory, stride
 
     bag = Path(bag)
     cpf: list[tuple[int, np.ndarray]] = []
@@ -284,14 +284,15 @@ def read_cpf_trajectory(bag: Path | str, floor_z: float | None = None,
         stamps = np.array([s for s, _ in poses], dtype=np.int64)
         Ts = np.stack([p for _, p in poses])
         Ts[:, :4] /= np.linalg.norm(Ts[:, :4], axis=1, keepdims=True)
-        traj = DeviceTrajectory(stamps, Ts)
+        validate_timestamps(stamps)
         span_s = (int(stamps[-1]) - int(stamps[0])) * 1e-9
-        if len(traj) > 1 and (len(traj) - 1) / span_s > max_rate_hz:  # mean rate, not `fps`
-            traj = subsample_stride(traj, 30.0)
+        if len(stamps) > 1 and (len(stamps) - 1) / span_s > max_rate_hz:  # mean rate, not `fps`
+            step = stride(stamps, 30.0)
+            stamps, Ts = stamps[::step], Ts[::step]
         if source == CPF_POSE:
-            return CpfTrajectory(traj.timestamps_ns, traj.T_world_device, floor_z)
+            return CpfTrajectory(stamps, Ts, floor_z)
         if T_device_cpf is None:
             raise ValueError(f"no {DEVICE_FRAME} -> {CPF_FRAME} transform on {TF_STATIC}")
-        return cpf_from_device(traj, T_device_cpf, floor_z)
+        return cpf_from_device(DeviceTrajectory(stamps, Ts), T_device_cpf, floor_z)
     except ValueError as exc:
         raise ValueError(f"{bag}: {exc}") from None

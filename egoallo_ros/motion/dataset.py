@@ -412,33 +412,6 @@ class TrainingSet:
             yield self.sample_batch(rng, batch_size, length)
 
 
-def torch_dataset(path: str | Path, split: str = "train", length: int = 128, seed: int = 0,
-                  batch_size: int = 256, in_memory: bool = True) -> Any:
-    """
-    A torch IterableDataset of ready batches (dicts of tensors) for a DataLoader.
-
-    Use with ``DataLoader(ds, batch_size=None, num_workers=k, pin_memory=True)``: each worker
-    draws whole batches with its own seed (seed, worker id), which avoids per-item collation.
-    """
-    import torch
-    from torch.utils.data import get_worker_info, IterableDataset
-
-    class _Batches(IterableDataset):
-        def __init__(self) -> None:
-            super().__init__()
-            self.ts = TrainingSet(path, split, in_memory=in_memory)
-
-        def __iter__(self) -> Iterator[dict[str, Any]]:
-            info = get_worker_info()
-            wid = 0 if info is None else info.id
-            rng = np.random.default_rng([seed, wid])
-            while True:
-                b = self.ts.sample_batch(rng, batch_size, length)
-                yield {k: torch.from_numpy(v) for k, v in b.items()}
-
-    return _Batches()
-
-
 def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int = 0,
             n_shapes: int = 0, val_fraction: float = 0.05, rig: SourceRig = BANDAI_RIG,
             progress: bool = True, attrs: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -44,8 +44,6 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 import torch
 from visualization_msgs.msg import MarkerArray
 
-from egoallo_ros.body import urdf
-from egoallo_ros.body.joints import FOOT_JOINTS
 from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.tf_tree import StaticTfTree
@@ -132,10 +130,6 @@ class EstimatorNode(Node):
         self._declare_parameters()
         self.estimator = estimator_factory(self)
         bid = self.body_id
-        self.root_frame = urdf.root_frame(bid)
-        self.link_names = [urdf.link_name(j, bid) for j in range(52)]
-        self.dof_names = urdf.dof_names(bid)
-        self.foot_names = [urdf.link_name(j + 1, bid) for j in FOOT_JOINTS]
         self._period_ns = 1e9 / self.rate_hz
 
         self._lock = threading.Lock()

@@ -44,6 +44,7 @@ from egoallo_ros.nodes.common import (
     DEFAULT_QOS,
     diagnostic_array,
     diagnostic_status,
+    reject,
     spin_alone,
 )
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array
@@ -108,9 +109,9 @@ class ImageNode(Node):
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
-        if not self.image_topic or not self.camera_info_topic:
-            raise ValueError(f"{self.get_name()}: image_topic and camera_info_topic must not be "
-                             "empty")
+        for name in ("image_topic", "camera_info_topic"):
+            if not getattr(self, name):
+                reject(self, name, "", "must not be empty")
         self.detector_note = ""
         if detector is None:
             detector, self.detector_note = load_default_detector()

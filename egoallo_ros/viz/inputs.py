@@ -155,17 +155,20 @@ def _joints_from_model(root: np.ndarray, quats: np.ndarray, betas: np.ndarray) -
 
 # --- bags ------------------------------------------------------------------------------------
 
-_JOINT_STATES = re.compile(r"^/humans/bodies/([^/]+)/markers$")
+#: Every estimator output has joint states; markers are optional (`publish_markers`).
+_JOINT_STATES = re.compile(r"^/humans/bodies/([^/]+)/joint_states$")
 
 
 def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
     """
     Read the estimator outputs of a `process-bag` bag (or a recording of the live node).
 
-    Frames are the stamps of `/humans/bodies/<id>/markers` (joint positions); the head comes
-    from `head_pose`, the mesh inputs from `root_pose`, the parent → joint transforms on `/tf`
-    (whose rotations are the local joint rotations) and the latched `betas`; foot contacts
-    from `foot_contacts`; the floor, points and RGB images from the copied-through Aria topics.
+    Frames are the stamps of `/humans/bodies/<id>/markers` (joint positions) or, in a bag
+    without markers (`publish_markers: false`), of the frames whose joints forward kinematics
+    gives from `root_pose`, the parent → joint transforms on `/tf` (whose rotations are the
+    local joint rotations) and the latched `betas`, which are also the mesh inputs. The head
+    comes from `head_pose`; foot contacts from `foot_contacts`; the floor, points and RGB
+    images from the copied-through Aria topics.
     """
     from egoallo_ros.io import ros_convert as rc
     from egoallo_ros.io.bags import (
@@ -183,7 +186,7 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
         ids = sorted(m.group(1) for t in topics if (m := _JOINT_STATES.match(t)))
         if body_id is None:
             if not ids:
-                raise ValueError(f"{path}: no /humans/bodies/<id>/markers topic: not an "
+                raise ValueError(f"{path}: no /humans/bodies/<id>/joint_states topic: not an "
                                  "estimator output bag (run `egoallo process-bag` on it first)")
             body_id = ids[0]
         p = f"/humans/bodies/{body_id}"
@@ -238,10 +241,14 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
                 points = rc.points_from_cloud(msg).astype(np.float64)
             elif topic == RGB_IMAGE:
                 images.append((rc.stamp_ns(msg.header.stamp), bytes(msg.data)))
-    stamps = np.array(sorted(s for s in joints if s in heads), dtype=np.int64)
+    if joints:
+        have = [s for s in joints if s in heads]
+    else:  # no markers: the frames forward kinematics can pose
+        have = [s for s in heads if s in roots and s in locals_] if betas else []
+    stamps = np.array(sorted(have), dtype=np.int64)
     if stamps.size == 0:
-        raise ValueError(f"{path}: no frame has both {p}/markers and {p}/head_pose")
-    J = np.stack([joints[s] for s in stamps])
+        raise ValueError(f"{path}: no frame has {p}/head_pose with {p}/markers, or with "
+                         f"{p}/root_pose, its joints on /tf and {p}/betas")
     cpf = np.stack([heads[s] for s in stamps])
     contacts = (np.stack([feet.get(s, np.zeros(21)) for s in stamps]) if feet else None)
     root = quats = beta_arr = None
@@ -249,6 +256,8 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
         root = np.stack([roots[s] for s in stamps])
         quats = np.stack([locals_[s] for s in stamps])
         beta_arr = _latest(betas, stamps)
+    J = (np.stack([joints[s] for s in stamps]) if joints
+         else _joints_from_model(root, quats, beta_arr))
     floor_z = floor if floor is not None else float(J[..., 2].min() - 0.01)
     return RenderInput(stamps, cpf, J, floor_z, contacts, root, quats, beta_arr, None, points,
                        tuple(sorted(images, key=lambda e: e[0])), source=str(path))
