@@ -21,6 +21,7 @@ rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
 
 from egoallo_ros.body import urdf  # noqa: E402
+from egoallo_ros.body.joints import FOOT_JOINTS_52  # noqa: E402
 from egoallo_ros.cli import demo  # noqa: E402
 from egoallo_ros.io import bags  # noqa: E402
 from egoallo_ros.io import ros_convert as rc  # noqa: E402
@@ -224,7 +225,7 @@ def test_feet_near_the_floor(runs: list[Run]) -> None:
     J = np.stack([np.array([[p.x, p.y, p.z] for p in m.markers[0].points])
                   for m in run.messages(f"{P}/markers")])  # (T, 22, 3) body joints
     np.testing.assert_allclose(J, run.npz["joints_world"][0, :, :22], atol=1e-5)
-    feet = J[:, list(demo.FOOT_JOINTS_52), 2].min(axis=1) - floor
+    feet = J[:, list(FOOT_JOINTS_52), 2].min(axis=1) - floor
     head = run.npz["Ts_world_cpf"][:, 6] - floor
     assert 1.2 < np.median(head) < 1.9  # the wearer's eyes above the fitted floor
     # The wearer sits down in the last second (eyes 1.45 → 1.05 m); the Bandai training mocap

@@ -18,6 +18,7 @@ import pytest
 import torch
 import yaml
 
+from egoallo_ros.body.joints import FOOT_JOINTS_52
 from egoallo_ros.body.model import BodyModel
 from egoallo_ros.viz import inputs as vin
 from egoallo_ros.viz import plots
@@ -107,7 +108,7 @@ def test_decimated_mesh_is_valid(poser: vr.MeshPoser) -> None:
     assert 1000 < len(mesh.faces) < model.faces.shape[0] / 2
     assert mesh.faces.min() >= 0 and mesh.faces.max() < len(mesh.keep)
     assert mesh.keep.max() < model.num_verts
-    assert set(vr.FEET_52) <= set(np.unique(mesh.face_joint).tolist())
+    assert set(FOOT_JOINTS_52) <= set(np.unique(mesh.face_joint).tolist())
 
 
 def test_png_contact_sheet(pred: tuple[Path, dict], tmp_path: Path) -> None:

@@ -38,6 +38,8 @@ NUM_HAND_JOINTS = 15  # per hand
 
 # Indices in the 51/21-joint indexing (SMPL-H joint index minus one).
 FOOT_JOINTS: tuple[int, int, int, int] = (6, 7, 9, 10)  # left/right ankle, left/right toe
+#: The same joints in the 52-joint indexing of joint positions (pelvis = 0).
+FOOT_JOINTS_52: tuple[int, ...] = tuple(j + 1 for j in FOOT_JOINTS)
 HEAD = 14
 LEFT_WRIST = 19
 RIGHT_WRIST = 20

@@ -46,8 +46,6 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEMO_BAG = REPO_ROOT / "data" / "demo" / "aria_sample.mcap"
 #: The pose node's output as the recorder names it.
 CPF_TOPIC = "/egoallo/cpf_pose"
-#: Ankles and feet (52-joint indexing, pelvis = 0): what stands on the floor.
-FOOT_JOINTS_52 = (7, 8, 10, 11)
 
 
 def demo_checkpoint(explicit: str | None = None) -> str:
@@ -518,6 +516,8 @@ def _demo(args: argparse.Namespace) -> int:
                                                            result.bag.end_ns))
     npz = estimate_npz(result.frames)
     np.savez(out / "estimate.npz", **npz)
+    from egoallo_ros.body.joints import FOOT_JOINTS_52
+
     feet = npz["joints_world"][0][:, list(FOOT_JOINTS_52), 2].min(axis=1) - result.bag.floor_z
     from egoallo_ros.viz.render import render
 

@@ -48,14 +48,20 @@ CLOCK = "rosgraph_msgs/msg/Clock"
 # --- primitives -----------------------------------------------------------------------------
 
 
-def time_msg(stamp_ns: int) -> Any:
-    """builtin_interfaces/Time from integer nanoseconds."""
+def split_ns(stamp_ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of integer nanoseconds: the fields of a builtin_interfaces/Time."""
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return sec, nanosec
+
+
+def time_msg(stamp_ns: int) -> Any:
+    """builtin_interfaces/Time (rosbags) from integer nanoseconds."""
+    sec, nanosec = split_ns(stamp_ns)
     return T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
 
 
 def stamp_ns(stamp: Any) -> int:
-    """Integer nanoseconds of a builtin_interfaces/Time."""
+    """Integer nanoseconds of a builtin_interfaces/Time (rosbags' or rclpy's)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 

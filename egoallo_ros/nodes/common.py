@@ -19,6 +19,8 @@ from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from egoallo_ros.io.ros_convert import split_ns, stamp_ns
+
 #: Per-frame outputs arrive in bursts of `hop` frames per window: deep enough for a burst of
 #: several windows, reliable so a slow subscriber does not lose frames silently.
 BURST_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
@@ -120,14 +122,13 @@ def check_frame_id(node: Node, name: str, value: str) -> str:
 
 
 def ns_to_stamp(stamp_ns: int) -> Time:
-    """builtin_interfaces/Time from integer nanoseconds."""
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    """rclpy builtin_interfaces/Time from integer nanoseconds (`ros_convert.split_ns`)."""
+    sec, nanosec = split_ns(stamp_ns)
     return Time(sec=sec, nanosec=nanosec)
 
 
-def stamp_to_ns(stamp: Time) -> int:
-    """Integer nanoseconds from builtin_interfaces/Time."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+#: Integer nanoseconds of an rclpy builtin_interfaces/Time (`ros_convert.stamp_ns`).
+stamp_to_ns: Callable[[Any], int] = stamp_ns
 
 
 def diagnostic_status(name: str, hardware_id: str, level: int, message: str,

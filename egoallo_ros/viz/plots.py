@@ -12,11 +12,11 @@ from typing import Sequence
 
 import numpy as np
 
-from egoallo_ros.body.joints import JOINT_NAMES
+from egoallo_ros.body.joints import FOOT_JOINTS_52, JOINT_NAMES
 
 #: Joint groups drawn as lines over time (52-joint indices).
 _GROUPS: tuple[tuple[str, tuple[int, ...]], ...] = (
-    ("feet", (7, 8, 10, 11)),
+    ("feet", FOOT_JOINTS_52),
     ("wrists", (20, 21)),
     ("knees", (4, 5)),
     ("head", (15,)),

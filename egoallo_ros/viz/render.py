@@ -21,14 +21,12 @@ from typing import Iterator, Sequence
 import cv2
 import numpy as np
 
-from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
+from egoallo_ros.body.joints import FOOT_JOINTS_52, JOINT_NAMES, SMPLH_PARENT_INDICES
 from egoallo_ros.geometry.numpy_se3 import quat_apply
 from egoallo_ros.viz.inputs import load_input, RenderInput
 
 #: 52-joint parents (-1 for the pelvis), from the 51-joint table.
 PARENTS_52: tuple[int, ...] = (-1,) + tuple(p + 1 for p in SMPLH_PARENT_INDICES)
-#: Foot joints in 52-joint indexing (left ankle, right ankle, left toe, right toe).
-FEET_52: tuple[int, int, int, int] = (7, 8, 10, 11)
 CONTACT_THRESHOLD = 0.5
 
 # Colours (RGB, 0-255).
@@ -448,7 +446,7 @@ class FrameRenderer:
         if self.inp.contacts is not None:
             c = np.zeros(52)
             c[1:22] = np.clip(self.inp.contacts[t], 0.0, 1.0)
-            foot = np.isin(fj, FEET_52)
+            foot = np.isin(fj, FOOT_JOINTS_52)
             w = c[fj[foot]][:, None]
             base[foot] = (1 - w) * base[foot] + w * CONTACT
         colors = np.clip(base * shade[:, None], 0, 255).astype(np.int32).tolist()
@@ -484,7 +482,7 @@ class FrameRenderer:
                     cv2.line(img, tuple(_fx(cam.project(a))[0]), tuple(_fx(cam.project(b))[0]),
                              color, w, cv2.LINE_AA, _SHIFT)
             elif J[j, 2] > _NEAR:
-                if j in FEET_52 and c[j] > CONTACT_THRESHOLD:
+                if j in FOOT_JOINTS_52 and c[j] > CONTACT_THRESHOLD:
                     color = tuple(int(v) for v in CONTACT)
                 shade = tuple(int(0.75 * v) for v in color)
                 rad = self._px_radius(z, r)
@@ -498,7 +496,7 @@ class FrameRenderer:
         if self.inp.contacts is None:
             return
         s = self.opts.supersample
-        for j in FEET_52:
+        for j in FOOT_JOINTS_52:
             if self.inp.contacts[t, j - 1] <= CONTACT_THRESHOLD:
                 continue
             p = self.inp.joints_world[t, j].copy()
