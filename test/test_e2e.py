@@ -3,9 +3,8 @@
 The real nodes run in-process (`egoallo_ros.cli.demo.run_replay`, what `make demo` runs) with
 the conftest's loopback-only DDS environment; the recorder takes the raw CDR off DDS and writes
 it with rosbags, and every assertion reads that bag back. The replay runs twice with one seed
-and the two recordings must hold the same messages. The denoiser is the shipped checkpoint
-when it exists, else `demo.FALLBACK_CHECKPOINT` (random weights: the feet check is then only a
-sanity bound, see `test_feet_near_the_floor`).
+and the two recordings must hold the same messages. The denoiser is the shipped motion prior
+(`demo.demo_checkpoint()`).
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 from typing import Any, Iterator
-import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -22,10 +20,11 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
 
+from egoallo_ros.body import urdf  # noqa: E402
+from egoallo_ros.body.joints import FOOT_JOINTS_52  # noqa: E402
 from egoallo_ros.cli import demo  # noqa: E402
 from egoallo_ros.io import bags  # noqa: E402
 from egoallo_ros.io import ros_convert as rc  # noqa: E402
-from egoallo_ros.nodes import urdf  # noqa: E402
 
 P = "/humans/bodies/wearer"
 PER_FRAME = [f"{P}/joint_states", f"{P}/root_pose", f"{P}/head_pose", f"{P}/foot_contacts",
@@ -74,7 +73,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def checkpoint() -> str:
-    """The shipped motion prior if it exists, else the fallback (random weights)."""
+    """The shipped motion prior (a missing one fails here)."""
     return demo.demo_checkpoint()
 
 
@@ -219,26 +218,16 @@ def test_cpf_is_the_input_pose(runs: list[Run]) -> None:
         atol=1e-5)
 
 
-def test_feet_near_the_floor(runs: list[Run], checkpoint: str) -> None:
-    """The lowest ankle/foot joint stays near the floor (`/aria/floor_height`) while walking.
-
-    With random weights (no shipped checkpoint yet) the body is not an estimate, so only a
-    bound holds: the feet lie within a body length below the head. The strict check runs as
-    soon as `demo_checkpoint()` returns the shipped prior.
-    """
+def test_feet_near_the_floor(runs: list[Run]) -> None:
+    """The lowest ankle/foot joint stays near the floor (`/aria/floor_height`) while walking."""
     run = runs[0]
     floor = run.result.bag.floor_z
     J = np.stack([np.array([[p.x, p.y, p.z] for p in m.markers[0].points])
                   for m in run.messages(f"{P}/markers")])  # (T, 22, 3) body joints
     np.testing.assert_allclose(J, run.npz["joints_world"][0, :, :22], atol=1e-5)
-    feet = J[:, list(demo.FOOT_JOINTS_52), 2].min(axis=1) - floor
+    feet = J[:, list(FOOT_JOINTS_52), 2].min(axis=1) - floor
     head = run.npz["Ts_world_cpf"][:, 6] - floor
     assert 1.2 < np.median(head) < 1.9  # the wearer's eyes above the fitted floor
-    if checkpoint.startswith("random:"):
-        warnings.warn(f"{checkpoint}: feet-near-floor checked only as a bound until the "
-                      "shipped motion prior exists", stacklevel=1)
-        assert np.all(np.abs(head - feet) < 2.0)
-        return
     # The wearer sits down in the last second (eyes 1.45 → 1.05 m); the Bandai training mocap
     # has no sitting, so only the walking frames (eyes near their standing height) are held
     # to the floor.

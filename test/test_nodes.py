@@ -37,6 +37,7 @@ from std_msgs.msg import Float64, String  # noqa: E402
 import torch  # noqa: E402
 from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
+from egoallo_ros.body import urdf  # noqa: E402
 from egoallo_ros.body.joints import JOINT_NAMES, LEFT_WRIST, SMPLH_PARENT_INDICES  # noqa: E402
 from egoallo_ros.body.model import BodyModel  # noqa: E402
 from egoallo_ros.geometry import numpy_se3  # noqa: E402
@@ -46,7 +47,6 @@ from egoallo_ros.geometry import (  # noqa: E402
     se3_compose,
     xyzw_to_wxyz,
 )
-from egoallo_ros.nodes import urdf  # noqa: E402
 from egoallo_ros.nodes.common import (  # noqa: E402
     best_effort_qos,
     BURST_QOS,
@@ -549,6 +549,7 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
      r"'hand_guidance_mode'.*hamer_wrist or hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
+    (ImageNode, {"camera_info_topic": ""}, r"'camera_info_topic' = '' must not be empty"),
 ])
 def test_bad_parameters_rejected(ros_context: Any, cls: type, params: dict, match: str) -> None:
     """Bad values fail at construction with a message naming the parameter."""
