@@ -19,6 +19,7 @@ import os
 from pathlib import Path
 import signal
 import time
+from typing import TextIO
 
 import numpy as np
 from safetensors.torch import load_file, save_file
@@ -35,6 +36,8 @@ from egoallo_ros.model.state import DenoiseState
 
 OPTIMIZER_FILE = "optimizer.safetensors"
 EMA_DIR = "ema"
+#: Loss terms logged per row of trainlog.csv.
+LOG_TERMS = ("betas", "body_rotmats", "contacts", "hand_rotmats")
 
 
 @dataclass(frozen=True)
@@ -260,15 +263,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     schedule = NoiseSchedule.cosine(model_config.max_t)
     loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
     use_bf16 = str(device).startswith("cuda")
-    log_path = out_dir / "trainlog.csv"
-    new_log = not log_path.exists()
-    log_file = open(log_path, "a", newline="")
-    writer = csv.writer(log_file)
-    if new_log and rank == 0:
-        writer.writerow(["step", "loss", "betas", "body_rotmats", "contacts", "hand_rotmats",
-                         "lr", "val_loss", "elapsed_s"])
-        (out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2,
-                                                              default=str))
+    # Only rank 0 touches the log (another rank creating it first would leave it headerless).
+    log_file = _open_log(out_dir, config) if rank == 0 else None
     start = time.time()
     bar = tqdm(total=config.max_steps, initial=step, disable=rank != 0, desc="train")
     model.train()
@@ -302,13 +298,13 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             if rank == 0 and step % config.val_every == 0:
                 val_loss = validation_loss(model, schedule, val_batches, config.seed, loss_config)
                 val = f"{val_loss:.6f}"
-            if rank == 0 and (step % config.log_every == 0 or val):
+            if log_file is not None and (step % config.log_every == 0 or val):
                 logged = {k: v.item() for k, v in terms.items()}
-                writer.writerow([step, f"{loss.item():.6f}"]
-                                + [f"{logged.get(k, float('nan')):.6f}" for k in
-                                   ("betas", "body_rotmats", "contacts", "hand_rotmats")]
-                                + [f"{lr_at(step, config):.3g}", val,
-                                   f"{time.time() - start:.1f}"])
+                csv.writer(log_file).writerow([step, f"{loss.item():.6f}"]
+                                              + [f"{logged.get(k, float('nan')):.6f}"
+                                                 for k in LOG_TERMS]
+                                              + [f"{lr_at(step, config):.3g}", val,
+                                                 f"{time.time() - start:.1f}"])
                 log_file.flush()
                 bar.set_postfix(loss=f"{loss.item():.4f}")
             if rank == 0 and step % config.checkpoint_every == 0:
@@ -318,11 +314,26 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             signal.signal(sig, handler)
         if rank == 0:
             _checkpoint(out_dir, step, model, optimizer, ema, config.keep_checkpoints)
-        log_file.close()
+        if log_file is not None:
+            log_file.close()
         bar.close()
         if ddp:
             torch.distributed.destroy_process_group()
     return out_dir
+
+
+def _open_log(out_dir: Path, config: TrainConfig) -> TextIO:
+    """The run's CSV log, for appending (header if new); also records this start's config."""
+    path = out_dir / "trainlog.csv"
+    new = not path.exists()
+    log_file = open(path, "a", newline="")
+    if new:
+        csv.writer(log_file).writerow(["step", "loss", *LOG_TERMS, "lr", "val_loss",
+                                       "elapsed_s"])
+    # The flags of the latest (re)start: a resumed run may extend --steps or --minutes.
+    (out_dir / "train_config.json").write_text(json.dumps(asdict(config), indent=2,
+                                                          default=str))
+    return log_file
 
 
 def _any_rank(flag: bool, ddp: bool, device: str) -> bool:

@@ -189,8 +189,8 @@ def test_data_parallel_training_on_two_cpu_processes(tmp_path: Path, data: Path)
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            str(egoallo), "train", "--data", str(data), "--out", str(out), "--config", "tiny",
-           "--batch-size", "2", "--steps", "100000", "--minutes", "0.05", "--ema", "0.9",
-           "--val-every", "100000", "--checkpoint-every", "100000"]
+           "--batch-size", "2", "--steps", "100000", "--ema", "0.9",
+           "--val-every", "100000", "--checkpoint-every", "100000", "--minutes", "0.1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1",
            "GLOO_SOCKET_IFNAME": "lo"}  # loopback only
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
@@ -198,3 +198,6 @@ def test_data_parallel_training_on_two_cpu_processes(tmp_path: Path, data: Path)
     step = int(resolve_checkpoint_dir(out).name.split("_")[-1])
     assert step > 0
     assert resolve_checkpoint_dir(out / EMA_DIR).name == f"checkpoints_{step}"
+    with open(out / "trainlog.csv", newline="") as f:
+        rows = list(csv.DictReader(f))  # one header, written by rank 0 only
+    assert rows and all(int(r["step"]) % 10 == 0 for r in rows)
