@@ -19,6 +19,9 @@
     rate_hz: 30.0
     max_gap_s: 0.5
     quat_tolerance: 0.01
+    max_abs_position_m: 10000.0       # poses further from the origin are dropped
+    max_speed_mps: 20.0               # faster head motion is a teleport: dropped ...
+    resync_poses: 5                   # ... unless this many consistent poses confirm a break
     diagnostics_period_s: 1.0
 
 /**/egoallo_estimator:
@@ -54,6 +57,9 @@
     max_queue: 4096
     idle_flush_s: 1.0                 # no pose for this long: emit the partial last hop
     worker_period_s: 0.01
+    max_abs_position_m: 10000.0       # CPF poses and floor heights further out are dropped
+    max_speed_mps: 20.0
+    resync_poses: 3                   # CPF poses that confirm a stream break before a reset
     diagnostics_period_s: 1.0
 
 /**/egoallo_image:
@@ -62,5 +68,6 @@
     image_topic: /aria/camera_rgb/image/compressed
     camera_info_topic: /aria/camera_rgb/camera_info
     min_score: 0.5
+    max_pixels: 16000000              # larger images are dropped before decoding
     worker_period_s: 0.005
     diagnostics_period_s: 1.0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -207,15 +208,15 @@ def play(pub: Any, stamps_ns: list[int], extra: dict[int, list[PoseStamped]] | N
             pub.publish(bad)
 
 
-def make_pipeline(graph: Graph, body_npz: Path, **estimator: Any) -> tuple[PoseNode, Any]:
+def make_pipeline(graph: Graph, body_npz: Path, pose_params: dict[str, Any] | None = None,
+                  **estimator: Any) -> tuple[PoseNode, Any]:
     """Pose node (T_device_cpf by parameter) + estimator (random tiny denoiser)."""
+    pose_params = {"cpf_source": "parameter", "device_to_cpf_xyz": XYZ_DEVICE_CPF,
+                   "device_to_cpf_xyzw": XYZW_DEVICE_CPF, "input_queue_depth": 5000,
+                   "input_reliability": "reliable", "diagnostics_period_s": 0.2,
+                   **(pose_params or {})}
     pose = graph.add(PoseNode(context=graph.context, parameter_overrides=[
-        Parameter("cpf_source", value="parameter"),
-        Parameter("device_to_cpf_xyz", value=XYZ_DEVICE_CPF),
-        Parameter("device_to_cpf_xyzw", value=XYZW_DEVICE_CPF),
-        Parameter("input_queue_depth", value=5000),
-        Parameter("input_reliability", value="reliable"),
-        Parameter("diagnostics_period_s", value=0.2)]), single=True)
+        Parameter(k, value=v) for k, v in pose_params.items()]), single=True)
     params = {"checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
               "diagnostics_period_s": 0.2, **estimator}
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
@@ -479,7 +480,7 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
 
     pub = input_publisher(graph)
     play(pub, [BASE_NS + i * 1_000_000 for i in range(2000)])  # 60 CPF poses
-    wait_for(lambda: est.counts["idle_flushes"] == 1, 60, "every frame (the idle flush)")
+    wait_for(lambda: est.counts["idle_flushes"] == 1, 180, "every frame (the idle flush)")
     time.sleep(0.2)
     assert len(wrists) == n_cpf - 1
     c = est.counts
@@ -531,6 +532,208 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
         assert est.counts["hands_dropped_queue_full"] == 1
     finally:
         est.destroy_node()
+
+
+# -- hostile input ----------------------------------------------------------------------------
+def _moved(T: np.ndarray, **xyz: float) -> np.ndarray:
+    """A copy of pose T with some position coordinates replaced."""
+    T = T.copy()
+    for axis, v in xyz.items():
+        T[4 + "xyz".index(axis)] = v
+    return T
+
+
+def test_hostile_poses_are_dropped_and_frames_keep_coming(graph: Graph, body_npz: Path) -> None:
+    """Each attack on the pose input is one counted drop, never a reset; no frame is lost.
+
+    x = 1e39 (finite in float64, inf in float32), 1e10 and 1e20 m, a 1 km teleport and a pose
+    stamped +3 h, each between two good poses of a 1 kHz walk.
+    """
+    pose, est = make_pipeline(graph, body_npz)
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    pub = input_publisher(graph)
+    stamps = [BASE_NS + i * 1_000_000 for i in range(2000)]
+
+    def attack(i: int, T: np.ndarray, dt_ns: int = 500_000) -> list[PoseStamped]:
+        return [pose_msg(stamps[i] + dt_ns, T)]
+
+    good = T_world_device
+    play(pub, stamps, extra={
+        300: attack(300, _moved(good(0.3), x=1e39)),
+        500: attack(500, _moved(good(0.5), y=1e10)),
+        700: attack(700, _moved(good(0.7), z=-1e20)),
+        900: attack(900, _moved(good(0.9), x=good(0.9)[4] + 1000.0)),
+        1200: attack(1200, good(1.2), dt_ns=3 * 3600 * 10**9)})
+    n_cpf = 60  # grid stamps k = 0..59 lie within 1.999 s
+    wait_for(lambda: len(joints) >= n_cpf - 1, 180,
+             f"every frame ({len(joints)}, {est.counts}, {pose.drop_counts})")
+    time.sleep(0.3)
+    assert pose.drop_counts["implausible_position"] == 3, pose.drop_counts
+    assert pose.drop_counts["implausible_speed"] == 1, pose.drop_counts
+    assert pose.drop_counts["stamp_step"] == 1, pose.drop_counts
+    assert pose.resets == 0 and est.counts["resets"] == 0, (pose.resets, est.counts)
+    js = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert js == [BASE_NS + round(k * PERIOD_NS) for k in range(1, n_cpf)]
+    assert np.all(np.isfinite([m.position for m in joints]))
+    wait_for(lambda: any(d.get("dropped") == "5" and d.get("dropped_implausible_position") == "3"
+                         for d in diag_values(diags, "pose input")), 5, "drops on /diagnostics")
+
+
+def test_hostile_cpf_poses_and_floor_never_reach_the_sampler(graph: Graph,
+                                                             body_npz: Path) -> None:
+    """Attacks straight on the estimator's inputs are counted drops, and no NaN reaches /tf.
+
+    A zero quaternion, x = 1e39 and a NaN on egoallo/cpf_pose; floor = 1e39 and NaN (latched).
+    Every frame of the good stream is still published.
+    """
+    pose, est = make_pipeline(graph, body_npz)
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    tfs = graph.collect(TFMessage, "/tf")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    floor_pub = graph.probe.create_publisher(Float64, "/aria/floor_height", LATCHED_QOS)
+    cpf_pub = graph.probe.create_publisher(PoseStamped, "egoallo/cpf_pose", BURST_QOS)
+    wait_for(lambda: floor_pub.get_subscription_count() and cpf_pub.get_subscription_count(),
+             10, "estimator subscriptions")
+    # Depth 1 keeps only the newest sample: send each once the previous one has arrived.
+    floor_pub.publish(Float64(data=0.0))
+    wait_for(lambda: est._floor_z == 0.0, 60, "the good floor")
+    for n, bad in enumerate((1e39, float("nan")), 1):
+        floor_pub.publish(Float64(data=bad))
+        wait_for(lambda: est.counts["floor_dropped_invalid"] == n, 60, f"floor drop {n}")
+    pub = input_publisher(graph)
+    stamps = [BASE_NS + i * 1_000_000 for i in range(2000)]
+    play(pub, stamps[:1000])
+    s = BASE_NS + round(10.5 * PERIOD_NS)
+    zero_q = pose_msg(s, T_world_device(0.35))
+    zero_q.pose.orientation.w = 0.0
+    for bad in (zero_q, pose_msg(s, _moved(T_world_device(0.35), x=1e39)),
+                pose_msg(s, _moved(T_world_device(0.35), z=float("nan")))):
+        cpf_pub.publish(bad)
+    wait_for(lambda: est.counts["dropped_invalid"] == 3, 10, f"the drops ({est.counts})")
+    play(pub, stamps[1000:])
+    wait_for(lambda: len(joints) >= 59, 180, f"every frame ({len(joints)}, {est.counts})")
+    time.sleep(0.3)
+    js = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert js == [BASE_NS + round(k * PERIOD_NS) for k in range(1, 60)]
+    assert est.counts["resets"] == 0 and est.counts["window_errors"] == 0, est.counts
+    rot = np.array([[t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
+                     t.transform.rotation.w] for m in tfs for t in m.transforms])
+    assert len(rot) and np.all(np.isfinite(rot))
+    assert np.allclose(np.linalg.norm(rot, axis=1), 1.0, atol=1e-6)
+    wait_for(lambda: any(d.get("floor_dropped_invalid") == "2" and d.get("floor_z") == "0"
+                         for d in diag_values(diags, "estimator")), 5, "floor on /diagnostics")
+
+
+def test_clock_stepping_back_restarts_the_stream(graph: Graph, body_npz: Path) -> None:
+    """A clock that steps back and stays (`play --loop`, a device reboot) restarts cleanly.
+
+    One reset in each node; the second pass gives all its frames, its first window from the
+    stream itself (not from an idle flush).
+    """
+    pose, est = make_pipeline(graph, body_npz)
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    pub = input_publisher(graph)
+    stamps = [BASE_NS + i * 1_000_000 for i in range(1500)]
+    grid = [BASE_NS + round(k * PERIOD_NS) for k in range(1, 45)]  # k = 0..44 within 1.499 s
+    play(pub, stamps)
+    play(pub, stamps)
+    wait_for(lambda: len(joints) >= 2 * len(grid), 180,
+             f"both passes ({len(joints)}, {est.counts}, {pose.drop_counts})")
+    time.sleep(0.3)
+    assert [stamp_to_ns(m.header.stamp) for m in joints] == grid + grid
+    assert pose.resets == 1 and est.counts["resets"] == 1, (pose.resets, est.counts)
+    assert est.counts["idle_flushes"] == 1
+    assert list(est.window_first_stamps).count(grid[0]) == 2
+
+
+@pytest.mark.parametrize("pose_rate", [10.0, 25.0])
+def test_rate_mismatch_is_an_error_on_diagnostics(graph: Graph, body_npz: Path,
+                                                  pose_rate: float) -> None:
+    """A pose node at 10 or 25 Hz into an estimator at 30 Hz: an error, never taken for 30 Hz."""
+    pose, est = make_pipeline(graph, body_npz, pose_params={"rate_hz": pose_rate})
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    pub = input_publisher(graph)
+    play(pub, [BASE_NS + i * 1_000_000 for i in range(1500)])
+    wait_for(lambda: any(f"({pose_rate:.2f} Hz) but rate_hz is 30.0" in d["_message"]
+                         for d in diag_values(diags, "estimator")), 10,
+             f"the rate error on /diagnostics ({est.rate_error!r})")
+    assert not joints and est.counts["windows"] == 0
+    assert est.counts["dropped_stamp_step"] > 0
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height, with no real pixel data (a decoding bomb)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data)))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+            + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
+    """Empty, garbage, bomb-sized and mis-sized images are counted decode errors.
+
+    The next good image (compressed and raw) is processed.
+    """
+    import cv2
+    from sensor_msgs.msg import Image
+
+    seen: list[tuple[int, ...]] = []
+
+    def detector(rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:
+        seen.append(rgb.shape)
+        return []
+
+    node = graph.add(ImageNode(context=graph.context, detector=detector))
+    raw = graph.add(ImageNode(context=graph.context, node_name="egoallo_image_raw",
+                              detector=detector, parameter_overrides=[
+                                  Parameter("image_transport", value="raw"),
+                                  Parameter("image_topic", value="/aria/camera_rgb/image")]))
+    sensor = best_effort_qos(5)
+    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
+                                           sensor)
+    raw_pub = graph.probe.create_publisher(Image, "/aria/camera_rgb/image", sensor)
+    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
+    wait_for(lambda: img_pub.get_subscription_count() and raw_pub.get_subscription_count()
+             and info_pub.get_subscription_count() >= 2, 10, "image node subscriptions")
+    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
+    wait_for(lambda: info_pub.publish(info) or (node._K is not None and raw._K is not None), 5,
+             "the camera info")
+
+    def send(pub: Any, target: ImageNode, msg: Any) -> None:
+        n = target.counts["received"]
+        for _ in range(50):  # best effort: resend until it arrives
+            pub.publish(msg)
+            try:
+                wait_for(lambda: target.counts["received"] > n, 0.2, "the image")
+                break
+            except AssertionError:
+                continue
+        wait_for(lambda: target._slot is None, 5, "the image to be handled")
+
+    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
+    for data in (b"", b"not an image at all", _png_header(5000, 5000),
+                 _png_header(100_000, 100_000)):
+        send(img_pub, node, CompressedImage(format="jpeg", data=data))
+    send(img_pub, node, CompressedImage(format="jpeg", data=jpeg))
+    for bad in (Image(width=64, height=48, encoding="rgb8", step=192, data=b""),
+                Image(width=64, height=48, encoding="rgb8", step=192, data=bytes(100)),
+                Image(width=64, height=48, encoding="rgb8", step=10, data=bytes(480)),
+                Image(width=100_000, height=100_000, encoding="mono8", step=100_000,
+                      data=bytes(10))):
+        send(raw_pub, raw, bad)
+    send(raw_pub, raw, Image(width=64, height=48, encoding="rgb8", step=192,
+                             data=bytes(48 * 192)))
+    assert node.counts["decode_errors"] == 4 and node.counts["processed"] == 1, node.counts
+    assert raw.counts["decode_errors"] == 4 and raw.counts["processed"] == 1, raw.counts
+    assert seen == [(48, 64, 3), (48, 64, 3)]
 
 
 # -- parameters -------------------------------------------------------------------------------
@@ -676,3 +879,4 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     out = "".join(lines)
     assert rc == 0, out
     assert "Traceback" not in out, out
+

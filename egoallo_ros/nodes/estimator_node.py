@@ -21,9 +21,14 @@ so a window uses every one that arrived before it ran.
 
 Frames are emitted a hop at a time; when no pose has arrived for `idle_flush_s` (a bag or
 stream ended), the frames short of a hop are emitted too, so every pose after the first gets
-its frame. A discontinuity in the CPF stream (a stamp step other than one period — the pose
-node restarts its grid after a gap) first flushes the frames no window has covered yet (one
-last window), then resets the estimator and clears the markers (DELETEALL).
+its frame. Every input is checked before it reaches the sampler (float32): a CPF pose must be
+finite, unit, within `max_abs_position_m`, and continuous (`ContinuityGate`: a step of one
+period ± 10 %, a plausible speed); the floor must be finite and within `max_abs_position_m`.
+Anything else is a counted drop. A discontinuity that `resync_poses` poses confirm (the pose
+node restarts its grid after a gap or a clock step) first flushes the frames no window has
+covered yet (one last window), then resets the estimator and clears the markers (DELETEALL).
+A steady step that is not one period is a rate mismatch with the pose node: an error on the log
+and on /diagnostics, never silently taken for `rate_hz`.
 """
 
 from __future__ import annotations
@@ -65,6 +70,7 @@ from egoallo_ros.nodes.common import (
     TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
+from egoallo_ros.pipeline.stream import ContinuityGate, float32_safe
 
 try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
     from tf2_msgs.msg import TFMessage
@@ -74,6 +80,14 @@ try:  # ROS4HRI; optional
     from hri_msgs.msg import IdsList
 except ImportError:
     IdsList = None
+
+#: Relative tolerance of the CPF stamp step around one period (the pose node's grid is exact).
+STEP_TOLERANCE = 0.1
+#: Steady off-period steps in a row that make a rate mismatch.
+_MISMATCH_RUN = 3
+
+#: Why `ContinuityGate` drops a pose (each a counter on /diagnostics).
+GATE_REASONS = ("stamp_backwards", "duplicate_stamp", "stamp_step", "implausible_speed")
 
 #: Builds the estimator from the node's settings (tests pass their own).
 EstimatorFactory = Callable[[Any], Any]
@@ -136,7 +150,14 @@ class EstimatorNode(Node):
         self._queue: deque[tuple[str, Any]] = deque()
         self._recv_wall: dict[int, float] = {}
         self._last_recv: float | None = None  # monotonic receipt time of the newest pose
-        self._last_stamp: int | None = None
+        self._gate = ContinuityGate(
+            int(self._period_ns * (1 - STEP_TOLERANCE)),
+            int(self._period_ns * (1 + STEP_TOLERANCE)), self.max_speed_mps, self.resync_poses)
+        self._prev_offered: int | None = None
+        self._off_step: int | None = None
+        self._off_run = 0
+        #: Set while the CPF stream's steady step is not one period (a rate_hz mismatch).
+        self.rate_error = ""
         self._names = rc.OutputNames(
             body_id=bid, world_frame=self.world_frame,
             head_frame=self.teleop_frames["head"],
@@ -144,7 +165,9 @@ class EstimatorNode(Node):
             right_wrist_frame=self.teleop_frames["right_wrist"])
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
-                       "dropped_queue_full": 0, "dropped_invalid": 0, "idle_flushes": 0}
+                       "dropped_queue_full": 0, "dropped_invalid": 0,
+                       **{f"dropped_{why}": 0 for why in GATE_REASONS},
+                       "floor_dropped_invalid": 0, "window_errors": 0, "idle_flushes": 0}
         if self.use_hands:
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
                             "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
@@ -294,10 +317,23 @@ class EstimatorNode(Node):
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
+        self.max_abs_position_m: float = declare(
+            self, "max_abs_position_m", 1e4,
+            "Drop CPF poses and floor heights with a coordinate beyond this (m).",
+            float_range=(1.0, 1e7))
+        self.max_speed_mps: float = declare(
+            self, "max_speed_mps", 20.0,
+            "Drop CPF poses that would move the head faster than this (m/s), unless "
+            "resync_poses consistent poses confirm the new place.", float_range=(0.1, 1e5))
+        self.resync_poses: int = declare(
+            self, "resync_poses", 3,
+            "Consistent CPF poses that confirm a stream break before the estimator resets "
+            "onto them; a lone outlier is dropped.", int_range=(1, 1000))
         if self.hop > self.window:
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
-        if not self.cpf_pose_topic:
-            reject(self, "cpf_pose_topic", "", "must not be empty")
+        for name in ("cpf_pose_topic", "floor_topic", "hands_topic"):
+            if not getattr(self, name):
+                reject(self, name, "", "must not be empty")
         if self.guidance not in ("off", "post", "inner"):
             reject(self, "guidance", self.guidance, "must be off, post or inner")
         if self.use_hands and self.guidance == "off":
@@ -333,9 +369,15 @@ class EstimatorNode(Node):
         with self._lock:
             self.counts["received"] += 1
             frame = msg.header.frame_id
-            if not np.all(np.isfinite(T)) or (frame and frame != self.world_frame):
+            if (not float32_safe(T) or float(np.max(np.abs(T[4:]))) > self.max_abs_position_m
+                    or abs(float(np.linalg.norm(T[:4])) - 1.0) > 0.01
+                    or (frame and frame != self.world_frame)):
                 self.counts["dropped_invalid"] += 1
+                self.get_logger().warn("dropping an invalid CPF pose (non-finite, non-unit, "
+                                       "implausible position or wrong frame)",
+                                       throttle_duration_sec=5.0)
                 return
+            T[:4] /= np.linalg.norm(T[:4])
             self._make_room()
             self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
 
@@ -367,9 +409,14 @@ class EstimatorNode(Node):
             self._queue.append(("tf_static", list(msg.transforms)))
 
     def _on_floor(self, msg: Float64) -> None:
-        if np.isfinite(msg.data):
-            with self._lock:
-                self._queue.append(("floor", float(msg.data)))
+        with self._lock:
+            if not float32_safe(msg.data) or abs(msg.data) > self.max_abs_position_m:
+                self.counts["floor_dropped_invalid"] += 1
+                self.get_logger().warn(f"dropping floor height {msg.data!r}: not finite or "
+                                       f"beyond max_abs_position_m = {self.max_abs_position_m}",
+                                       throttle_duration_sec=5.0)
+                return
+            self._queue.append(("floor", float(msg.data)))
 
     # -- worker group ------------------------------------------------------------------------
     def _work(self) -> None:
@@ -395,23 +442,67 @@ class EstimatorNode(Node):
             if kind == "hand":
                 self._add_hand(*item)
                 continue
-            stamp, T, recv = item
-            if self._last_stamp is not None:
-                step = stamp - self._last_stamp
-                if step <= 0:
-                    self.counts["dropped_invalid"] += 1
-                    continue
-                if abs(step - self._period_ns) > 0.5 * self._period_ns:
-                    self._flush()
-                    self._reset(f"CPF stream discontinuity ({step * 1e-9:.3f} s step)")
-            self._last_stamp = stamp
-            self._last_recv = recv
-            self._recv_wall[stamp] = recv
-            frames = self.estimator.feed(stamp, T)
+            self._offer(*item)
+        if idle and self.idle_flush_s > 0:
+            self._count_drops(self._gate.expire())  # a break nothing confirmed
+            if self._guarded(self._flush):
+                self.counts["idle_flushes"] += 1
+
+    def _offer(self, stamp: int, T: np.ndarray, recv: float) -> None:
+        """Pass one queued pose through the continuity gate into the estimator."""
+        self._check_rate(stamp)
+        last = self._gate.last_stamp
+        result = self._gate.offer(stamp, T)
+        self._count_drops(result.dropped)
+        if result.restart:
+            self._guarded(self._flush)
+            self._reset(f"CPF stream discontinuity ({(result.accepted[0][0] - last) * 1e-9:.3f}"
+                        f" s step, confirmed by {len(result.accepted)} poses)")
+        self._last_recv = recv
+        for s, T_s in result.accepted:
+            self._recv_wall[s] = recv
+            frames = self._guarded(lambda: self.estimator.feed(s, T_s))
             if frames:
                 self._publish_frames(frames)
-        if idle and self.idle_flush_s > 0 and self._flush():
-            self.counts["idle_flushes"] += 1
+
+    def _guarded(self, run: Callable[[], Any]) -> Any:
+        """Run an estimator call; a failure is counted and resets the stream, never kills us.
+
+        Inputs are validated before they get here, so a failure is a bug or a numerical
+        breakdown; the node must go on with the next poses either way.
+        """
+        try:
+            return run()
+        except Exception as exc:  # noqa: B902 - see the docstring
+            self.counts["window_errors"] += 1
+            self.get_logger().error(f"estimator window failed: {exc!r}",
+                                    throttle_duration_sec=5.0)
+            self._gate.reset()
+            self._reset(f"window error ({type(exc).__name__})")
+            return None
+
+    def _count_drops(self, reasons: list[str]) -> None:
+        for why in reasons:
+            self.counts[f"dropped_{why}"] += 1
+            self.get_logger().warn(f"dropping a CPF pose: {why}", throttle_duration_sec=5.0)
+
+    def _check_rate(self, stamp: int) -> None:
+        """Flag a steady stamp step other than one period: the pose node's rate_hz differs."""
+        prev, self._prev_offered = self._prev_offered, stamp
+        if prev is None:
+            return
+        step = stamp - prev
+        off = step > 0 and abs(step - self._period_ns) > STEP_TOLERANCE * self._period_ns
+        steady = off and self._off_step is not None and abs(step - self._off_step) <= 0.01 * step
+        self._off_step = step if off else None
+        self._off_run = self._off_run + 1 if steady else 0
+        if self._off_run >= _MISMATCH_RUN:
+            self.rate_error = (
+                f"CPF poses arrive every {step * 1e-9:.4f} s ({1e9 / step:.2f} Hz) but rate_hz "
+                f"is {self.rate_hz}: give the pose node and the estimator the same rate_hz")
+            self.get_logger().error(self.rate_error, throttle_duration_sec=5.0)
+        elif not off:
+            self.rate_error = ""
 
     def _add_tf_static(self, transforms: list[Any]) -> None:
         for error in self._tf_static.add_transforms(transforms):
@@ -500,10 +591,14 @@ class EstimatorNode(Node):
         with self._lock:
             counts, queued = dict(self.counts), len(self._queue)
         win = list(self._window_s)
-        level = DiagnosticStatus.WARN if reset_reason else DiagnosticStatus.OK
+        if self.rate_error:
+            level, text = DiagnosticStatus.ERROR, self.rate_error
+        elif reset_reason:
+            level, text = DiagnosticStatus.WARN, f"reset: {reset_reason}"
+        else:
+            level, text = DiagnosticStatus.OK, "ok"
         status = diagnostic_status(
-            f"{self.get_name()}: estimator", self.body_id, level,
-            f"reset: {reset_reason}" if reset_reason else "ok",
+            f"{self.get_name()}: estimator", self.body_id, level, text,
             [*counts.items(), ("queued", queued),
              ("buffer_fill", self.estimator.buffer_fill), ("window", self.window),
              ("latency_s", self._latency_s), ("stamp_latency_s", self._stamp_latency_s),

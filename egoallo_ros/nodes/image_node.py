@@ -20,6 +20,7 @@ order, the wrist orientation and the fitted hand joint rotations; the layout is 
 
 from __future__ import annotations
 
+import io
 import threading
 import time
 from typing import Any, Callable, Sequence
@@ -28,6 +29,7 @@ import cv2
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Point, PoseArray
 import numpy as np
+import PIL.Image
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -67,17 +69,40 @@ def load_default_detector() -> tuple[HandDetector | None, str]:
                       "`pip install egoallo_ros[hands]`: no hand observations are published")
 
 
-def decode_image(msg: Image | CompressedImage) -> np.ndarray:
-    """RGB uint8 (H, W, 3) from a raw or compressed image; raises ValueError if unreadable."""
+def decode_image(msg: Image | CompressedImage, max_pixels: int) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from a raw or compressed image; ValueError if unreadable or too big.
+
+    Every failure of the decoders (cv2.error, Pillow's OSError family, numpy's ValueError)
+    becomes a ValueError, and a compressed image's size is read from its header before any
+    pixel is decoded, so a small file cannot make the node allocate gigabytes.
+    """
+    data = bytes(msg.data)
+    if not data:
+        raise ValueError("empty image data")
     if isinstance(msg, CompressedImage):
-        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        try:
+            with PIL.Image.open(io.BytesIO(data)) as header:
+                width, height = header.size
+        except (OSError, ValueError, PIL.Image.DecompressionBombError) as exc:
+            raise ValueError(f"cannot read the {msg.format!r} image header: {exc}") from exc
+        if width * height > max_pixels:
+            raise ValueError(f"{width}x{height} image exceeds max_pixels = {max_pixels}")
+        try:
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error as exc:
+            raise ValueError(f"cannot decode {msg.format!r} image: {exc}") from exc
         if bgr is None:
             raise ValueError(f"cannot decode {msg.format!r} image")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     if msg.encoding not in _CHANNELS:
         raise ValueError(f"unsupported encoding {msg.encoding!r}")
+    if msg.width * msg.height > max_pixels:
+        raise ValueError(f"{msg.width}x{msg.height} image exceeds max_pixels = {max_pixels}")
     ch, bgr_order = _CHANNELS[msg.encoding]
-    row = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+    if msg.step < msg.width * ch or len(data) != msg.height * msg.step:
+        raise ValueError(f"{msg.width}x{msg.height} {msg.encoding} image with step {msg.step} "
+                         f"does not match its {len(data)} bytes")
+    row = np.frombuffer(data, np.uint8).reshape(msg.height, msg.step)
     img = row[:, : msg.width * ch].reshape(msg.height, msg.width, ch)
     if ch == 1:
         return np.repeat(img, 3, axis=2)
@@ -104,6 +129,10 @@ class ImageNode(Node):
         self.min_score: float = declare(self, "min_score", 0.5,
                                         "Hands scoring lower are not published.",
                                         float_range=(0.0, 1.0))
+        self.max_pixels: int = declare(
+            self, "max_pixels", 16_000_000,
+            "Images with more pixels are dropped before decoding (a bound on memory).",
+            int_range=(1, 1_000_000_000))
         self.worker_period_s: float = declare(self, "worker_period_s", 0.005,
                                               "Worker poll period, s.", float_range=(1e-4, 1.0))
         self.diagnostics_period_s: float = declare(
@@ -168,7 +197,7 @@ class ImageNode(Node):
             return
         t0 = time.monotonic()
         try:
-            rgb = decode_image(msg)
+            rgb = decode_image(msg, self.max_pixels)
         except ValueError as exc:
             self.counts["decode_errors"] += 1
             self.get_logger().warn(f"dropping image: {exc}", throttle_duration_sec=5.0)

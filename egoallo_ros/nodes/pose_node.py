@@ -2,12 +2,16 @@
 
 Why a separate node: the estimator needs an evenly spaced, gap-free CPF stream; real inputs come
 at any rate (Aria closed-loop poses at 1 kHz, a VIO at 10–200 Hz), sometimes with NaNs, repeats or
-reordering. This node owns all of that: it validates each message (dropping and counting bad ones),
-applies `T_device_cpf` (from `/tf_static` or a parameter), and resamples to `rate_hz` on a grid
-anchored at the first good stamp (slerp for rotation, lerp for position, of the *device* pose, then
-the rigid CPF offset). A gap longer than `max_gap_s` restarts the grid (a reset diagnostic);
-shorter gaps are bridged by interpolation, so the output has either exact grid spacing or a jump
-larger than `max_gap_s`, which is how the estimator recognises a reset.
+reordering, and a broken or hostile publisher can send anything. This node owns all of that: it
+validates each message (dropping and counting non-finite values, non-unit quaternions, positions
+beyond `max_abs_position_m`, wrong frames), passes the rest through a `ContinuityGate` (a lone
+outlier stamp or teleport is dropped, never adopted; a break that `resync_poses` consistent poses
+confirm — a device reboot, `play --loop`, a gap, a relocalisation — restarts the stream), applies
+`T_device_cpf` (from `/tf_static` or a parameter), and resamples to `rate_hz` on a grid anchored
+at the first good stamp (slerp for rotation, lerp for position, of the *device* pose, then the
+rigid CPF offset). A restart (a reset diagnostic) starts a new grid; gaps up to `max_gap_s` are
+bridged by interpolation, so the output has either exact grid spacing or a step other than one
+period, which is how the estimator recognises a reset.
 
 Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 900).
 """
@@ -49,6 +53,7 @@ from egoallo_ros.nodes.common import (
     stamp_to_ns,
     TF_STATIC_QOS,
 )
+from egoallo_ros.pipeline.stream import ContinuityGate
 
 try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
     from tf2_msgs.msg import TFMessage
@@ -58,8 +63,9 @@ except ImportError:  # pragma: no cover - only without tf2_msgs
 INPUT_TYPES = {"pose_stamped": PoseStamped, "transform_stamped": TransformStamped,
                "odometry": Odometry}
 CPF_SOURCES = ("tf_static", "parameter", "identity")
-DROP_REASONS = ("non_finite", "non_unit_quaternion", "stamp_backwards", "duplicate_stamp",
-                "wrong_frame", "waiting_for_tf_static")
+DROP_REASONS = ("non_finite", "implausible_position", "non_unit_quaternion", "stamp_backwards",
+                "duplicate_stamp", "stamp_step", "implausible_speed", "wrong_frame",
+                "waiting_for_tf_static")
 
 
 def _as_tensor(T: np.ndarray) -> torch.Tensor:
@@ -173,6 +179,20 @@ class PoseNode(Node):
             self, "quat_tolerance", 0.01,
             "Drop poses whose quaternion norm differs from 1 by more than this.",
             float_range=(1e-9, 0.5))
+        self.max_abs_position_m: float = declare(
+            self, "max_abs_position_m", 1e4,
+            "Drop poses with a coordinate beyond this (m): no head is 10 km from the origin, and "
+            "larger values lose precision in float32.", float_range=(1.0, 1e7))
+        self.max_speed_mps: float = declare(
+            self, "max_speed_mps", 20.0,
+            "Drop poses that would move the head faster than this (m/s) since the last one "
+            "(a teleport), unless resync_poses consistent poses confirm the new place.",
+            float_range=(0.1, 1e5))
+        self.resync_poses: int = declare(
+            self, "resync_poses", 5,
+            "Consistent poses that confirm a break in time or place (clock reset, loop, gap, "
+            "relocalisation) before the stream restarts on them; a lone outlier is dropped.",
+            int_range=(1, 1000))
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
@@ -194,7 +214,8 @@ class PoseNode(Node):
         self._on_cpf_pose = on_cpf_pose
         self._lock = threading.Lock()
         self._resampler = Resampler(self.rate_hz, int(round(self.max_gap_s * 1e9)))
-        self._last_stamp: int | None = None
+        self._gate = ContinuityGate(1, int(round(self.max_gap_s * 1e9)), self.max_speed_mps,
+                                    self.resync_poses)
         self.drop_counts: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self.received = 0
         self.published = 0
@@ -261,31 +282,37 @@ class PoseNode(Node):
         stamp, frame, T = self._extract(msg)
         if not np.all(np.isfinite(T)):
             return self._drop("non_finite")
+        if float(np.max(np.abs(T[4:]))) > self.max_abs_position_m:
+            return self._drop("implausible_position")
         norm = float(np.linalg.norm(T[:4]))
         if abs(norm - 1.0) > self.quat_tolerance:
             return self._drop("non_unit_quaternion")
         if frame and frame != self.world_frame:
             return self._drop("wrong_frame")
-        if self._last_stamp is not None:
-            if stamp == self._last_stamp:
-                return self._drop("duplicate_stamp")
-            if stamp < self._last_stamp:
-                return self._drop("stamp_backwards")
         if self._T_device_cpf is None:
             return self._drop("waiting_for_tf_static")
         T = T.copy()
         T[:4] /= norm
-        gap_s = 0.0 if self._last_stamp is None else (stamp - self._last_stamp) * 1e-9
-        self._last_stamp = stamp
-        samples, restarted = self._resampler.add(stamp, T)
-        if restarted:
+        last = self._gate.last_stamp
+        result = self._gate.offer(stamp, T)
+        for why in result.dropped:
+            self._drop(why)
+        if result.restart:
+            self._resampler.reset()
             self.resets += 1
-            self._last_reset_gap_s = gap_s
-            self.get_logger().warn(f"input gap of {gap_s:.3f} s > max_gap_s = {self.max_gap_s}: "
-                                   "resetting the stream")
+            self._last_reset_gap_s = (result.accepted[0][0] - last) * 1e-9
+            self.get_logger().warn(
+                f"stream break confirmed by {len(result.accepted)} poses (stamp step "
+                f"{self._last_reset_gap_s:.3f} s, max_gap_s = {self.max_gap_s}): restarting")
             self.publish_diagnostics()
+        for s, T_s in result.accepted:
+            self._publish(self._resampler.add(s, T_s)[0])
+        return None
+
+    def _publish(self, samples: list[tuple[int, np.ndarray]]) -> None:
+        """Publish resampled device poses as CPF poses."""
         if not samples:
-            return None
+            return
         T_dev = torch.as_tensor(np.stack([s[1] for s in samples]))
         T_cpf = se3_compose(T_dev, _as_tensor(self._T_device_cpf)[None]).numpy()
         for (g, _), T_world_cpf in zip(samples, T_cpf):
@@ -299,7 +326,6 @@ class PoseNode(Node):
             self.published += 1
             if self._on_cpf_pose is not None:
                 self._on_cpf_pose(g, T_world_cpf)
-        return None
 
     # -- diagnostics -------------------------------------------------------------------------
     def publish_diagnostics(self) -> None:
@@ -317,6 +343,7 @@ class PoseNode(Node):
             [("received", self.received), ("published", self.published),
              ("dropped", dropped), *((f"dropped_{k}", v) for k, v in self.drop_counts.items()),
              ("resets", self.resets), ("last_reset_gap_s", self._last_reset_gap_s),
+             ("held_for_resync", self._gate.held),
              ("rate_hz", self.rate_hz)])
         self.diag_pub.publish(diagnostic_array(self, status))
 

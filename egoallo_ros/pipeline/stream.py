@@ -42,6 +42,110 @@ from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 HAND_MODES = ("hamer_wrist", "hamer_reproj2")
 #: Detections further than this from every frame of a window are ignored.
 _HAND_MAX_DT_NS = 50_000_000
+#: Largest magnitude a value may have to cross into float32 (the sampler's dtype) unharmed.
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: The speed check never asks for less than this distance (tracking noise over 1 ms steps).
+_MIN_JUMP_S = 0.01
+
+
+def float32_safe(values: np.ndarray | float) -> bool:
+    """True when every value is finite in float64 *and* after the cast to float32."""
+    a = np.asarray(values, dtype=np.float64)
+    return bool(np.all(np.isfinite(a)) and np.all(np.abs(a) <= _FLOAT32_MAX))
+
+
+@dataclass
+class GateResult:
+    """What `ContinuityGate.offer` decided for one pose."""
+
+    #: Poses to pass on, in order (usually the offered one; several when a restart is adopted).
+    accepted: list[tuple[int, np.ndarray]]
+    #: A new stream begins with `accepted[0]`: reset whatever follows the stream.
+    restart: bool
+    #: Drop reasons of the poses discarded by this call (the offered one or held ones).
+    dropped: list[str]
+
+
+class ContinuityGate:
+    """Pass a pose stream that is continuous in time and space; adopt a break only once confirmed.
+
+    Why: one bad stamp or position must not be adopted (a +3 h stamp would make every later good
+    pose look backwards; a 1 km teleport would move the body), yet a real break (a device
+    reboot, `play --loop`, a tracking gap, relocalisation) must be followed. A pose that breaks
+    continuity (stamp not later, step outside [min_step, max_step], speed above `max_speed`) is
+    held; once `confirm` held poses are continuous among themselves, the stream restarts on
+    them. A pose continuous with the old stream instead discards what is held (counted drops).
+    """
+
+    def __init__(self, min_step_ns: int, max_step_ns: int, max_speed_mps: float,
+                 confirm: int) -> None:
+        """Steps in [min_step_ns, max_step_ns] and speeds up to max_speed_mps are continuous."""
+        if not 0 < min_step_ns <= max_step_ns or max_speed_mps <= 0 or confirm < 1:
+            raise ValueError("ContinuityGate needs 0 < min_step <= max_step, max_speed > 0 "
+                             "and confirm >= 1")
+        self.min_step_ns, self.max_step_ns = min_step_ns, max_step_ns
+        self.max_speed_mps, self.confirm = max_speed_mps, confirm
+        self._last: tuple[int, np.ndarray] | None = None
+        self._held: list[tuple[str, tuple[int, np.ndarray]]] = []
+
+    @property
+    def last_stamp(self) -> int | None:
+        """Stamp of the newest accepted pose."""
+        return None if self._last is None else self._last[0]
+
+    @property
+    def held(self) -> int:
+        """Poses held, waiting for a break to be confirmed."""
+        return len(self._held)
+
+    def reset(self) -> None:
+        """Forget the stream; the next pose starts a new one."""
+        self._last, self._held = None, []
+
+    def expire(self) -> list[str]:
+        """Discard the held poses (the stream went idle before confirming them); their reasons."""
+        dropped = [why for why, _ in self._held]
+        self._held = []
+        return dropped
+
+    def _break(self, prev: tuple[int, np.ndarray], stamp: int, T: np.ndarray) -> str | None:
+        step = stamp - prev[0]
+        if step == 0:
+            return "duplicate_stamp"
+        if step < 0:
+            return "stamp_backwards"
+        if not self.min_step_ns <= step <= self.max_step_ns:
+            return "stamp_step"
+        jump = float(np.linalg.norm(T[4:] - prev[1][4:]))
+        if jump > self.max_speed_mps * max(step * 1e-9, _MIN_JUMP_S):
+            return "implausible_speed"
+        return None
+
+    def offer(self, stamp: int, T: np.ndarray) -> GateResult:
+        """Decide about one (already validated) pose: pass it, hold it, or drop it."""
+        if self._last is None:
+            self._last = (stamp, T)
+            return GateResult([(stamp, T)], False, [])
+        why = self._break(self._last, stamp, T)
+        if why is None:
+            self._last = (stamp, T)
+            return GateResult([(stamp, T)], False, self.expire())
+        if why == "duplicate_stamp":
+            return GateResult([], False, [why])
+        dropped: list[str] = []
+        if self._held:
+            chain = self._break(self._held[-1][1], stamp, T)
+            if chain == "duplicate_stamp":
+                return GateResult([], False, [chain])
+            if chain is not None:
+                dropped = self.expire()
+        self._held.append((why, (stamp, T)))
+        if len(self._held) < self.confirm:
+            return GateResult([], False, dropped)
+        poses = [p for _, p in self._held]
+        self._held = []
+        self._last = poses[-1]
+        return GateResult(poses, True, dropped)
 
 
 @dataclass(frozen=True)
@@ -160,8 +264,8 @@ class StreamingEstimator:
 
     def set_floor_z(self, z: float) -> None:
         """Floor height in the world frame (subtracted for conditioning only)."""
-        if not np.isfinite(z):
-            raise ValueError(f"floor height must be finite, got {z}")
+        if not float32_safe(z):
+            raise ValueError(f"floor height must be finite in float32, got {z}")
         self._floor_z = float(z)
 
     def reset(self) -> None:
@@ -178,7 +282,7 @@ class StreamingEstimator:
     def set_T_camera_cpf(self, T_camera_cpf: np.ndarray) -> None:
         """The CPF → camera extrinsic (7,) wxyz_xyz the hand observations need."""
         T = np.asarray(T_camera_cpf, dtype=np.float64).reshape(7)
-        if not np.all(np.isfinite(T)):
+        if not float32_safe(T):
             raise ValueError("T_camera_cpf has NaN or Inf")
         self._T_camera_cpf = T
 
@@ -189,7 +293,7 @@ class StreamingEstimator:
         for name, shape in (("T_camera_wrist", (7,)), ("hand_quats", (15, 4)),
                             ("keypoints", (21, 3))):
             value = np.asarray(getattr(hand, name))
-            if value.shape != shape or not np.all(np.isfinite(value)):
+            if value.shape != shape or not float32_safe(value):
                 raise ValueError(f"hand {name} must be finite {shape}, got {value.shape}")
         self._hands.append(hand)
 
@@ -227,8 +331,8 @@ class StreamingEstimator:
 
     def _push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
         T = np.asarray(T_world_cpf, dtype=np.float64).reshape(7)
-        if not np.all(np.isfinite(T)):
-            raise ValueError("CPF pose has NaN or Inf")
+        if not float32_safe(T):
+            raise ValueError("CPF pose has NaN or Inf (in float64 or float32)")
         if self._stamps and timestamp_ns <= self._stamps[-1]:
             raise ValueError(f"stamp {timestamp_ns} does not follow {self._stamps[-1]}")
         self._stamps.append(int(timestamp_ns))
