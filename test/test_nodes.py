@@ -880,3 +880,31 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     assert rc == 0, out
     assert "Traceback" not in out, out
 
+
+def _bringup_startup(body_npz: Path, *params: str) -> tuple[int, str]:
+    """Run `egoallo_bringup` with the given `-p` overrides until it exits; (code, output)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    cmd = [sys.executable, "-m", "egoallo_ros.nodes.bringup", "--ros-args",
+           "--params-file", str(REPO / "config" / "egoallo.yaml"),
+           "-p", "egoallo_estimator:checkpoint:=random:tiny",
+           "-p", f"egoallo_estimator:body_model:={body_npz}",
+           "-p", "egoallo_pose:cpf_source:=identity",
+           *(a for p in params for a in ("-p", p))]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+    return proc.returncode, proc.stderr
+
+
+@pytest.mark.parametrize("params, match", [
+    (["egoallo_estimator:rate_hz:=25.0"],
+     r"'rate_hz' = 25.0 differs from egoallo_pose's rate_hz = 30.0"),
+    (["egoallo_estimator:checkpoint:=/nonexistent/ckpt"], r"FileNotFoundError: .*nonexistent"),
+], ids=["rate_mismatch", "missing_checkpoint"])
+def test_bringup_startup_errors_are_one_line(body_npz: Path, params: list[str],
+                                             match: str) -> None:
+    """What keeps the bringup from starting is one line on stderr and exit 2, no traceback."""
+    code, err = _bringup_startup(body_npz, *params)
+    lines = [ln for ln in err.splitlines() if ln.startswith("egoallo_bringup:")]
+    assert code == 2, err
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert re.search(match, lines[0]), lines[0]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: Modules that contribute subcommands, imported lazily so `egoallo --help` stays fast.
@@ -33,12 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `egoallo` console script."""
+    """Entry point of the `egoallo` console script.
+
+    Any error is one line and exit 2 (a missing, truncated or corrupt file fails inside
+    numpy, safetensors, zipfile or torch with their own exception types, and a user needs the
+    message, not the stack); `EGOALLO_TRACEBACK=1` re-raises it for a developer.
+    """
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"egoallo {args.command}: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"egoallo {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: B902 - see the docstring
+        if os.environ.get("EGOALLO_TRACEBACK") == "1":
+            raise
+        what = "" if isinstance(exc, (FileNotFoundError, ValueError)) else (
+            f"{type(exc).__name__}: ")
+        text = " ".join(str(exc).split()) or "(no message)"
+        print(f"egoallo {args.command}: error: {what}{text}", file=sys.stderr)
         return 2
 
 

@@ -98,6 +98,10 @@ def load_denoiser(path: str | Path, device: torch.device | str = "cpu") -> EgoDe
     with safe_open(str(weights), framework="pt") as f:
         for key in f.keys():
             state[key] = f.get_tensor(key).float()
+    non_finite = sorted(k for k, v in state.items() if not torch.isfinite(v).all())
+    if non_finite:
+        raise ValueError(f"{weights}: {len(non_finite)} tensor(s) hold NaN or Inf, e.g. "
+                         f"{non_finite[0]}")
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))

@@ -46,6 +46,10 @@ class DenoiserConfig:
 
     def __post_init__(self) -> None:
         """Reject values the network cannot be built with, naming the field."""
+        for name in ("max_t", "d_latent", "d_feedforward", "d_noise_emb", "num_heads",
+                     "encoder_layers", "decoder_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.d_latent % self.num_heads != 0:
             raise ValueError(f"d_latent={self.d_latent} is not divisible by "
                              f"num_heads={self.num_heads}")

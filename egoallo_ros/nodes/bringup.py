@@ -26,25 +26,38 @@ from rclpy.executors import (
 )
 from rclpy.node import Node
 
-from egoallo_ros.nodes.common import ParameterValueError
+from egoallo_ros.nodes.common import reject, shutdown_quietly, startup_error
 from egoallo_ros.nodes.estimator_node import EstimatorNode
 from egoallo_ros.nodes.image_node import ImageNode
 from egoallo_ros.nodes.pose_node import PoseNode
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run all nodes until SIGINT/SIGTERM; 0 on a clean shutdown, 2 on a bad parameter."""
+    """Run all nodes until SIGINT/SIGTERM; 0 on a clean shutdown, 2 when it cannot start.
+
+    What cannot start (a bad parameter, a missing or corrupt checkpoint or body model, the pose
+    node's and the estimator's rate_hz differing) is one line on stderr, no traceback.
+    """
     rclpy.init(args=args)
     nodes: list[Node] = []
     pose_executor = SingleThreadedExecutor()
     executor = MultiThreadedExecutor(num_threads=3)
     pose_thread = threading.Thread(target=_spin_quietly, args=(pose_executor,), daemon=True,
                                    name="egoallo_pose_executor")
-    code = 0
     try:
-        nodes.append(PoseNode())
-        nodes.append(EstimatorNode())
-        nodes.append(ImageNode())
+        try:
+            pose = PoseNode()
+            nodes.append(pose)
+            est = EstimatorNode()
+            nodes.append(est)
+            nodes.append(ImageNode())
+            if pose.rate_hz != est.rate_hz:
+                reject(est, "rate_hz", est.rate_hz,
+                       f"differs from {pose.get_name()}'s rate_hz = {pose.rate_hz}: the "
+                       "estimator takes the pose node's stream, so both must be equal")
+        except Exception as exc:  # noqa: B902 - see startup_error
+            print(startup_error("egoallo_bringup", exc), file=sys.stderr)
+            return 2
         pose_executor.add_node(nodes[0])
         for node in nodes[1:]:
             executor.add_node(node)
@@ -53,21 +66,18 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ParameterValueError as exc:
-        print(f"egoallo_bringup: {exc}", file=sys.stderr)
-        code = 2
     except Exception:  # a signal between two waits: rcl says 'context is not valid'
         if rclpy.ok():
             raise
     finally:
-        rclpy.try_shutdown()  # ends the pose thread's spin too
+        shutdown_quietly()  # ends the pose thread's spin too
         if pose_thread.is_alive():
             pose_thread.join(timeout=5.0)
         executor.shutdown()
         pose_executor.shutdown()
         for node in reversed(nodes):
             node.destroy_node()
-    return code
+    return 0
 
 
 def _spin_quietly(executor: SingleThreadedExecutor) -> None:

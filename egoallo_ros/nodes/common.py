@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from typing import Any, Callable, Iterable, Sequence
 
 from builtin_interfaces.msg import Time
@@ -153,20 +154,46 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def startup_error(program: str, exc: BaseException) -> str:
+    """The one line a program prints when it cannot start (no traceback: it is not a crash).
+
+    Why every exception type: what fails at startup is input (a parameter, a missing or
+    corrupt checkpoint or body model, a bad topic name), and the user needs its message only.
+    """
+    what = "" if isinstance(exc, ParameterValueError) else f"{type(exc).__name__}: "
+    text = " ".join(str(exc).split()) or "(no message)"
+    return f"{program}: cannot start: {what}{text}"
+
+
+def shutdown_quietly() -> None:
+    """Shut rclpy down unless a signal handler already did (it may race us: rcl then raises)."""
+    try:
+        rclpy.try_shutdown()
+    except RuntimeError:  # rclpy's RCLError "rcl_shutdown already called"
+        pass
+
+
 def spin_alone(make_node: Callable[[], Node], make_executor: Callable[[], Executor],
                args: list[str] | None = None) -> None:
     """Run one node until SIGINT/SIGTERM and shut down cleanly (the nodes' console scripts).
 
-    A signal that lands between two waits makes rcl raise "context is not valid"; once rclpy is
-    shut down that is a clean exit too.
+    A node that cannot be built exits 2 with one line (`startup_error`). A signal that lands
+    between two waits makes rcl raise "context is not valid"; once rclpy is shut down that is a
+    clean exit too.
     """
     rclpy.init(args=args)
     node = None
     executor = make_executor()
+    code = 0
     try:
-        node = make_node()
-        executor.add_node(node)
-        executor.spin()
+        try:
+            node = make_node()
+        except Exception as exc:  # noqa: B902 - see startup_error
+            print(startup_error(sys.argv[0].rsplit("/", 1)[-1], exc), file=sys.stderr)
+            code = 2
+        else:
+            executor.add_node(node)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: B902 - see the docstring
@@ -176,4 +203,6 @@ def spin_alone(make_node: Callable[[], Node], make_executor: Callable[[], Execut
         executor.shutdown()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        shutdown_quietly()
+    if code:
+        sys.exit(code)

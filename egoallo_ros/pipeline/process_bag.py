@@ -83,6 +83,9 @@ def process_bag(inp: Path | str, out: Path | str, config: StreamConfig = StreamC
     inp, out = Path(inp), Path(out)
     t_start = time.perf_counter()
     traj = read_cpf_trajectory(inp)
+    if len(traj) < 2:
+        raise ValueError(f"{inp}: {len(traj)} CPF pose(s); at least 2 are needed (N + 1 poses "
+                         "give N frames)")
     frames, windows = estimate_frames(traj, config, denoiser=denoiser, body_model=body_model,
                                       progress=progress)
     outputs: list[tuple[int, int, str, Any]] = []
