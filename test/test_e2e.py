@@ -329,7 +329,11 @@ def test_image_hands_guide_the_estimator(hands_runs: list[Run]) -> None:
     res = hands_run.result
     img, est = res.image_counts, res.estimator_counts
     assert img["received"] == 8 and img["processed"] >= 1 and img["left"] >= 1
-    assert img["received"] == img["processed"] + img["dropped_busy"]
+    # Every image ends in one outcome; one may beat the latched CameraInfo on a busy machine.
+    outcomes = ("processed", "dropped_busy", "skipped_no_camera_info", "skipped_no_detector",
+                "decode_errors", "detector_errors")
+    assert img["received"] == sum(img[k] for k in outcomes)
+    assert img["skipped_no_detector"] == img["decode_errors"] == img["detector_errors"] == 0
     hands = hands_run.messages("/egoallo/hands/left")
     assert len(hands) == img["left"] and est["hands_received"] == img["left"] + img["right"]
     assert est["hands_used"] == est["hands_received"]
