@@ -158,7 +158,7 @@ def test_se3_helpers_against_matrices() -> None:
     np.testing.assert_allclose(mat(np_se3.se3_inverse(a)), np.linalg.inv(mat(a)), atol=1e-12)
     np.testing.assert_allclose(mat(np_se3.pose_from_matrix(mat(a))), mat(a), atol=1e-12)
     R180 = np.diag([1.0, -1.0, -1.0])  # 180 deg about x: the branchy case
-    np.testing.assert_allclose(np_se3.quat_from_matrix(R180), [0, 1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(np_se3.matrix_to_quat(R180), [0, 1, 0, 0], atol=1e-12)
 
 
 # --- CPF trajectory ---------------------------------------------------------------------------

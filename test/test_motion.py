@@ -11,11 +11,11 @@ import pytest
 
 from egoallo_ros.body.model import BodyModel, DEFAULT_MODEL_PATH
 from egoallo_ros.cli.data import cpf_from_bvh, register
+from egoallo_ros.geometry.numpy_se3 import quat_to_matrix
 from egoallo_ros.motion.amass import amass_arrays
 from egoallo_ros.motion.bvh import parse_bvh, read_bvh
 from egoallo_ros.motion.dataset import ClipProcessor, prepare, split_clips, TrainingSet
 from egoallo_ros.motion.retarget import BANDAI_RIG, calibrate_rest_axes, Retargeter
-from egoallo_ros.motion.rotations import quat_to_mat
 from egoallo_ros.motion.sequence import joint_speeds, mirror, training_arrays
 from egoallo_ros.motion.shape import sample_betas, scale_trajectory
 from egoallo_ros.motion.skeleton import (
@@ -246,15 +246,15 @@ def test_cpf_in_front_of_and_above_head(proc: ClipProcessor) -> None:
     arr = training_arrays(seq, target)
     head = arr["joints_world"][:, 15]
     cpf = arr["T_world_cpf"][:, 4:]
-    fwd = np.stack([quat_to_mat(q)[:, 2] for q in arr["T_world_cpf"][:, :4]])
+    fwd = np.stack([quat_to_matrix(q)[:, 2] for q in arr["T_world_cpf"][:, :4]])
     d = cpf - head
     assert np.all(d[:, 2] > 0.0)  # above
     assert np.all(np.sum(d * fwd, axis=1) > 0.03)  # in front
     assert np.all(np.linalg.norm(d, axis=1) < 0.2)
     # Relative motion convention (§3.3): stored frame i holds (i-1 -> i) from raw frames.
     rel = arr["T_cpf_tm1_cpf_t"]
-    R0, R1 = quat_to_mat(arr["T_world_cpf"][0, :4]), quat_to_mat(arr["T_world_cpf"][1, :4])
-    np.testing.assert_allclose(quat_to_mat(rel[1, :4]), R0.T @ R1, atol=1e-5)
+    R0, R1 = quat_to_matrix(arr["T_world_cpf"][0, :4]), quat_to_matrix(arr["T_world_cpf"][1, :4])
+    np.testing.assert_allclose(quat_to_matrix(rel[1, :4]), R0.T @ R1, atol=1e-5)
     np.testing.assert_allclose(rel[1, 4:], R0.T @ (cpf[1] - cpf[0]), atol=1e-5)
 
 
@@ -328,8 +328,8 @@ def test_amass_synthetic(tmp_path: Path, model: BodyModel) -> None:
     target, (arr, arr_m) = amass_arrays(path, model)
     n = len(range(int(0.1 * T), int(0.9 * T)))
     assert arr["body_quats"].shape == (n // 2 - 1, 21, 4)  # 60 -> 30 fps, raw frame 0 dropped
-    R = quat_to_mat(arr["body_quats"][3, 4])
-    assert np.allclose(R, quat_to_mat(arr["body_quats"][3, 4]))
+    R = quat_to_matrix(arr["body_quats"][3, 4])
+    assert np.allclose(R, quat_to_matrix(arr["body_quats"][3, 4]))
     # pelvis = trans + the template pelvis, minus the floor
     idx = np.linspace(0, n - 1, n // 2).astype(int)[1:]
     want = trans[int(0.1 * T):][idx] + target.root_offset
@@ -367,13 +367,13 @@ def test_numpy_fk_matches_body_model(model: BodyModel, proc: ClipProcessor) -> N
     import torch
 
     from egoallo_ros.geometry import se3_compose
-    from egoallo_ros.motion.rotations import mat_to_quat, se3_from_rt
+    from egoallo_ros.geometry.numpy_se3 import matrix_to_quat, se3_from_rt
 
     seq, target, _ = proc.posed(read_bvh(CLIPS[2]))
     arr = training_arrays(seq, target, floor_z=0.0, drop_first=False)
     shaped = model.with_shape(torch.tensor(target.betas, dtype=torch.float32))
     T = torch.tensor(se3_from_rt(seq.R_world_root, seq.p_world_root), dtype=torch.float32)
-    posed = shaped.with_pose(T, torch.tensor(mat_to_quat(seq.local_rots), dtype=torch.float32))
+    posed = shaped.with_pose(T, torch.tensor(matrix_to_quat(seq.local_rots), dtype=torch.float32))
     np.testing.assert_allclose(posed.joints_world().numpy(), arr["joints_world"], atol=1e-5)
     cpf = se3_compose(posed.Ts_world_joint[:, 14], shaped.T_head_cpf().expand(len(T), 7))
     np.testing.assert_allclose(cpf[:, 4:].numpy(), arr["T_world_cpf"][:, 4:], atol=1e-5)

@@ -23,7 +23,7 @@ import torch
 
 from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.geometry import quat_apply, quat_inverse, quat_to_matrix
+from egoallo_ros.geometry.numpy_se3 import quat_apply, quat_to_matrix, swing
 
 AXES = ("rx", "ry", "rz")
 _HEAD = JOINT_NAMES.index("head")
@@ -56,7 +56,7 @@ def xyz_angles(local_quats: np.ndarray) -> np.ndarray:
     b is in [-π/2, π/2]; near b = ±π/2 (gimbal lock) a + c is what matters, and any split that
     reproduces R is returned.
     """
-    R = quat_to_matrix(torch.as_tensor(np.asarray(local_quats, dtype=np.float64))).numpy()
+    R = quat_to_matrix(local_quats)
     b = np.arcsin(np.clip(R[..., 0, 2], -1.0, 1.0))
     a = np.arctan2(-R[..., 1, 2], R[..., 2, 2])
     c = np.arctan2(-R[..., 0, 1], R[..., 0, 0])
@@ -87,12 +87,12 @@ def rest_offsets(T_world_root: np.ndarray, Ts_world_joint: np.ndarray) -> np.nda
     In the body model's FK `p_j = p_parent + R_world_parent · t_j`, so
     `t_j = R_world_parentᵀ (p_j − p_parent)`: the rest skeleton at the frame's β.
     """
-    Ts = np.concatenate([np.asarray(T_world_root)[None], np.asarray(Ts_world_joint)], axis=0)
-    Ts_t = torch.as_tensor(Ts, dtype=torch.float64)
-    parents = torch.tensor([parent_of(j) for j in range(1, 52)])
-    Tp = Ts_t[parents]
-    d = Ts_t[1:, 4:] - Tp[:, 4:]
-    return quat_apply(quat_inverse(Tp[:, :4]), d).numpy()
+    Ts = np.concatenate([np.asarray(T_world_root)[None], np.asarray(Ts_world_joint)],
+                        axis=0).astype(np.float64)
+    Tp = Ts[[parent_of(j) for j in range(1, 52)]]
+    d = Ts[1:, 4:] - Tp[:, 4:]
+    q_parent_world = Tp[:, :4] * np.array([1.0, -1.0, -1.0, -1.0])
+    return quat_apply(q_parent_world, d)
 
 
 def rest_joints(offsets: np.ndarray) -> np.ndarray:
@@ -118,13 +118,10 @@ def _rpy_z_to(direction: np.ndarray) -> tuple[float, float, float]:
     d = direction / max(np.linalg.norm(direction), 1e-12)
     z = np.array([0.0, 0.0, 1.0])
     v = np.cross(z, d)
-    s, c = np.linalg.norm(v), float(np.dot(z, d))
-    if s < 1e-9:
-        R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    if np.linalg.norm(v) < 1e-9:  # (anti)parallel: rpy (π, 0, 0), not swing's (π, 0, π)
+        R = np.eye(3) if np.dot(z, d) > 0 else np.diag([1.0, -1.0, -1.0])
     else:
-        k = v / s
-        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        R = np.eye(3) + s * K + (1 - c) * K @ K
+        R = swing(z, d)
     pitch = math.asin(-max(-1.0, min(1.0, R[2, 0])))
     roll = math.atan2(R[2, 1], R[2, 2])
     yaw = math.atan2(R[1, 0], R[0, 0])

@@ -28,6 +28,7 @@ from egoallo_ros.geometry.so3 import (
     quat_normalize,
     quat_to_matrix,
     rot_z,
+    skew,
     slerp,
     so3_exp,
     so3_log,
@@ -39,7 +40,7 @@ __all__ = [
     "forward_yaw", "identity_quat", "identity_se3", "matrix_to_quat", "pose_to_wxyz_xyz",
     "project_to_so3", "quat_apply", "quat_inverse", "quat_multiply", "quat_normalize",
     "quat_to_matrix", "rot_z", "se3_apply", "se3_compose", "se3_exp", "se3_from_matrix",
-    "se3_from_rotation_translation", "se3_inverse", "se3_log", "se3_to_matrix", "slerp",
+    "se3_from_rotation_translation", "se3_inverse", "se3_log", "se3_to_matrix", "skew", "slerp",
     "so3_exp", "so3_log", "so3_matrix_exp", "wxyz_to_xyzw", "wxyz_xyz_to_pose", "xyzw_to_wxyz",
     "yaw_quat",
 ]

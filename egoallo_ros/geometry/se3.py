@@ -15,6 +15,7 @@ from egoallo_ros.geometry.so3 import (
     quat_multiply,
     quat_normalize,
     quat_to_matrix,
+    skew,
     so3_exp,
     so3_log,
 )
@@ -68,12 +69,6 @@ def se3_from_matrix(M: Tensor) -> Tensor:
     return torch.cat((matrix_to_quat(M[..., :3, :3]), M[..., :3, 3]), dim=-1)
 
 
-def _skew(w: Tensor) -> Tensor:
-    x, y, z = w.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack((o, -z, y, z, o, -x, -y, x, o), dim=-1).reshape(w.shape[:-1] + (3, 3))
-
-
 def _left_jacobian_terms(omega: Tensor) -> tuple[Tensor, Tensor]:
     """Coefficients (a, b) of V = I + a·[ω]× + b·[ω]×², stable near θ = 0."""
     theta_sq = (omega * omega).sum(-1)
@@ -93,7 +88,7 @@ def se3_exp(xi: Tensor) -> Tensor:
     """7-vectors (..., 7) from tangent vectors (v, ω) (..., 6)."""
     v, omega = xi[..., :3], xi[..., 3:]
     a, b = _left_jacobian_terms(omega)
-    K = _skew(omega)
+    K = skew(omega)
     eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
     V = eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
     return torch.cat((so3_exp(omega), (V @ v[..., None])[..., 0]), dim=-1)
@@ -103,7 +98,7 @@ def se3_log(T: Tensor) -> Tensor:
     """Tangent vectors (v, ω) (..., 6) from 7-vectors (..., 7)."""
     omega = so3_log(quat_normalize(T[..., :4]))
     a, b = _left_jacobian_terms(omega)
-    K = _skew(omega)
+    K = skew(omega)
     eye = torch.eye(3, dtype=T.dtype, device=T.device)
     V = eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
     v = torch.linalg.solve(V, T[..., 4:, None])[..., 0]

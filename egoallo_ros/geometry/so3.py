@@ -101,6 +101,13 @@ def matrix_to_quat(R: Tensor) -> Tensor:
     return quat_normalize(q)
 
 
+def skew(v: Tensor) -> Tensor:
+    """Cross-product matrices [v]× (..., 3, 3) from vectors (..., 3): [v]× u = v × u."""
+    x, y, z = v.unbind(-1)
+    o = torch.zeros_like(x)
+    return torch.stack((o, -z, y, z, o, -x, -y, x, o), dim=-1).reshape(v.shape[:-1] + (3, 3))
+
+
 def so3_exp(omega: Tensor) -> Tensor:
     """Quaternions (..., 4) from axis-angle vectors ω (..., 3)."""
     theta_sq = (omega * omega).sum(-1, keepdim=True)
@@ -191,5 +198,5 @@ def yaw_quat(psi: Tensor) -> Tensor:
 __all__ = [
     "identity_quat", "quat_normalize", "quat_multiply", "quat_inverse", "quat_apply",
     "quat_to_matrix", "matrix_to_quat", "so3_exp", "so3_log", "so3_matrix_exp",
-    "project_to_so3", "slerp", "rot_z", "forward_yaw", "yaw_quat",
+    "project_to_so3", "skew", "slerp", "rot_z", "forward_yaw", "yaw_quat",
 ]

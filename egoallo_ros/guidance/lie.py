@@ -10,12 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-
-def skew(v: Tensor) -> Tensor:
-    """Cross-product matrices [v]× (..., 3, 3) from vectors (..., 3)."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack((o, -z, y, z, o, -x, -y, x, o), dim=-1).reshape(v.shape[:-1] + (3, 3))
+from egoallo_ros.geometry import skew
 
 
 def _inv_coeff(phi: Tensor) -> Tensor:

@@ -27,11 +27,12 @@ from egoallo_ros.geometry import (
     quat_normalize,
     quat_to_matrix,
     se3_log,
+    skew,
     so3_exp,
     so3_log,
 )
 from egoallo_ros.guidance.banded import BlockBanded
-from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, skew, so3_jr_inv
+from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, so3_jr_inv
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.params import GuidanceParams
 

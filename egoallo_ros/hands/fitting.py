@@ -26,8 +26,15 @@ from torch import Tensor
 
 from egoallo_ros.body.joints import LEFT_HAND_SLICE, RIGHT_HAND_SLICE
 from egoallo_ros.body.model import BodyModel, ShapedBody
-from egoallo_ros.geometry import matrix_to_quat, quat_to_matrix, so3_exp, so3_log
-from egoallo_ros.guidance.lie import skew, so3_jr
+from egoallo_ros.geometry import (
+    matrix_to_quat,
+    quat_to_matrix,
+    skew,
+    so3_exp,
+    so3_log,
+    so3_matrix_exp,
+)
+from egoallo_ros.guidance.lie import so3_jr
 
 SIDES = ("left", "right")
 NUM_KEYPOINTS = 21
@@ -228,11 +235,6 @@ def _moved_by() -> Tensor:
 _MOVED_BY = _moved_by()
 
 
-def _rodrigues(omega: Tensor) -> Tensor:
-    """Rotation matrices (..., 3, 3) from axis-angle (..., 3), smooth at zero."""
-    return quat_to_matrix(so3_exp(omega))
-
-
 def kabsch(src: Tensor, dst: Tensor, weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """R (..., 3, 3), t (..., 3) minimizing Σ w‖R·src + t − dst‖² for points (..., N, 3)."""
     w = torch.ones(src.shape[:-1], dtype=src.dtype) if weights is None else weights
@@ -308,9 +310,9 @@ class HandFitter:
                   has2d: Tensor) -> Tensor:
         """Residuals (B, M) for B hands; x (B, 51) = [δ wrist, t, 15 × ω local]."""
         c, s = self.config, self.skeleton
-        R_w = R0 @ _rodrigues(x[:, :3])
+        R_w = R0 @ so3_matrix_exp(x[:, :3])
         omega = x[:, 6:].reshape(-1, 15, 3)
-        pred = _fk(R_w, x[:, 3:6], _rodrigues(omega), s.offsets, s.tip_offsets)
+        pred = _fk(R_w, x[:, 3:6], so3_matrix_exp(omega), s.offsets, s.tip_offsets)
         wn = (w / w.sum(-1, keepdim=True).clamp_min(1e-9))[..., None]
         cen_p = (wn * pred).sum(1, keepdim=True)
         cen_o = (wn * kp3).sum(1, keepdim=True)
@@ -336,9 +338,9 @@ class HandFitter:
         """
         c, s = self.config, self.skeleton
         B = x.shape[0]
-        R_w = R0 @ _rodrigues(x[:, :3])
+        R_w = R0 @ so3_matrix_exp(x[:, :3])
         omega = x[:, 6:].reshape(B, 15, 3)
-        pred, G = _fk_frames(R_w, x[:, 3:6], _rodrigues(omega), s.offsets, s.tip_offsets)
+        pred, G = _fk_frames(R_w, x[:, 3:6], so3_matrix_exp(omega), s.offsets, s.tip_offsets)
         eye = torch.eye(3, dtype=x.dtype)
         d_wrist = -skew(pred - x[:, None, 3:6]) @ (R_w @ so3_jr(x[:, :3]))[:, None]
         pivots = pred[:, 1:16]  # joint j sits at keypoint j + 1
@@ -417,11 +419,11 @@ class HandFitter:
             x, it2 = self._solve(x, (R0, kp3, kp2, w, has2d), c.iterations)
             it += it2
         cost = (self._residual(x, R0, kp3, kp2, w, has2d) ** 2).sum(-1)
-        R_w = R0 @ _rodrigues(x[:, :3])
+        R_w = R0 @ so3_matrix_exp(x[:, :3])
         omega = x[:, 6:].reshape(B, 15, 3)
         quats = so3_exp(omega)
         T = torch.cat((matrix_to_quat(R_w), x[:, 3:6]), dim=-1)
-        pred = _fk(R_w, x[:, 3:6], _rodrigues(omega), s.offsets, s.tip_offsets)
+        pred = _fk(R_w, x[:, 3:6], so3_matrix_exp(omega), s.offsets, s.tip_offsets)
         wsum = w.sum(-1, keepdim=True).clamp_min(1e-9)
         dp = ((pred - (w[..., None] * pred).sum(1, keepdim=True) / wsum[..., None])
               - (kp3 - (w[..., None] * kp3).sum(1, keepdim=True) / wsum[..., None]))

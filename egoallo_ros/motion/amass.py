@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from egoallo_ros.motion.rotations import axis_angle_to_mat
+from egoallo_ros.geometry.numpy_se3 import so3_matrix_exp
 from egoallo_ros.motion.sequence import mirror, PosedSequence, training_arrays
 from egoallo_ros.motion.skeleton import skeleton_from_model, TargetSkeleton
 
@@ -62,7 +62,7 @@ def amass_sequence(data: dict[str, Any], target: TargetSkeleton,
         poses, trans = poses[lo:hi], trans[lo:hi]
     if poses.shape[0] < data["fps"]:
         raise ValueError(f"sequence shorter than 1 s ({poses.shape[0]} frames)")
-    R = axis_angle_to_mat(poses.reshape(-1, 52, 3))
+    R = so3_matrix_exp(poses.reshape(-1, 52, 3))
     return PosedSequence(R_world_root=R[:, 0], p_world_root=trans + target.root_offset,
                          local_rots=R[:, 1:], fps=float(data["fps"]))
 

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from egoallo_ros.geometry.numpy_se3 import quat_to_matrix
 from egoallo_ros.motion.bvh import read_bvh
 from egoallo_ros.motion.dataset import ClipProcessor
-from egoallo_ros.motion.rotations import quat_to_mat
 from egoallo_ros.motion.sequence import training_arrays
 from egoallo_ros.motion.skeleton import SMPLH_PARENTS
 
@@ -59,7 +59,7 @@ def render_clip(path: str | Path, out: str | Path, model: Any, num_frames: int =
         s = (src[t] - centre) @ V.T
         g = (tgt[t] - centre) @ V.T
         c_p = (cpf[t, 4:] - centre) @ V.T
-        c_f = quat_to_mat(cpf[t, :4])[:, 2] @ V.T
+        c_f = quat_to_matrix(cpf[t, :4])[:, 2] @ V.T
         for row, (h, name) in enumerate(((0, "front"), (1, "side"))):
             ax = axes[row, col]
             for dx, pts, par, color, lw in (

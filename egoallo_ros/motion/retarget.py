@@ -31,8 +31,8 @@ import itertools
 
 import numpy as np
 
+from egoallo_ros.geometry.numpy_se3 import rot_y, slerp_matrix, so3_matrix_exp, swing
 from egoallo_ros.motion.bvh import BvhClip, Y_UP_TO_Z_UP
-from egoallo_ros.motion.rotations import axis_angle_to_mat, rot_y, slerp_mat, swing
 from egoallo_ros.motion.skeleton import forward_kinematics, SMPLH_PARENTS, TargetSkeleton
 
 
@@ -179,7 +179,7 @@ def relaxed_hand_rots() -> np.ndarray:
             left.append([0.0, 0.0, -a] if finger != "thumb" else [0.0, -a, -0.5 * a])
     left_aa = np.array(left)
     right_aa = left_aa * np.array([1.0, -1.0, -1.0])
-    return axis_angle_to_mat(np.concatenate([left_aa, right_aa]))
+    return so3_matrix_exp(np.concatenate([left_aa, right_aa]))
 
 
 class Retargeter:
@@ -293,7 +293,7 @@ class Retargeter:
             j = sk.index(name)
             out[:, k] = R[:, j] @ R_rest[j].T
         s1, s2, s3 = self.rig.spine_pair
-        out[:, s2] = slerp_mat(out[:, s1], out[:, s3], 0.5)
+        out[:, s2] = slerp_matrix(out[:, s1], out[:, s3], 0.5)
         return out
 
     def retarget(self, clip: BvhClip) -> Retargeted:

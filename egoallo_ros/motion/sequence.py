@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from egoallo_ros.motion.rotations import mat_to_quat, se3_from_rt, se3_relative
+from egoallo_ros.geometry.numpy_se3 import matrix_to_quat, se3_from_rt, se3_relative
 from egoallo_ros.motion.skeleton import (
     forward_kinematics,
     head_to_cpf,
@@ -141,7 +141,7 @@ def training_arrays(seq: PosedSequence, target: TargetSkeleton, floor_z: float |
     R_cpf, p_cpf = head_to_cpf(R[idx, 15], p[idx, 15], target.T_head_cpf)
     T_world_cpf = se3_from_rt(R_cpf, p_cpf)
     rel = se3_relative(T_world_cpf[np.maximum(np.arange(len(idx)) - 1, 0)], T_world_cpf)
-    quats = mat_to_quat(seq.local_rots[idx])
+    quats = matrix_to_quat(seq.local_rots[idx])
     k = 1 if drop_first else 0
     out = {
         "T_world_root": se3_from_rt(seq.R_world_root[idx], seq.p_world_root[idx] - shift)[k:],

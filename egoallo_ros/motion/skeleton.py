@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from egoallo_ros.body.joints import JOINT_NAMES, MIRROR_PERMUTATION, SMPLH_PARENT_INDICES
-from egoallo_ros.motion.rotations import quat_to_mat
+from egoallo_ros.geometry.numpy_se3 import quat_to_matrix
 
 #: SMPL-H joint names, 52, pelvis first (index k here is index k-1 in the model's 51 joints).
 SMPLH_NAMES: tuple[str, ...] = JOINT_NAMES
@@ -110,6 +110,6 @@ def forward_kinematics(
 def head_to_cpf(R_world_head: np.ndarray, p_world_head: np.ndarray,
                 T_head_cpf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """T_world_cpf = T_world_head · T_head_cpf as rotation (..., 3, 3) and position (..., 3)."""
-    R_hc = quat_to_mat(T_head_cpf[:4])
+    R_hc = quat_to_matrix(T_head_cpf[:4])
     return R_world_head @ R_hc, p_world_head + np.einsum(
         "...ab,b->...a", R_world_head, T_head_cpf[4:])

@@ -26,15 +26,9 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import ReliabilityPolicy
-import torch
 
-from egoallo_ros.geometry import (
-    pose_to_wxyz_xyz,
-    se3_compose,
-    se3_inverse,
-    slerp,
-    wxyz_xyz_to_pose,
-)
+from egoallo_ros.geometry import pose_to_wxyz_xyz, wxyz_xyz_to_pose
+from egoallo_ros.geometry.numpy_se3 import quat_slerp, se3_compose, se3_inverse
 from egoallo_ros.nodes.common import (
     best_effort_qos,
     check_frame_id,
@@ -60,10 +54,6 @@ INPUT_TYPES = {"pose_stamped": PoseStamped, "transform_stamped": TransformStampe
 CPF_SOURCES = ("tf_static", "parameter", "identity")
 DROP_REASONS = ("non_finite", "non_unit_quaternion", "stamp_backwards", "duplicate_stamp",
                 "wrong_frame", "waiting_for_tf_static")
-
-
-def _as_tensor(T: np.ndarray) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(T, dtype=np.float64))
 
 
 @dataclass
@@ -115,7 +105,7 @@ def interpolate(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
         return T0
     if alpha >= 1.0:
         return T1
-    q = slerp(_as_tensor(T0[:4]), _as_tensor(T1[:4]), float(alpha)).numpy()
+    q = quat_slerp(T0[:4], T1[:4], np.float64(alpha))
     return np.concatenate([q, (1.0 - alpha) * T0[4:] + alpha * T1[4:]])
 
 
@@ -232,7 +222,7 @@ class PoseNode(Node):
             if (parent, child) == (self.device_frame, self.cpf_frame):
                 pass
             elif (parent, child) == (self.cpf_frame, self.device_frame):
-                T = se3_inverse(_as_tensor(T)).numpy()
+                T = se3_inverse(np.asarray(T, dtype=np.float64))
             else:
                 continue
             if self._T_device_cpf is None:
@@ -286,8 +276,8 @@ class PoseNode(Node):
             self.publish_diagnostics()
         if not samples:
             return None
-        T_dev = torch.as_tensor(np.stack([s[1] for s in samples]))
-        T_cpf = se3_compose(T_dev, _as_tensor(self._T_device_cpf)[None]).numpy()
+        T_dev = np.stack([s[1] for s in samples]).astype(np.float64)
+        T_cpf = se3_compose(T_dev, np.asarray(self._T_device_cpf, dtype=np.float64)[None])
         for (g, _), T_world_cpf in zip(samples, T_cpf):
             out = PoseStamped()
             out.header.stamp = ns_to_stamp(g)
