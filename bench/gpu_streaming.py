@@ -4,7 +4,7 @@ Runs, side by side on the same GPU: the forward of one 128-frame window in fp32 
 autocast, the bf16-vs-fp32 output difference, and the demo bag streamed at its recorded 30 Hz
 pacing (simulated time, exactly as `egoallo bench` does on the CPU) with the cold 10-step
 sampler and with the warm-started 4-step one. The sampler's arithmetic stays in fp32 on the CPU;
-only the network runs on the GPU (`DeviceDenoiser`), which moves ~0.25 MB per call.
+only the network runs on the GPU (the "device" backend), which moves ~0.25 MB per call.
 
 Needs a CUDA build of torch 2.13 in the venv (the CPU wheel reports no GPU). Exits 2 with a
 message when CUDA is not available.
@@ -27,13 +27,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from egoallo_ros.bench import DEMO_BAG, machine_info, simulate_stream, write_json  # noqa: E402
-from egoallo_ros.diffusion.fast import DeviceDenoiser  # noqa: E402
+from egoallo_ros.model.backends import BackendOptions, Denoiser, open_denoiser  # noqa: E402
 from egoallo_ros.model.config import NAMED_CONFIGS  # noqa: E402
 from egoallo_ros.model.network import EgoDenoiser  # noqa: E402
 from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator  # noqa: E402
 
 
-def _forward_ms(model: DeviceDenoiser, repeats: int) -> float:
+def _forward_ms(model: Denoiser, repeats: int) -> float:
     """Median ms of one (1, 128, D) forward, including the host↔device copies."""
     gen = torch.Generator().manual_seed(0)
     D = model.config.d_state
@@ -83,8 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         base = EgoDenoiser(NAMED_CONFIGS[args.config]).eval()
         source = f"random weights ({args.config})"
     params = sum(p.numel() for p in base.parameters())
-    fp32 = DeviceDenoiser(base, "cuda")
-    bf16 = DeviceDenoiser(base, "cuda", torch.bfloat16)  # shares the same weights on the GPU
+    fp32 = open_denoiser("device", base, BackendOptions(device="cuda"))
+    # Shares the same weights on the GPU.
+    bf16 = open_denoiser("device", base,
+                         BackendOptions(device="cuda", autocast_dtype=torch.bfloat16))
     report: dict = {"machine": machine_info(), "model": {"source": source, "params": params}}
 
     report["forward_ms"] = {"cuda_fp32": _forward_ms(fp32, args.repeats),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+import functools
 import importlib.util
 import json
 import math
@@ -37,6 +38,7 @@ import torch
 from egoallo_ros.diffusion.fast import fast_sampler, FastSamplerConfig
 from egoallo_ros.diffusion.sampler import sample, SamplerConfig
 from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.backends import BackendOptions, Denoiser, open_denoiser
 from egoallo_ros.model.config import NAMED_CONFIGS
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator, WindowRun
@@ -205,27 +207,27 @@ def load_model(settings: BenchSettings) -> tuple[EgoDenoiser, str]:
             f"random weights ({settings.model_config})")
 
 
-def make_backends(model: EgoDenoiser, settings: BenchSettings) -> tuple[dict[str, Any],
+def make_backends(model: EgoDenoiser, settings: BenchSettings) -> tuple[dict[str, Denoiser],
                                                                         dict[str, Any]]:
-    """Callables with `EgoDenoiser.forward`'s signature per backend, and per-backend notes."""
-    backends: dict[str, Any] = {"eager": model}
+    """The `Denoiser` of each backend measured (the table's, plus torch.compile), and notes."""
+    backends: dict[str, Denoiser] = {"eager": open_denoiser("eager", model)}
     info: dict[str, Any] = {}
     if settings.onnx:
-        from egoallo_ros.model.onnx import cached_export, onnx_available, OnnxDenoiser
+        from egoallo_ros.model.onnx import onnx_available, OnnxDenoiser
 
         if not onnx_available():
             info["onnx"] = "skipped: onnxruntime is not installed"
         else:
             try:
                 t0 = time.perf_counter()
-                path = cached_export(model, export=settings.onnx_export)
-                if path is None:
-                    info["onnx"] = ("skipped: no cached export (run `egoallo bench` without "
-                                    "--quick once to export)")
-                else:
-                    info["onnx_export_or_load_s"] = time.perf_counter() - t0
-                    backends["onnx"] = OnnxDenoiser(path, model.config)
-                    info["onnx_file"] = str(path)
+                onnx = open_denoiser("onnx", model, BackendOptions(export=settings.onnx_export))
+                assert isinstance(onnx, OnnxDenoiser)
+                info["onnx_export_or_load_s"] = time.perf_counter() - t0
+                backends["onnx"] = onnx
+                info["onnx_file"] = str(onnx.onnx_path)
+            except FileNotFoundError:
+                info["onnx"] = ("skipped: no cached export (run `egoallo bench` without "
+                                "--quick once to export)")
             except Exception as exc:  # noqa: B902 - any exporter failure only drops a backend
                 info["onnx"] = f"failed: {type(exc).__name__}: {exc}"[:300]
     if settings.torch_compile:
@@ -233,7 +235,7 @@ def make_backends(model: EgoDenoiser, settings: BenchSettings) -> tuple[dict[str
             info["compile"] = "skipped: no C++ compiler for inductor"
         else:
             try:
-                compiled = torch.compile(model, dynamic=False)
+                compiled = open_denoiser("compile", model)
                 x, t, P, R = _window_inputs(model, 1)
                 t0 = time.perf_counter()
                 with torch.inference_mode():
@@ -257,7 +259,7 @@ def _window_inputs(model: Any, batch: int, frames: int = 128
     return x, t, P, P.clone()
 
 
-def bench_forward(backends: dict[str, Any], repeats: int) -> dict[str, dict[str, float]]:
+def bench_forward(backends: dict[str, Denoiser], repeats: int) -> dict[str, dict[str, float]]:
     """ms per 128-frame forward (B = 1) per backend; eager also on 1 thread when > 1."""
     fns: dict[str, Callable[[], Any]] = {}
     ref = backends["eager"]
@@ -280,11 +282,11 @@ def bench_forward(backends: dict[str, Any], repeats: int) -> dict[str, dict[str,
             finally:
                 torch.set_num_threads(threads)
         fns["eager_1thread"] = eager_1t
-        if "onnx" in backends:
-            from egoallo_ros.model.onnx import OnnxDenoiser
+        from egoallo_ros.model.onnx import OnnxDenoiser
 
-            fns["onnx_1thread"] = call(OnnxDenoiser(backends["onnx"].onnx_path, ref.config,
-                                                    threads=1))
+        onnx = backends.get("onnx")
+        if isinstance(onnx, OnnxDenoiser):
+            fns["onnx_1thread"] = call(OnnxDenoiser(onnx.onnx_path, ref.config, threads=1))
     times = time_interleaved(fns, repeats)
     return {k: _stats(v, 1e3) for k, v in times.items()}
 
@@ -295,7 +297,7 @@ def _trajectory(settings: BenchSettings) -> CpfTrajectory:
     return read_cpf_trajectory(settings.bag)
 
 
-def bench_sampler(backends: dict[str, Any], traj: CpfTrajectory, steps_list: tuple[int, ...],
+def bench_sampler(backends: dict[str, Denoiser], traj: CpfTrajectory, steps_list: tuple[int, ...],
                   fast: FastSamplerConfig, repeats: int) -> dict[str, dict[str, float]]:
     """Seconds per 128-frame window: cold `sample` at each step count, and a warm fast window.
 
@@ -308,17 +310,15 @@ def bench_sampler(backends: dict[str, Any], traj: CpfTrajectory, steps_list: tup
     fns: dict[str, Callable[[], Any]] = {}
     for name, m in backends.items():
         for steps in steps_list:
-            cfg = SamplerConfig(steps=steps)
-            fns[f"{name}/{steps}"] = (
-                lambda m=m, cfg=cfg: sample(m, Ts, traj.floor_z, 1, cfg))
-        fns[f"{name}/warm{fast.steps}"] = (
-            lambda m=m: fast_sampler(fast)(m, Ts, traj.floor_z, 1, SamplerConfig(),
-                                           x_0_prefix=prefix))
+            fns[f"{name}/{steps}"] = functools.partial(sample, m, Ts, traj.floor_z, 1,
+                                                       SamplerConfig(steps=steps))
+        fns[f"{name}/warm{fast.steps}"] = functools.partial(
+            fast_sampler(fast), m, Ts, traj.floor_z, 1, SamplerConfig(), x_0_prefix=prefix)
     times = time_interleaved(fns, max(1, repeats // 2), warmup=0)
     out: dict[str, dict[str, float]] = {}
     for key, v in times.items():
-        name, steps = key.split("/")
-        out.setdefault(name, {})[steps] = float(np.median(v))
+        name, label = key.split("/")
+        out.setdefault(name, {})[label] = float(np.median(v))
     return out
 
 
@@ -342,7 +342,7 @@ def bench_guidance(quick: bool) -> tuple[float | None, str]:
 
 
 # -- streaming ----------------------------------------------------------------------------------
-def make_estimator(variant: StreamVariant, backends: dict[str, Any], body_model: Any,
+def make_estimator(variant: StreamVariant, backends: dict[str, Denoiser], body_model: Any,
                    seed: int = 0) -> StreamingEstimator:
     """A streaming estimator for `variant` (falls back to eager when its backend is absent).
 
@@ -351,9 +351,9 @@ def make_estimator(variant: StreamVariant, backends: dict[str, Any], body_model:
     model = backends.get(variant.backend, backends["eager"])
     if variant.threads:
         torch.set_num_threads(variant.threads)
-        if variant.backend == "onnx" and "onnx" in backends:
-            from egoallo_ros.model.onnx import OnnxDenoiser
+        from egoallo_ros.model.onnx import OnnxDenoiser
 
+        if isinstance(model, OnnxDenoiser):
             model = OnnxDenoiser(model.onnx_path, model.config, threads=variant.threads)
     return StreamingEstimator(model, body_model, replace(variant.stream, seed=seed))
 
@@ -436,7 +436,7 @@ def _ping_pong(traj: CpfTrajectory, length: int) -> CpfTrajectory:
     return CpfTrajectory(stamps, traj.T_world_cpf[idx], traj.floor_z)
 
 
-def bench_offline(backends: dict[str, Any], body_model: Any, traj: CpfTrajectory,
+def bench_offline(backends: dict[str, Denoiser], body_model: Any, traj: CpfTrajectory,
                   lengths: tuple[int, ...], steps: int) -> list[dict[str, Any]]:
     """Offline `estimate` seconds and frames/s per sequence length and backend."""
     from egoallo_ros.pipeline.estimate import estimate
@@ -464,7 +464,7 @@ def _stream_frames(estimator: StreamingEstimator, traj: CpfTrajectory) -> dict[i
     return {f.timestamp_ns: f.joints_world for f in frames}
 
 
-def bench_accuracy(model: EgoDenoiser, backends: dict[str, Any], body_model: Any,
+def bench_accuracy(model: EgoDenoiser, backends: dict[str, Denoiser], body_model: Any,
                    clips: tuple[Path, ...], variants: tuple[StreamVariant, ...],
                    max_frames: int = 600) -> dict[str, Any]:
     """MPJPE (mm) of the full 30-step offline sampler and of each streaming variant vs truth.
@@ -532,11 +532,11 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
     best_threads = 1 if one and one["median"] < forward["eager"]["median"] else default_threads
     report["bench_threads"] = best_threads
     torch.set_num_threads(best_threads)
-    if "onnx" in backends and best_threads != default_threads:
-        from egoallo_ros.model.onnx import OnnxDenoiser
+    from egoallo_ros.model.onnx import OnnxDenoiser
 
-        backends["onnx"] = OnnxDenoiser(backends["onnx"].onnx_path, model.config,
-                                        threads=best_threads)
+    onnx = backends.get("onnx")
+    if isinstance(onnx, OnnxDenoiser) and best_threads != default_threads:
+        backends["onnx"] = OnnxDenoiser(onnx.onnx_path, model.config, threads=best_threads)
 
     fast_cfg = next((v.stream.fast for v in settings.variants if v.stream.warm_start),
                     FAST_VARIANT.stream.fast)

@@ -180,6 +180,7 @@ class BodyModel:
             weights=f32("weights"),
             faces=torch.from_numpy(arrays["f"].astype(np.int32).astype(np.int64)).to(device),
             parent_indices=parents,
+            # A tuple[int, ...]; that it holds 4 ids is checked on load (_check_shape).
             cpf_vertex_ids=cpf_ids,  # type: ignore[arg-type]
         )
 

@@ -15,13 +15,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 import functools
-from typing import Any
 
 import torch
-from torch import nn, Tensor
+from torch import Tensor
 
 from egoallo_ros.diffusion.sampler import GuidanceFn, sample, SamplerConfig
 from egoallo_ros.diffusion.schedule import NoiseSchedule, quadratic_ts
+from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.state import DenoiseState
 
 
@@ -59,7 +59,7 @@ def restart_ts(steps: int, t_start: int) -> list[int]:
 
 
 def sample_fast(
-    model: Any,
+    model: Denoiser,
     Ts_world_cpf: Tensor,
     floor_z: float,
     num_samples: int = 1,
@@ -75,8 +75,7 @@ def sample_fast(
     """`sampler.sample`, warm-started from `x_0_prefix` when there is one.
 
     Args:
-        model: an `EgoDenoiser` or anything with its call signature and `.config`
-            (`OnnxDenoiser`, `DeviceDenoiser`).
+        model: any `Denoiser` backend (eager, ONNX Runtime, device).
         Ts_world_cpf: (N+1, 7) world CPF poses, unshifted.
         x_0_prefix: (S, P, D) published states of the first P frames; pinned at every step
             and, with `fast.warm_start`, the start point of all N frames (new ones hold the
@@ -112,38 +111,3 @@ def sample_fast(
 def fast_sampler(fast: FastSamplerConfig) -> Callable[..., DenoiseState]:
     """`sample_fast` with `fast` bound: a drop-in for `sample` in a streaming driver."""
     return functools.partial(sample_fast, fast=fast)
-
-
-class DeviceDenoiser(nn.Module):
-    """Runs a denoiser on `device` (optionally under autocast) for a sampler working on CPU.
-
-    Why: the streaming estimator keeps its buffers on the CPU; moving one (S, 128, 496) window
-    per call costs ~0.25 MB, far less than a GPU forward saves. Outputs come back as float32 on
-    the inputs' device, so the sampler's arithmetic is unchanged.
-    """
-
-    def __init__(self, model: nn.Module, device: str | torch.device,
-                 autocast_dtype: torch.dtype | None = None) -> None:
-        """Move `model` to `device`; `autocast_dtype` (e.g. torch.bfloat16) for its forward."""
-        super().__init__()
-        self.device = torch.device(device)
-        self.inner = model.to(self.device).eval()
-        self.autocast_dtype = autocast_dtype
-
-    @property
-    def config(self) -> Any:
-        """The wrapped model's `DenoiserConfig`."""
-        return self.inner.config
-
-    def forward(self, x_t_packed: Tensor, t: Tensor, T_world_cpf: Tensor,
-                T_cpf_tm1_cpf_t: Tensor, *args: Any, **kwargs: Any) -> Tensor:
-        """x̂₀ (B, T, D) float32 on x_t's device; arguments as `EgoDenoiser.forward`."""
-        home = x_t_packed.device
-        dev = self.device
-        moved = [a.to(dev) if isinstance(a, Tensor) else a for a in args]
-        kw = {k: v.to(dev) if isinstance(v, Tensor) else v for k, v in kwargs.items()}
-        with torch.autocast(dev.type, dtype=self.autocast_dtype or torch.float32,
-                            enabled=self.autocast_dtype is not None):
-            out = self.inner(x_t_packed.to(dev), t.to(dev), T_world_cpf.to(dev),
-                             T_cpf_tm1_cpf_t.to(dev), *moved, **kw)
-        return out.float().to(home)

@@ -15,8 +15,8 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.diffusion.schedule import NoiseSchedule, quadratic_ts
+from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.conditioning import relative_cpf_motion
-from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
 
 #: Guidance hook: (x̂₀ state (S, N, …), phase) → guided state. Betas and contacts pass through.
@@ -59,7 +59,7 @@ def blend_weights(num_frames: int, overlap: int) -> Tensor:
 
 
 @torch.inference_mode()
-def denoise_windows(model: EgoDenoiser, x_t: Tensor, t: int, T_world_cpf_shifted: Tensor,
+def denoise_windows(model: Denoiser, x_t: Tensor, t: int, T_world_cpf_shifted: Tensor,
                     T_cpf_tm1_cpf_t: Tensor, config: SamplerConfig) -> Tensor:
     """x̂₀ (S, N, D) blended over windows; full-length windows share one batched forward.
 
@@ -93,7 +93,7 @@ def denoise_windows(model: EgoDenoiser, x_t: Tensor, t: int, T_world_cpf_shifted
 
 @torch.inference_mode()
 def sample(
-    model: EgoDenoiser,
+    model: Denoiser,
     Ts_world_cpf: Tensor,
     floor_z: float,
     num_samples: int = 1,

@@ -136,7 +136,7 @@ def rot_y(angle: np.ndarray) -> np.ndarray:
     return out
 
 
-def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray | float) -> np.ndarray:
     """Shortest-path slerp between wxyz quaternions (..., 4) at fractions ``s`` (...)."""
     dot = np.sum(q0 * q1, axis=-1)
     q1 = np.where(dot[..., None] < 0, -q1, q1)

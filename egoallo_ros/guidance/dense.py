@@ -86,5 +86,6 @@ def solve_lm_dense(problem: GuidanceProblem,
                    jacobian: Literal["autograd", "structured"] = "autograd",
                    max_iters: int | None = None) -> LMResult:
     """The same LM with a dense linear system (reference / baseline)."""
+    # DenseProblem has GuidanceProblem's interface (duck-typed, no common base class).
     return solve_lm(DenseProblem(problem, jacobian), max_iters=max_iters,  # type: ignore[arg-type]
                     linear_solver=lambda system, lam: system.solve(lam))

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # the guidance imports torch; at run time this module stays numpy-only
+    from egoallo_ros.guidance.observations import HandObservations
 
 SIDES = ("left", "right")
 
@@ -85,6 +88,7 @@ def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
     n = len(target_ns)
     out: list[list[TimedHand | None]] = [[None, None] for _ in range(n)]
     if n == 0 or not detections:
+        # Each p has two entries (left, right); tuple() cannot tell mypy so.
         return [tuple(p) for p in out]  # type: ignore[misc]
     stamps = np.unique(np.asarray(
         frame_stamps_ns if frame_stamps_ns is not None else [d.stamp_ns for d in detections],
@@ -116,11 +120,12 @@ def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
                     continue
                 out[i][s] = d
                 break
+    # Each p has two entries (left, right); tuple() cannot tell mypy so.
     return [tuple(p) for p in out]  # type: ignore[misc]
 
 
 def to_guidance(frames: Sequence[tuple[TimedHand | None, TimedHand | None]],
-                T_camera_cpf: np.ndarray) -> object:
+                T_camera_cpf: np.ndarray) -> HandObservations:
     """The guidance's ``HandObservations`` from per-frame (left, right) detections."""
     from egoallo_ros.guidance.observations import HandDetection, HandObservations
 

@@ -34,7 +34,7 @@ class _ConfigLoader(yaml.SafeLoader):
 
 
 def _construct_config(loader: yaml.SafeLoader, node: yaml.Node) -> dict:
-    return loader.construct_mapping(node, deep=True)  # type: ignore[arg-type]
+    return loader.construct_mapping(node, deep=True)
 
 
 _ConfigLoader.add_constructor(OFFICIAL_CONFIG_TAG, _construct_config)

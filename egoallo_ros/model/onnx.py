@@ -15,7 +15,6 @@ import hashlib
 import os
 from pathlib import Path
 import tempfile
-from typing import Any
 
 import numpy as np
 import torch
@@ -137,14 +136,6 @@ class OnnxDenoiser:
                                       "1" if allow_spinning else "0")
         self.session = ort.InferenceSession(str(self.onnx_path), opts,
                                             providers=["CPUExecutionProvider"])
-
-    @classmethod
-    def from_denoiser(cls, model: EgoDenoiser, cache_dir: str | Path | None = None,
-                      **kwargs: Any) -> "OnnxDenoiser":
-        """Export (or reuse the cached export of) `model` and open a session on it."""
-        path = cached_export(model, cache_dir)
-        assert path is not None
-        return cls(path, model.config, **kwargs)
 
     def __call__(
         self,

@@ -21,15 +21,15 @@ NUM_HAND_JOINTS = 30
 
 @dataclass(frozen=True)
 class DenoiseState:
-    """What the motion prior generates for each frame.
+    """What the motion prior generates for each frame; leading dims are (samples, …)."""
 
-    Shapes: `betas (..., T, 16)`, `body_rotmats (..., T, 21, 3, 3)`, `contacts (..., T, 21)`,
-    `hand_rotmats (..., T, 30, 3, 3)` (15 left then 15 right) or None for a hands-free model.
-    """
-
+    #: (..., T, 16) body shape coefficients.
     betas: Tensor
+    #: (..., T, 21, 3, 3) local rotations of the 21 body joints.
     body_rotmats: Tensor
+    #: (..., T, 21) raw predicted foot/joint contact values.
     contacts: Tensor
+    #: (..., T, 30, 3, 3) local hand rotations, 15 left then 15 right; None without hands.
     hand_rotmats: Tensor | None
 
     def pack(self) -> Tensor:

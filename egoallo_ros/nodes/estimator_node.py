@@ -105,12 +105,13 @@ def default_estimator_factory(settings: Any) -> Any:
         from egoallo_ros.model.checkpoint import load_denoiser
 
         denoiser = load_denoiser(settings.checkpoint)
-    if settings.backend == "onnx":
-        from egoallo_ros.model.onnx import OnnxDenoiser
+    if settings.backend != "eager":
+        from egoallo_ros.model.backends import BackendOptions, open_denoiser
         from egoallo_ros.pipeline.estimate import load_default_denoiser
 
         eager = denoiser if denoiser is not None else load_default_denoiser()
-        denoiser = OnnxDenoiser.from_denoiser(eager, threads=max(settings.threads, 1))
+        denoiser = open_denoiser(settings.backend, eager,
+                                 BackendOptions(threads=max(settings.threads, 1)))
     body_model = None
     if settings.body_model:
         from egoallo_ros.body.model import BodyModel

@@ -17,6 +17,7 @@ from egoallo_ros.body.model import BodyModel, PosedBody, T_world_root_from_cpf
 from egoallo_ros.diffusion.sampler import GuidanceFn, sample, SamplerConfig
 from egoallo_ros.geometry import matrix_to_quat, project_to_so3
 from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.checkpoint import load_denoiser
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
@@ -102,7 +103,7 @@ def pose_bodies(body_model: BodyModel, state: DenoiseState,
 
 def estimate(
     trajectory: CpfTrajectory,
-    denoiser: EgoDenoiser | None = None,
+    denoiser: Denoiser | None = None,
     body_model: BodyModel | None = None,
     num_samples: int = 1,
     sampler: SamplerConfig = SamplerConfig(),

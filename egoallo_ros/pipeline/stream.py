@@ -34,7 +34,7 @@ from egoallo_ros.guidance.optimizer import make_guidance
 from egoallo_ros.guidance.params import MODE_ALIASES
 from egoallo_ros.hands.observations import correspond, TimedHand, to_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
-from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 
 
@@ -88,21 +88,24 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class FrameEstimate:
-    """One output frame (numpy float64), stamped with the input pose's stamp.
-
-    `local_quats (51, 4)` wxyz: 21 body, 15 left hand, 15 right hand; `Ts_world_joint (51, 7)`;
-    `joints_world (52, 3)` pelvis first; `T_world_root`, `T_world_cpf (7,)`; `betas (16,)`;
-    `contacts (21,)` raw predicted values.
-    """
+    """One output frame (numpy float64), stamped with the input pose's stamp."""
 
     timestamp_ns: int
+    #: (7,) wxyz_xyz CPF pose of this frame.
     T_world_cpf: np.ndarray
+    #: (7,) wxyz_xyz body root (pelvis) pose.
     T_world_root: np.ndarray
+    #: (51, 4) wxyz local joint rotations: 21 body, 15 left hand, 15 right hand.
     local_quats: np.ndarray
+    #: (51, 7) wxyz_xyz world poses of joints 1..51.
     Ts_world_joint: np.ndarray
+    #: (52, 3) world joint positions, pelvis first.
     joints_world: np.ndarray
+    #: (16,) body shape coefficients.
     betas: np.ndarray
+    #: (21,) raw predicted contact values.
     contacts: np.ndarray
+    #: Index of the window that produced this frame.
     window_index: int
 
 
@@ -124,12 +127,11 @@ class WindowRun:
 class StreamingEstimator:
     """A sliding buffer of CPF poses and the windowed sampler over it."""
 
-    def __init__(self, denoiser: EgoDenoiser | None = None, body_model: BodyModel | None = None,
+    def __init__(self, denoiser: Denoiser | None = None, body_model: BodyModel | None = None,
                  config: StreamConfig = StreamConfig()) -> None:
         """Load the shipped defaults for whatever is not given.
 
-        `denoiser` may be anything with `EgoDenoiser`'s call signature and `config` (e.g. the
-        ONNX Runtime wrapper `egoallo_ros.model.onnx.OnnxDenoiser`).
+        `denoiser` is any backend of `egoallo_ros.model.backends` (eager, ONNX Runtime, device).
         """
         self.config = config
         self._denoiser = denoiser if denoiser is not None else load_default_denoiser()
@@ -206,7 +208,7 @@ class StreamingEstimator:
         self._hand_frames = sum(a is not None or b is not None for a, b in frames)
         if not self._hand_frames:
             return None
-        return to_guidance(frames, self._T_camera_cpf)  # type: ignore[return-value]
+        return to_guidance(frames, self._T_camera_cpf)
 
     def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[FrameEstimate]:
         """Append one 30 Hz CPF pose (7,) wxyz_xyz; the frames of the window it completes.
