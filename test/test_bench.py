@@ -108,9 +108,14 @@ def test_simulated_stream_accounts_latency(tiny: EgoDenoiser) -> None:
 def test_onnx_matches_eager(tiny: EgoDenoiser, tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
+    from egoallo_ros.model.backends import BackendOptions, open_denoiser
     from egoallo_ros.model.onnx import OnnxDenoiser
 
-    onnx_model = OnnxDenoiser.from_denoiser(tiny, cache_dir=tmp_path, threads=1)
+    onnx_model = open_denoiser("onnx", tiny, BackendOptions(threads=1, cache_dir=str(tmp_path)))
+    assert isinstance(onnx_model, OnnxDenoiser) and onnx_model.onnx_path.parent == tmp_path
+    with pytest.raises(FileNotFoundError):  # a model without a cached export, export off
+        open_denoiser("onnx", EgoDenoiser(TINY), BackendOptions(cache_dir=str(tmp_path),
+                                                                export=False))
     gen = torch.Generator().manual_seed(0)
     for B, T in ((1, 128), (3, 37)):
         x = torch.randn(B, T, TINY.d_state, generator=gen)

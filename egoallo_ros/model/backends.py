@@ -38,8 +38,10 @@ class BackendOptions:
 
     #: Intra-op threads (ONNX Runtime); 0 = torch's thread count.
     threads: int = 0
-    #: ONNX: export when no cached export exists (else `FileNotFoundError`).
+    #: ONNX: export when no cached export exists (else `FileNotFoundError`), and where the
+    #: exports are cached (None = `model.onnx.default_cache_dir()`).
     export: bool = True
+    cache_dir: str | None = None
     #: Device backend: where the network runs, and the autocast dtype of its forward.
     device: str = "cuda"
     autocast_dtype: torch.dtype | None = None
@@ -91,7 +93,7 @@ def _eager(model: EgoDenoiser, options: BackendOptions) -> Denoiser:
 def _onnx(model: EgoDenoiser, options: BackendOptions) -> Denoiser:
     from egoallo_ros.model.onnx import cached_export, OnnxDenoiser  # needs onnxruntime
 
-    path = cached_export(model, export=options.export)
+    path = cached_export(model, options.cache_dir, export=options.export)
     if path is None:
         raise FileNotFoundError("no cached ONNX export of this model (open once with export)")
     return OnnxDenoiser(path, model.config, threads=options.threads or None)
