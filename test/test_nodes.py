@@ -852,13 +852,7 @@ def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     """`egoallo_bringup` (all nodes, one process) exits 0 without a traceback on SIGINT/SIGTERM."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    cmd = [sys.executable, "-m", "egoallo_ros.nodes.bringup", "--ros-args",
-           "--params-file", str(REPO / "config" / "egoallo.yaml"),
-           "-p", "egoallo_estimator:checkpoint:=random:tiny",
-           "-p", f"egoallo_estimator:body_model:={body_npz}",
-           "-p", "egoallo_pose:cpf_source:=identity"]
+    cmd, env = _bringup_command(body_npz)
     proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -881,8 +875,8 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     assert "Traceback" not in out, out
 
 
-def _bringup_startup(body_npz: Path, *params: str) -> tuple[int, str]:
-    """Run `egoallo_bringup` with the given `-p` overrides until it exits; (code, output)."""
+def _bringup_command(body_npz: Path, *params: str) -> tuple[list[str], dict[str, str]]:
+    """The `egoallo_bringup` command line (tiny random model, identity CPF) and its env."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     cmd = [sys.executable, "-m", "egoallo_ros.nodes.bringup", "--ros-args",
@@ -891,6 +885,12 @@ def _bringup_startup(body_npz: Path, *params: str) -> tuple[int, str]:
            "-p", f"egoallo_estimator:body_model:={body_npz}",
            "-p", "egoallo_pose:cpf_source:=identity",
            *(a for p in params for a in ("-p", p))]
+    return cmd, env
+
+
+def _bringup_startup(body_npz: Path, *params: str) -> tuple[int, str]:
+    """Run `egoallo_bringup` with the given `-p` overrides until it exits; (code, output)."""
+    cmd, env = _bringup_command(body_npz, *params)
     proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
     return proc.returncode, proc.stderr
 

@@ -101,6 +101,31 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     return value
 
 
+def declare_plausibility(node: Node, subject: str, resync_default: int
+                         ) -> tuple[float, float, int]:
+    """Declare the pose plausibility limits the pose and estimator nodes share.
+
+    Returns (max |coordinate| in m, max speed in m/s, poses that confirm a break): one name,
+    range and meaning in either node. `subject` names what the position limit checks
+    ("poses", "CPF poses and floor heights").
+    """
+    max_abs_position_m: float = declare(
+        node, "max_abs_position_m", 1e4,
+        f"Drop {subject} with a coordinate beyond this (m): no head is 10 km from the origin, "
+        "and larger values lose precision in float32.", float_range=(1.0, 1e7))
+    max_speed_mps: float = declare(
+        node, "max_speed_mps", 20.0,
+        "Drop poses that would move the head faster than this (m/s) since the last one "
+        "(a teleport), unless resync_poses consistent poses confirm the new place.",
+        float_range=(0.1, 1e5))
+    resync_poses: int = declare(
+        node, "resync_poses", resync_default,
+        "Consistent poses that confirm a break in time or place (clock reset, loop, gap, "
+        "relocalisation) before the stream restarts on them; a lone outlier is dropped.",
+        int_range=(1, 1000))
+    return max_abs_position_m, max_speed_mps, resync_poses
+
+
 def reject(node: Node, name: str, value: Any, why: str) -> None:
     """Raise the project's parameter error for `name` (for cross-parameter checks)."""
     raise ParameterValueError(f"{node.get_name()}: parameter '{name}' = {value!r} {why}")

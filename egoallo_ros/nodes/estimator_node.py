@@ -58,6 +58,7 @@ from egoallo_ros.nodes.common import (
     check_name_token,
     CPF_STREAM_QOS,
     declare,
+    declare_plausibility,
     DEFAULT_QOS,
     diagnostic_array,
     diagnostic_status,
@@ -318,18 +319,8 @@ class EstimatorNode(Node):
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
-        self.max_abs_position_m: float = declare(
-            self, "max_abs_position_m", 1e4,
-            "Drop CPF poses and floor heights with a coordinate beyond this (m).",
-            float_range=(1.0, 1e7))
-        self.max_speed_mps: float = declare(
-            self, "max_speed_mps", 20.0,
-            "Drop CPF poses that would move the head faster than this (m/s), unless "
-            "resync_poses consistent poses confirm the new place.", float_range=(0.1, 1e5))
-        self.resync_poses: int = declare(
-            self, "resync_poses", 3,
-            "Consistent CPF poses that confirm a stream break before the estimator resets "
-            "onto them; a lone outlier is dropped.", int_range=(1, 1000))
+        self.max_abs_position_m, self.max_speed_mps, self.resync_poses = declare_plausibility(
+            self, "CPF poses and floor heights", resync_default=3)
         if self.hop > self.window:
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
         for name in ("cpf_pose_topic", "floor_topic", "hands_topic"):

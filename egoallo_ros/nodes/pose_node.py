@@ -38,6 +38,7 @@ from egoallo_ros.nodes.common import (
     check_frame_id,
     CPF_STREAM_QOS,
     declare,
+    declare_plausibility,
     DEFAULT_QOS,
     diagnostic_array,
     diagnostic_status,
@@ -169,20 +170,8 @@ class PoseNode(Node):
             self, "quat_tolerance", 0.01,
             "Drop poses whose quaternion norm differs from 1 by more than this.",
             float_range=(1e-9, 0.5))
-        self.max_abs_position_m: float = declare(
-            self, "max_abs_position_m", 1e4,
-            "Drop poses with a coordinate beyond this (m): no head is 10 km from the origin, and "
-            "larger values lose precision in float32.", float_range=(1.0, 1e7))
-        self.max_speed_mps: float = declare(
-            self, "max_speed_mps", 20.0,
-            "Drop poses that would move the head faster than this (m/s) since the last one "
-            "(a teleport), unless resync_poses consistent poses confirm the new place.",
-            float_range=(0.1, 1e5))
-        self.resync_poses: int = declare(
-            self, "resync_poses", 5,
-            "Consistent poses that confirm a break in time or place (clock reset, loop, gap, "
-            "relocalisation) before the stream restarts on them; a lone outlier is dropped.",
-            int_range=(1, 1000))
+        self.max_abs_position_m, self.max_speed_mps, self.resync_poses = declare_plausibility(
+            self, "poses", resync_default=5)
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
