@@ -28,6 +28,20 @@ def cpf_yaw_frames(T_world_cpf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R_yaw.numpy(), T[..., 4:].numpy()
 
 
+def window_joints(body_model: BodyModel, window: dict[str, np.ndarray],
+                  frames: slice | np.ndarray) -> np.ndarray:
+    """Ground-truth joints (n, 52, 3) of a training-set window's `frames`.
+
+    Posed from the window's stored root, rotations and betas, as evaluation scores them.
+    """
+    with torch.inference_mode():
+        posed = body_model.with_shape(torch.as_tensor(window["betas"])[None]).with_pose(
+            torch.as_tensor(window["T_world_root"][frames]),
+            torch.cat((torch.as_tensor(window["body_quats"][frames]),
+                       torch.as_tensor(window["hand_quats"][frames])), dim=-2))
+        return posed.joints_world().numpy()
+
+
 def mean_pose_in_cpf_yaw(data_path: str | Path, body_model: BodyModel, split: str = "train",
                          windows: int = 256, length: int = 64, seed: int = 0) -> np.ndarray:
     """Mean joint positions (52, 3) in the CPF-yaw frame over random windows of a split."""
@@ -37,19 +51,14 @@ def mean_pose_in_cpf_yaw(data_path: str | Path, body_model: BodyModel, split: st
     rng = np.random.default_rng(seed)
     total = np.zeros((52, 3))
     count = 0
-    with torch.inference_mode():
-        for _ in range(windows):
-            w = data.sample_window(rng, length)
-            m = w["mask"]
-            posed = body_model.with_shape(torch.as_tensor(w["betas"])[None]).with_pose(
-                torch.as_tensor(w["T_world_root"][m]),
-                torch.cat((torch.as_tensor(w["body_quats"][m]),
-                           torch.as_tensor(w["hand_quats"][m])), dim=-2))
-            joints = posed.joints_world().double().numpy()  # (n, 52, 3)
-            R, p = cpf_yaw_frames(w["T_world_cpf"][m])
-            local = np.einsum("tji,tkj->tki", R, joints - p[:, None])  # Rᵀ (x − p)
-            total += local.sum(0)
-            count += local.shape[0]
+    for _ in range(windows):
+        w = data.sample_window(rng, length)
+        m = w["mask"]
+        joints = window_joints(body_model, w, m).astype(np.float64)
+        R, p = cpf_yaw_frames(w["T_world_cpf"][m])
+        local = np.einsum("tji,tkj->tki", R, joints - p[:, None])  # Rᵀ (x − p)
+        total += local.sum(0)
+        count += local.shape[0]
     return total / max(count, 1)
 
 

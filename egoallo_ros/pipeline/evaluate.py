@@ -20,7 +20,7 @@ from egoallo_ros.diffusion.sampler import sample, SamplerConfig
 from egoallo_ros.guidance.optimizer import make_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.network import EgoDenoiser
-from egoallo_ros.pipeline.baseline import constant_body
+from egoallo_ros.pipeline.baseline import constant_body, window_joints
 from egoallo_ros.pipeline.estimate import pose_bodies
 from egoallo_ros.pipeline.metrics import body_metrics, foot_skate
 
@@ -120,11 +120,7 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
                        guidance_post=guidance_post)
         with torch.inference_mode():
             preds = pose_bodies(body_model, state, Ts_world_cpf[1:]).joints_world().numpy()
-            gt_posed = body_model.with_shape(torch.as_tensor(w["betas"])[None]).with_pose(
-                torch.as_tensor(w["T_world_root"][1:]),
-                torch.cat((torch.as_tensor(w["body_quats"][1:]),
-                           torch.as_tensor(w["hand_quats"][1:])), dim=-2))
-            gt = gt_posed.joints_world().numpy()
+        gt = window_joints(body_model, w, slice(1, None))
         row = body_metrics(preds[0], gt, floor_z=0.0)
         if config.samples > 1:
             mean = body_metrics(preds.mean(0), gt, floor_z=0.0)
