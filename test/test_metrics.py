@@ -71,3 +71,12 @@ def test_ground_contact_and_skate() -> None:
     sliding = still.copy()
     sliding[:, 7, 0] = np.arange(10) * 0.01  # one ankle slides 1 cm per frame on the floor
     assert foot_skate(sliding) == pytest.approx(9 * 0.01)
+    # At 6 cm an ankle (contact height 8 cm) still counts, with weight 2 − 2^0.75; a toe (4 cm)
+    # does not.
+    raised = sliding.copy()
+    raised[:, 7, 2] = 0.06
+    assert foot_skate(raised) == pytest.approx(9 * 0.01 * (2 - 2 ** 0.75))
+    toe = still.copy()
+    toe[:, 10, 0] = np.arange(10) * 0.01
+    toe[:, 10, 2] = 0.06
+    assert foot_skate(toe) == 0.0

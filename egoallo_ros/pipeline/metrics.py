@@ -81,17 +81,18 @@ def ground_contact(pred: np.ndarray, floor_z: float = 0.0) -> float:
     return float(np.any(z < np.asarray(FOOT_HEIGHTS)))
 
 
-def foot_skate(pred: np.ndarray, threshold: float = 0.04) -> float:
+def foot_skate(pred: np.ndarray) -> float:
     """Summed horizontal foot sliding near the ground, weighted by (2 − 2^(z/H)) (EgoEgo).
 
-    The sequence is first shifted down by its lowest point, as the reference does.
+    H is each foot joint's contact height (ankles 8 cm, toes 4 cm), as the reference's metric
+    uses; the sequence is first shifted down by its lowest point, as the reference does.
     """
     feet = pred[:, FOOT_JOINTS_52]
     feet = feet - np.array([0.0, 0.0, pred[..., 2].min()])
     z = feet[1:, :, 2]
     disp = np.abs(feet[1:, :, :2] - feet[:-1, :, :2]).sum(-1)
-    low = z < threshold
-    weight = np.where(low, 2.0 - 2.0 ** np.clip(z / threshold, 0, 1), 0.0)
+    H = np.asarray(FOOT_HEIGHTS)
+    weight = np.where(z < H, 2.0 - 2.0 ** np.clip(z / H, 0, 1), 0.0)
     return float((disp * weight).sum())
 
 
