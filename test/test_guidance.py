@@ -311,7 +311,16 @@ def test_params_defaults_follow_the_reference() -> None:
     assert not r_in.hamer_reproj and r_post.hamer_reproj and r_post.hamer_wrist_pose
     assert GuidanceParams.defaults("aria_wrist_only").aria_wrists
     assert not GuidanceParams.defaults("aria_wrist_only").hamer_local_pose
-    assert (post.prior_quat_weight, post.prior_pos_weight, post.skate_weight) == (1.0, 5.0, 30.0)
+    assert (post.prior_quat_weight, post.prior_pos_weight) == (1.0, 5.0)
+    ref = GuidanceParams.defaults(skating="reference")
+    assert (ref.skate_weight, ref.skate_vertical_scale) == (30.0, 1.0)
+    # This project's post skating term: horizontal sliding weighed more, vertical motion at the
+    # reference's absolute weight; the inner phase keeps the reference's.
+    assert post.skate_weight > 30.0
+    assert post.skate_weight * post.skate_vertical_scale == pytest.approx(30.0)
+    assert (inner.skate_weight, inner.skate_vertical_scale) == (30.0, 1.0)
+    with pytest.raises(ValueError, match="skating"):
+        GuidanceParams.defaults(skating="bogus")
     assert (post.body_quat_delta_smoothness_weight, post.body_quat_vel_smoothness_weight) \
         == (10.0, 5.0)
     assert (post.lambda_initial, post.lambda_factor, post.step_quality_min) == (0.1, 2.0, 1e-3)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from egoallo_ros.guidance.params import SKATING
 from egoallo_ros.model.config import NAMED_CONFIGS
 
 
@@ -80,6 +81,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="samples per window (>1 also scores the mean of the samples)")
     p.add_argument("--only", default="", metavar="TEXT",
                    help="only clips whose name contains TEXT (e.g. walk)")
+    p.add_argument("--skating", choices=tuple(SKATING), default="horizontal",
+                   help="the post guidance's skating term: this project's default or the "
+                        "reference's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.set_defaults(func=_evaluate_set)
@@ -205,7 +209,8 @@ def _evaluate_set(args: argparse.Namespace) -> int:
     results = {}
     for length in args.lengths:
         cfg = EvalConfig(length=length, max_windows=args.windows, steps=args.steps,
-                         seed=args.seed, samples=args.samples, only=args.only)
+                         seed=args.seed, samples=args.samples, only=args.only,
+                         skating=args.skating)
         results[str(length)] = evaluate_on_set(denoiser, body_model, args.data, args.split,
                                                cfg, guidance_post=args.guidance == "post",
                                                mean_pose=mean_pose)

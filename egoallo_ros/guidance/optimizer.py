@@ -53,11 +53,12 @@ def guide(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
 def make_guidance(body_model: BodyModel, trajectory: CpfTrajectory, mode: str = "no_hands",
                   hands: HandObservations | None = None,
                   params: GuidanceParams | dict[str, GuidanceParams] | None = None,
-                  aria: AriaWristObservations | None = None):
+                  aria: AriaWristObservations | None = None, skating: str = "horizontal"):
     """The sampler hook for a trajectory of N+1 CPF poses: frame i is aligned to pose i+1.
 
-    `params` overrides the mode's defaults: one GuidanceParams for both phases (its max_iters is
-    replaced per phase: 5 inner, 20 post) or a dict {"inner": ..., "post": ...}.
+    `params` overrides the mode's defaults (`GuidanceParams.defaults(mode, phase, skating)`):
+    one GuidanceParams for both phases (its max_iters is replaced per phase: 5 inner, 20 post)
+    or a dict {"inner": ..., "post": ...}.
     """
     mode = MODE_ALIASES.get(mode, mode)
     if mode not in MODES:
@@ -66,7 +67,7 @@ def make_guidance(body_model: BodyModel, trajectory: CpfTrajectory, mode: str = 
 
     def phase_params(phase: Literal["inner", "post"]) -> GuidanceParams:
         if params is None:
-            return GuidanceParams.defaults(mode, phase)
+            return GuidanceParams.defaults(mode, phase, skating)
         if isinstance(params, dict):
             return params[phase]
         return replace(params, max_iters=GuidanceParams.defaults(mode, phase).max_iters)

@@ -14,6 +14,14 @@ MODE_ALIASES: dict[str, str] = {
 }
 MODES: tuple[str, ...] = ("no_hands", "aria_wrist_only", "aria_hamer", "hamer_wrist",
                           "hamer_reproj2")
+#: The post phase's skating term, (skate_weight, skate_vertical_scale) by name: the reference's
+#: (30 on all axes), and this project's default, which weighs horizontal sliding more and keeps
+#: the reference's weight (30) on vertical motion. On the val walks it brings foot skate from
+#: 0.84× to about half the unguided value, MPJPE unchanged (docs/motion_prior.md).
+SKATING: dict[str, tuple[float, float]] = {
+    "reference": (30.0, 1.0),
+    "horizontal": (130.0, 30.0 / 130.0),
+}
 
 
 @dataclass(frozen=True)
@@ -27,6 +35,9 @@ class GuidanceParams:
     body_quat_smoothness_weight: float = 1.0
     body_quat_vel_smoothness_weight: float = 5.0
     skate_weight: float = 30.0
+    #: Weight of a foot's vertical motion relative to its horizontal sliding in the skating
+    #: term (the reference: 1, all three axes alike).
+    skate_vertical_scale: float = 1.0
     # Hand terms (hand variables exist only when hand_quat_priors is on and detections exist).
     hand_quat_priors: bool = True
     hand_quat_prior_weight: float = 0.1
@@ -57,14 +68,24 @@ class GuidanceParams:
     dtype: str = "float32"
 
     @staticmethod
-    def defaults(mode: str = "no_hands", phase: Phase = "post") -> GuidanceParams:
-        """The reference's settings for a mode and phase (inner: 5 iterations, post: 20)."""
+    def defaults(mode: str = "no_hands", phase: Phase = "post",
+                 skating: str = "horizontal") -> GuidanceParams:
+        """The reference's settings for a mode and phase (inner: 5 iterations, post: 20).
+
+        `skating` names the post phase's skating term (`SKATING`); the inner phase always
+        keeps the reference's.
+        """
         mode = MODE_ALIASES.get(mode, mode)
         if mode not in MODES:
             raise ValueError(f"unknown guidance mode {mode!r}; expected one of {MODES}")
         if phase not in ("inner", "post"):
             raise ValueError(f"unknown guidance phase {phase!r}")
-        p = GuidanceParams(max_iters=5 if phase == "inner" else 20)
+        if skating not in SKATING:
+            raise ValueError(f"unknown skating preset {skating!r}; expected one of "
+                             f"{tuple(SKATING)}")
+        weight, vertical = SKATING[skating if phase == "post" else "reference"]
+        p = GuidanceParams(max_iters=5 if phase == "inner" else 20, skate_weight=weight,
+                           skate_vertical_scale=vertical)
         if mode == "no_hands":
             return replace(p, hand_quat_priors=False, hamer_local_pose=False,
                            hamer_wrist_pose=False, hamer_reproj=False, aria_wrists=False)

@@ -281,6 +281,9 @@ class GuidanceProblem:
         feet = list(FOOT_JOINTS)
         c = contacts.to(device=device, dtype=dtype)[..., feet]
         self.contact_pair = 0.5 * (c[:, :-1] + c[:, 1:])  # (S, T-1, 4)
+        #: Which axes of a foot's frame-to-frame motion the skating term penalizes (3,).
+        self.skate_axes = torch.tensor([1.0, 1.0, params.skate_vertical_scale],
+                                       dtype=dtype, device=device)
         _, p0 = self.forward_kinematics(q0)
         self.p_torso_init = p0[:, :, list(TORSO_JOINTS)]
 
@@ -396,7 +399,8 @@ class GuidanceProblem:
         terms["vel_smooth"] = P.body_quat_vel_smoothness_weight * aux["vel"]
         # Foot skating, weighted by the mean raw contact of the two frames.
         pf = p[:, :, list(FOOT_JOINTS)]
-        terms["skate"] = P.skate_weight * self.contact_pair[..., None] * (pf[:, :-1] - pf[:, 1:])
+        terms["skate"] = (P.skate_weight * self.contact_pair[..., None] * self.skate_axes
+                          * (pf[:, :-1] - pf[:, 1:]))
 
         if self.use_hamer_pose:
             w = P.hand_quat_weight * self.mask_hamer.repeat_interleave(15, dim=1)  # (T, 30)
@@ -584,7 +588,7 @@ class GuidanceProblem:
         if T >= 2:
             feet = list(FOOT_JOINTS)
             vf, cf = self._dependencies(feet)
-            Jf = self._position_jacobian(ev, feet, vf)  # (S, T, 4, 3, k)
+            Jf = self._position_jacobian(ev, feet, vf) * self.skate_axes[:, None]  # (S,T,4,3,k)
             c = P.skate_weight * self.contact_pair  # (S, T-1, 4)
             Ja = (c[..., None, None] * Jf[:, :-1]).reshape(S, T - 1, -1, len(cf))
             Jb = -(c[..., None, None] * Jf[:, 1:]).reshape(S, T - 1, -1, len(cf))

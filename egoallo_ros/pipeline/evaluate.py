@@ -42,6 +42,8 @@ class EvalConfig:
     samples: int = 1
     #: Only sequences whose name contains this (e.g. "walk"); empty: all.
     only: str = ""
+    #: The post guidance's skating term (`guidance.params.SKATING`).
+    skating: str = "horizontal"
 
 
 def deterministic_slices(lengths: np.ndarray, length: int,
@@ -114,7 +116,8 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
         if guidance_post:
             stamps = np.arange(config.length + 1, dtype=np.int64) * 33_333_333
             trajectory = CpfTrajectory(stamps, w["T_world_cpf"].astype(np.float64), 0.0)
-            guidance = make_guidance(body_model, trajectory, mode="no_hands")
+            guidance = make_guidance(body_model, trajectory, mode="no_hands",
+                                     skating=config.skating)
         state = sample(denoiser, Ts_world_cpf, 0.0, config.samples,
                        SamplerConfig(steps=config.steps), generator, guidance=guidance,
                        guidance_post=guidance_post)
