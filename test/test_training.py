@@ -20,7 +20,8 @@ from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.motion.dataset import prepare, TrainingSet
 from egoallo_ros.pipeline.baseline import constant_body, load_mean_pose, mean_pose_in_cpf_yaw
-from egoallo_ros.pipeline.evaluate import deterministic_slices, EvalConfig, evaluate_on_set
+from egoallo_ros.pipeline.evaluate import (deterministic_slices, EvalConfig, evaluate_on_set,
+                                           score_windows)
 from egoallo_ros.pipeline.metrics import mpjpe_mm
 from egoallo_ros.train import EMA_DIR, lr_at, train, TrainConfig, WeightAverage
 
@@ -147,6 +148,11 @@ def test_evaluate_on_set_reports_the_baseline(data: Path, body_model: BodyModel)
         assert np.isfinite(result[key]), key
     assert result["ratio/mpjpe_mm"] == pytest.approx(
         result["mpjpe_mm"] / result["baseline/mpjpe_mm"])
+    # The same windows one by one (what a paired comparison of two models uses).
+    rows = score_windows(denoiser, body_model, data, "val", cfg, guidance_post=False,
+                         mean_pose=mean_pose)
+    assert len(rows) == 2
+    assert np.mean([r["mpjpe_mm"] for r in rows]) == pytest.approx(result["mpjpe_mm"])
     # The baseline recomputed here on the first window's frames.
     ts = TrainingSet(data, "val")
     w = ts.window(int(ts.indices[0]), 0, 0, 33)

@@ -198,7 +198,7 @@ def _evaluate_set(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
     from egoallo_ros.pipeline.baseline import mean_pose_in_cpf_yaw
     from egoallo_ros.pipeline.estimate import load_default_denoiser
-    from egoallo_ros.pipeline.evaluate import EvalConfig, evaluate_on_set
+    from egoallo_ros.pipeline.evaluate import EvalConfig, report, score_windows
 
     if args.samples < 1:
         raise ValueError(f"--samples must be at least 1, got {args.samples}")
@@ -211,9 +211,11 @@ def _evaluate_set(args: argparse.Namespace) -> int:
         cfg = EvalConfig(length=length, max_windows=args.windows, steps=args.steps,
                          seed=args.seed, samples=args.samples, only=args.only,
                          skating=args.skating)
-        results[str(length)] = evaluate_on_set(denoiser, body_model, args.data, args.split,
-                                               cfg, guidance_post=args.guidance == "post",
-                                               mean_pose=mean_pose)
+        per_window = score_windows(denoiser, body_model, args.data, args.split, cfg,
+                                   guidance_post=args.guidance == "post", mean_pose=mean_pose)
+        summary: dict[str, object] = dict(report(per_window, cfg))
+        summary["per_window_mpjpe_mm"] = [m["mpjpe_mm"] for m in per_window]
+        results[str(length)] = summary
     text = json.dumps(results, indent=2)
     print(text)
     if args.out:

@@ -95,6 +95,25 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
     `mean_pose` (52, 3), the train split's mean pose in the CPF-yaw frame, adds the
     constant-body baseline (`baseline/…`) and the ratios model / baseline (`ratio/…`).
     """
+    return report(score_windows(denoiser, body_model, data_path, split, config, guidance_post,
+                                mean_pose), config)
+
+
+def report(per_window: list[dict[str, float]], config: EvalConfig) -> dict[str, float]:
+    """`summarize` plus how the windows were scored (windows, samples, length)."""
+    summary = summarize(per_window)
+    summary.update(windows=len(per_window), samples=config.samples, length=config.length)
+    return summary
+
+
+def score_windows(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str | Path,
+                  split: str = "val", config: EvalConfig = EvalConfig(),
+                  guidance_post: bool = True,
+                  mean_pose: np.ndarray | None = None) -> list[dict[str, float]]:
+    """The metrics of each deterministic held-out slice (see `evaluate_on_set`), in order.
+
+    Two models scored on the same slices can be compared window by window (paired).
+    """
     from egoallo_ros.motion.dataset import TrainingSet
 
     data = TrainingSet(data_path, split=split)
@@ -133,8 +152,4 @@ def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str
             row.update({"baseline/" + k: v for k, v in base.items()})
         row["gt_foot_skate"] = foot_skate(gt)
         per_window.append(row)
-    summary = summarize(per_window)
-    summary["windows"] = len(per_window)
-    summary["samples"] = config.samples
-    summary["length"] = config.length
-    return summary
+    return per_window
