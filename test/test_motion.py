@@ -15,7 +15,8 @@ from egoallo_ros.geometry.numpy_se3 import quat_to_matrix
 from egoallo_ros.motion.amass import amass_arrays
 from egoallo_ros.motion.bvh import parse_bvh, read_bvh
 from egoallo_ros.motion.dataset import ClipProcessor, prepare, split_clips, TrainingSet
-from egoallo_ros.motion.retarget import BANDAI_RIG, calibrate_rest_axes, Retargeter
+from egoallo_ros.motion.retarget import calibrate_rest_axes, Retargeter
+from egoallo_ros.motion.rig import load_rig
 from egoallo_ros.motion.sequence import joint_speeds, mirror, training_arrays
 from egoallo_ros.motion.shape import sample_betas, scale_trajectory
 from egoallo_ros.motion.skeleton import (
@@ -30,6 +31,7 @@ WALK = BANDAI / "dataset-1" / "dataset-1_walk_normal_001.bvh.gz"
 CLIPS = [WALK, BANDAI / "dataset-2" / "dataset-2_run_active_027.bvh.gz",
          BANDAI / "dataset-1" / "dataset-1_bow_active_001.bvh.gz",
          BANDAI / "dataset-2" / "dataset-2_wave-left-hand_normal_001.bvh.gz"]
+BANDAI_RIG = load_rig("bandai").resolve()
 needs_data = pytest.mark.skipif(not WALK.exists(), reason="shared Bandai data not present")
 
 # -- a synthetic SMPL-H-layout body model (used when the shipped asset is absent) -------------
@@ -173,8 +175,8 @@ def test_bvh_real_clip_gz_and_plain(tmp_path: Path) -> None:
 def test_retarget_error_bound(proc: ClipProcessor) -> None:
     for path in CLIPS:
         clip = read_bvh(path)
-        target, resid = proc.fitted(clip)
-        rt = Retargeter(target)
+        target, resid = proc.fitted(clip, BANDAI_RIG)
+        rt = Retargeter(target, BANDAI_RIG)
         ret = rt.retarget(clip)
         e_norm, e_raw = rt.normalized_error(clip, ret)
         assert e_norm < 0.03, (path.name, e_norm)  # directions and spine distribution
@@ -184,9 +186,9 @@ def test_retarget_error_bound(proc: ClipProcessor) -> None:
 
 @needs_data
 def test_rest_axes_table_matches_the_data(proc: ClipProcessor) -> None:
-    target, _ = proc.fitted(read_bvh(WALK))
+    target, _ = proc.fitted(read_bvh(WALK), BANDAI_RIG)
     files = sorted(BANDAI.glob("dataset-*/*.bvh.gz"))[::300]
-    voted = calibrate_rest_axes(Retargeter(target), [read_bvh(f) for f in files])
+    voted = calibrate_rest_axes(Retargeter(target, BANDAI_RIG), [read_bvh(f) for f in files])
     arms = ("Shoulder", "UpperArm", "LowerArm", "Hand")
     torso_legs = [n for n in voted if not n.startswith(arms)]
     assert {n: voted[n] for n in torso_legs} == {n: BANDAI_RIG.rest_axes[n] for n in torso_legs}
@@ -344,7 +346,8 @@ def test_amass_synthetic(tmp_path: Path, model: BodyModel) -> None:
 
 @needs_data
 def test_cpf_from_bvh_and_cli(tmp_path: Path, model: BodyModel) -> None:
-    out = cpf_from_bvh(str(WALK), model)
+    out, info = cpf_from_bvh(str(WALK), model)
+    assert info["rig"] == "bandai" and 0 < info["retarget_error_m"] < 0.03
     T = read_bvh(WALK).num_frames
     assert out["Ts_world_cpf"].shape == (T, 7) and out["joints_world"].shape == (T, 52, 3)
     assert out["betas"].shape == (16,) and out["timestamps_ns"][0] == 0

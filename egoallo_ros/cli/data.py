@@ -10,6 +10,10 @@ from typing import Any
 import numpy as np
 
 
+RIG_HELP = ("rig map(s): built-in names (bandai, cmu, mixamo, smpl) or YAML files; with "
+            "several, each clip uses the one its joint names match (default: all built-ins)")
+
+
 def _model(path: str | None) -> Any:
     from egoallo_ros.body.model import BodyModel
 
@@ -33,6 +37,7 @@ def _files(dirs: list[str], suffixes: tuple[str, ...] = (".bvh", ".bvh.gz")) -> 
 
 def _prepare(args: argparse.Namespace) -> int:
     from egoallo_ros.motion.dataset import prepare
+    from egoallo_ros.motion.rig import rigs_from_args
 
     files = _files(args.bvh) if args.bvh else []
     if args.amass:
@@ -45,50 +50,56 @@ def _prepare(args: argparse.Namespace) -> int:
         files = [files[i] for i in sorted(set(idx))]
     st = prepare(files, args.out, _model(args.model), seed=args.seed,
                  n_shapes=args.augment_shapes, val_fraction=args.val_fraction,
-                 progress=not args.no_progress,
+                 rigs=rigs_from_args(args.rig), progress=not args.no_progress,
                  attrs={"sources": json.dumps((args.bvh or []) + (args.amass or []))})
     print(json.dumps(st, indent=2))
     return 1 if st["failed_clips"] and len(st["failed_clips"]) == len(files) else 0
 
 
-def cpf_from_bvh(path: str, model: Any) -> dict[str, np.ndarray]:
+def cpf_from_bvh(path: str, model: Any, rigs: list[str] | None = None
+                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """
     The head trajectory and ground truth of a BVH file, as the training data defines them.
 
     Poses are in the retargeted source world (Z-up, metres); `floor_z` is the floor height
     there (subtract it to get the training convention, floor at z = 0). Every frame is kept
-    (resampled to 30 fps only if the file is not 30 fps); frame 0 is at t = 0.
+    (resampled to 30 fps only if the file is not 30 fps); frame 0 is at t = 0. `rigs`: rig
+    names or files to choose from (None: detect among the built-ins). Also returns what was
+    used: the rig's name, the file's frame rate and the mean retargeting error (m).
     """
     from egoallo_ros.motion.bvh import read_bvh
     from egoallo_ros.motion.dataset import ClipProcessor
-    from egoallo_ros.motion.retarget import Retargeter
+    from egoallo_ros.motion.rig import rigs_from_args
     from egoallo_ros.motion.sequence import PosedSequence, TARGET_FPS, training_arrays
 
     clip = read_bvh(path)
-    proc = ClipProcessor(model)
-    target, _ = proc.fitted(clip)
-    r = Retargeter(target, proc.rig, proc.scale, proc.up).retarget(clip)
+    r, target, rt = ClipProcessor(model, rigs_from_args(rigs)).retargeted(clip)
     seq = PosedSequence(r.R_world_root, r.p_world_root, r.local_rots, r.fps)
     floor = float(training_arrays(seq, target)["floor_z"])
     arr = training_arrays(seq, target, floor_z=0.0, drop_first=False)
     n = arr["T_world_cpf"].shape[0]
     resampled = abs(clip.fps - TARGET_FPS) > 1e-3
     frame_ns = 1e9 / TARGET_FPS if resampled else clip.frame_time * 1e9
-    return {
+    out = {
         "Ts_world_cpf": arr["T_world_cpf"].astype(np.float32),
         "floor_z": np.float32(floor),
         "timestamps_ns": np.round(np.arange(n) * frame_ns).astype(np.int64),
         "joints_world": arr["joints_world"].astype(np.float32),
         "betas": target.betas.astype(np.float32),
     }
+    info = {"rig": rt.rig.name, "fps": clip.fps,
+            "retarget_error_m": rt.normalized_error(clip, r)[0]}
+    return out, info
 
 
 def _cpf(args: argparse.Namespace) -> int:
-    out = cpf_from_bvh(args.file, _model(args.model))
+    out, info = cpf_from_bvh(args.file, _model(args.model), args.rig)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     np.savez(args.out, **out)
     T = out["Ts_world_cpf"].shape[0]
-    print(f"{args.out}: {T} frames, floor_z {float(out['floor_z']):.3f} m")
+    print(f"{args.out}: {T} frames, floor_z {float(out['floor_z']):.3f} m, rig {info['rig']} "
+          f"({info['fps']:.0f} fps), mean retargeting error {100 * info['retarget_error_m']:.1f}"
+          " cm")
     return 0
 
 
@@ -125,6 +136,7 @@ def register(subparsers: Any) -> None:
                    help="use N clips spread evenly over the sorted list (0: all)")
     p.add_argument("--val-fraction", type=float, default=0.05)
     p.add_argument("--model", default=None, help="body model npz (default: shipped)")
+    p.add_argument("--rig", nargs="+", metavar="NAME|FILE", help=RIG_HELP)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_prepare)
 
@@ -133,6 +145,7 @@ def register(subparsers: Any) -> None:
     c.add_argument("file")
     c.add_argument("--out", required=True, help="output .npz")
     c.add_argument("--model", default=None)
+    c.add_argument("--rig", nargs="+", metavar="NAME|FILE", help=RIG_HELP)
     c.set_defaults(func=_cpf)
 
     r = subparsers.add_parser(

@@ -328,3 +328,83 @@ def read_bvh(path: str | Path) -> BvhClip:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     return parse_bvh(_read_text(path), str(path))
+
+
+def matrix_to_euler(R: np.ndarray, order: str) -> np.ndarray:
+    """
+    Angles (..., 3) in radians with R = R_a(α) R_b(β) R_c(γ) for `order` "abc" (e.g. "zxy").
+
+    The inverse of the reader's composition; three distinct axes (Tait-Bryan). At the gimbal
+    singularity (β = ±90°) γ is set to zero and α takes the whole rotation.
+    """
+    i, j, k = ("xyz".index(c) for c in order.lower())
+    if len({i, j, k}) != 3:
+        raise ValueError(f"rotation order {order!r} needs three distinct axes")
+    sign = 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
+    sb = np.clip(sign * R[..., i, k], -1.0, 1.0)
+    beta = np.arcsin(sb)
+    alpha = np.arctan2(-sign * R[..., j, k], R[..., k, k])
+    gamma = np.arctan2(-sign * R[..., i, j], R[..., i, i])
+    lock = np.abs(sb) > 1.0 - 1e-9
+    if np.any(lock):
+        alpha = np.where(lock, np.arctan2(sign * R[..., k, j], R[..., j, j]), alpha)
+        gamma = np.where(lock, 0.0, gamma)
+    return np.stack([alpha, beta, gamma], axis=-1)
+
+
+def format_bvh(skeleton: BvhSkeleton, local_rots: np.ndarray, root_pos: np.ndarray,
+               frame_time: float) -> str:
+    """
+    BVH text of a motion: local rotations (T, J, 3, 3) and root translations (T, 3).
+
+    Channels follow `skeleton.channels` (rotations in their listed order; a non-root joint's
+    position channels carry its OFFSET); angles in degrees, file units as given.
+    """
+    sk = skeleton
+    T = local_rots.shape[0]
+    lines = ["HIERARCHY"]
+
+    def joint(j: int, depth: int) -> None:
+        pad = "  " * depth
+        kind = "ROOT" if sk.parents[j] < 0 else "JOINT"
+        lines.append(f"{pad}{kind} {sk.names[j]}")
+        lines.append(f"{pad}{{")
+        lines.append(f"{pad}  OFFSET " + " ".join(f"{v:.6f}" for v in sk.offsets[j]))
+        chans = [c[0].upper() + c[1:] for c in sk.channels[j]]
+        lines.append(f"{pad}  CHANNELS {len(chans)} " + " ".join(chans))
+        for c in sk.children(j):
+            joint(c, depth + 1)
+        if j in sk.end_offsets:
+            lines.append(f"{pad}  End Site")
+            lines.append(f"{pad}  {{")
+            lines.append(f"{pad}    OFFSET " + " ".join(f"{v:.6f}" for v in sk.end_offsets[j]))
+            lines.append(f"{pad}  }}")
+        lines.append(f"{pad}}}")
+
+    joint(int(np.nonzero(sk.parents < 0)[0][0]), 0)
+    cols = []
+    for j, chans in enumerate(sk.channels):
+        rot = "".join(c[0] for c in chans if c in _ROT)
+        angles = np.degrees(matrix_to_euler(local_rots[:, j], rot)) if rot else None
+        r = 0
+        for c in chans:
+            if c in _POS:
+                pos = root_pos if sk.parents[j] < 0 else np.broadcast_to(sk.offsets[j], (T, 3))
+                cols.append(pos[:, _POS[c]])
+            else:
+                assert angles is not None
+                cols.append(angles[:, r])
+                r += 1
+    motion = np.stack(cols, axis=1) if cols else np.zeros((T, 0))
+    lines += ["MOTION", f"Frames: {T}", f"Frame Time: {frame_time:.8f}"]
+    lines += [" ".join(f"{v:.6f}" for v in row) for row in motion]
+    return "\n".join(lines) + "\n"
+
+
+def write_bvh(path: str | Path, skeleton: BvhSkeleton, local_rots: np.ndarray,
+              root_pos: np.ndarray, frame_time: float) -> Path:
+    """Write `format_bvh`'s text to `path` (parent folders created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(format_bvh(skeleton, local_rots, root_pos, frame_time), encoding="ascii")
+    return path

@@ -33,7 +33,8 @@ import numpy as np
 
 from egoallo_ros.motion.amass import amass_sequence, read_amass
 from egoallo_ros.motion.bvh import BvhClip, read_bvh
-from egoallo_ros.motion.retarget import BANDAI_RIG, Retargeter, SourceRig
+from egoallo_ros.motion.retarget import Retargeted, Retargeter, SourceRig
+from egoallo_ros.motion.rig import detect_rig, RigMap, rigs_from_args
 from egoallo_ros.motion.sequence import mirror, PosedSequence, training_arrays
 from egoallo_ros.motion.shape import fit_betas, height_gradient, sample_betas, scale_trajectory
 from egoallo_ros.motion.skeleton import skeleton_from_model, TargetSkeleton
@@ -61,6 +62,8 @@ class SequenceRecord:
     betas: np.ndarray  # (S, 16)
     heights: np.ndarray  # (S,)
     floor_z: np.ndarray  # (S,)
+    source: str = "amass"  # the rig map's name for BVH clips
+    retarget_error_m: float = float("nan")  # mean joint distance after bone normalization
 
     @property
     def length(self) -> int:
@@ -86,15 +89,20 @@ def normalize_floor(seq: PosedSequence, target: TargetSkeleton) -> tuple[PosedSe
 class ClipProcessor:
     """BVH clip -> sequence records (mirror and shape variants), caching the β fit per rig."""
 
-    def __init__(self, model: Any, rig: SourceRig = BANDAI_RIG, scale: float = 0.01,
-                 up: str = "y") -> None:
-        """`model`: a BodyModel; `scale`, `up`: the BVH files' units (to metres) and up axis."""
+    def __init__(self, model: Any, rigs: Sequence[RigMap] | None = None) -> None:
+        """`model`: a BodyModel; `rigs`: the rig maps a clip may use (None: the built-ins)."""
         self.model = model
-        self.rig = rig
-        self.scale = scale
-        self.up = up
-        self._fits: dict[bytes, tuple[TargetSkeleton, float]] = {}
+        self.rigs = list(rigs) if rigs is not None else rigs_from_args(None)
+        self._fits: dict[tuple[str, bytes], tuple[TargetSkeleton, float]] = {}
         self._grad: np.ndarray | None = None
+
+    def source_rig(self, clip: BvhClip) -> SourceRig:
+        """The clip's rig: the only one given, else the one its joint names select."""
+        try:
+            rig = self.rigs[0] if len(self.rigs) == 1 else detect_rig(clip.skeleton, self.rigs)
+            return rig.resolve(clip.skeleton)
+        except ValueError as exc:
+            raise ValueError(f"{clip.path}: {exc}") from None
 
     def sample_shape(self, rng: np.random.Generator) -> TargetSkeleton:
         """A random body (heights 1.50-1.95 m), see `shape.sample_betas`."""
@@ -102,19 +110,24 @@ class ClipProcessor:
             self._grad = height_gradient(self.model)
         return skeleton_from_model(self.model, sample_betas(self.model, rng, grad=self._grad))
 
-    def fitted(self, clip: BvhClip) -> tuple[TargetSkeleton, float]:
-        """Target skeleton fitted to the clip's skeleton (cached by its offsets)."""
-        key = np.round(clip.skeleton.offsets, 3).tobytes()
+    def fitted(self, clip: BvhClip, rig: SourceRig) -> tuple[TargetSkeleton, float]:
+        """Target skeleton fitted to the clip's skeleton (cached by rig and offsets)."""
+        key = (rig.name, np.round(clip.skeleton.offsets, 3).tobytes())
         if key not in self._fits:
-            betas, resid = fit_betas(self.model, clip, self.rig, self.scale, self.up)
+            betas, resid = fit_betas(self.model, clip, rig)
             self._fits[key] = (skeleton_from_model(self.model, betas), resid)
         return self._fits[key]
 
+    def retargeted(self, clip: BvhClip) -> tuple[Retargeted, TargetSkeleton, Retargeter]:
+        """The clip on its fitted skeleton, in the source's world (Z-up, metres)."""
+        rig = self.source_rig(clip)
+        target, _ = self.fitted(clip, rig)
+        rt = Retargeter(target, rig)
+        return rt.retarget(clip), target, rt
+
     def posed(self, clip: BvhClip) -> tuple[PosedSequence, TargetSkeleton, Retargeter]:
         """Retargeted sequence (floor at z = 0) on the fitted skeleton."""
-        target, _ = self.fitted(clip)
-        rt = Retargeter(target, self.rig, self.scale, self.up)
-        r = rt.retarget(clip)
+        r, target, rt = self.retargeted(clip)
         seq = PosedSequence(r.R_world_root, r.p_world_root, r.local_rots, r.fps)
         seq, _ = normalize_floor(seq, target)
         return seq, target, rt
@@ -134,8 +147,14 @@ class ClipProcessor:
             except ValueError as exc:
                 raise ValueError(f"{path}: {exc}") from None
             seq, _ = normalize_floor(seq, fitted)
+            source, error = "amass", float("nan")
         else:
-            seq, fitted, _ = self.posed(read_bvh(path))
+            clip = read_bvh(path)
+            r, fitted, rt = self.retargeted(clip)
+            error = rt.normalized_error(clip, r)[0]
+            source = rt.rig.name
+            seq, _ = normalize_floor(PosedSequence(r.R_world_root, r.p_world_root,
+                                                   r.local_rots, r.fps), fitted)
         shapes = [fitted] + [self.sample_shape(rng) for _ in range(n_shapes)]
         name = Path(path).name.split(".")[0]
         out = []
@@ -153,7 +172,8 @@ class ClipProcessor:
                 name=name + ("_mirror" if mirrored else ""), clip=str(path),
                 content=clip_content(path), mirrored=mirrored, shared=shared,
                 variants=variants, betas=np.stack([t.betas for t in shapes]),
-                heights=np.array([t.height for t in shapes]), floor_z=np.array(floors)))
+                heights=np.array([t.height for t in shapes]), floor_z=np.array(floors),
+                source=source, retarget_error_m=error))
         return out
 
 
@@ -413,24 +433,28 @@ class TrainingSet:
 
 
 def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int = 0,
-            n_shapes: int = 0, val_fraction: float = 0.05, rig: SourceRig = BANDAI_RIG,
+            n_shapes: int = 0, val_fraction: float = 0.05, rigs: Sequence[RigMap] | None = None,
             progress: bool = True, attrs: dict[str, Any] | None = None) -> dict[str, Any]:
     """
     Write the training set for BVH (and AMASS .npz) `paths`; returns its stats (JSON too).
 
+    Each BVH clip goes through its rig map (`rigs`; default: detected among the built-ins).
     Deterministic in (sorted paths, seed): each clip's shape samples use a generator seeded
-    by (seed, the clip's index in sorted order).
+    by (seed, the clip's index in sorted order). The stats add per-source counts (clips,
+    unmirrored minutes, mean retargeting error) and each clip's retargeting error.
     """
     from tqdm import tqdm
 
     paths = sorted(str(p) for p in paths)
     splits = split_clips(paths, seed, val_fraction)
-    proc = ClipProcessor(model, rig)
+    proc = ClipProcessor(model, rigs)
     a = {"seed": seed, "shape_augmentations": n_shapes, "val_fraction": val_fraction,
          "license": BANDAI_LICENSE, "num_clips": len(paths)}
     a.update(attrs or {})
     writer = TrainingSetWriter(out, 1 + n_shapes, a)
     failed: list[str] = []
+    sources: dict[str, dict[str, Any]] = {}
+    errors: dict[str, tuple[str, float]] = {}
     try:
         for i, p in enumerate(tqdm(paths, desc="prepare-data", disable=not progress)):
             rng = np.random.default_rng([seed, i])
@@ -441,6 +465,11 @@ def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int 
                 continue
             for r in recs:
                 writer.add(r, splits[p])
+            src = sources.setdefault(recs[0].source, {"clips": 0, "minutes": 0.0})
+            src["clips"] += 1
+            src["minutes"] += recs[0].length / 30.0 / 60.0
+            if np.isfinite(recs[0].retarget_error_m):
+                errors[p] = (recs[0].source, recs[0].retarget_error_m)
         if proc._fits:
             writer.f.attrs["beta_fit_rms_m"] = max(r for _, r in proc._fits.values())
         writer.f.attrs["failed_clips"] = json.dumps(failed)
@@ -448,5 +477,12 @@ def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int 
         writer.close()
     st = stats(out)
     st["failed_clips"] = failed
+    for name, src in sources.items():
+        src["minutes"] = round(src["minutes"], 2)
+        mine = [e for s, e in errors.values() if s == name]
+        if mine:
+            src["mean_retarget_error_m"] = round(float(np.mean(mine)), 4)
+    st["sources"] = sources
+    st["retarget_error_m"] = {p: round(e, 4) for p, (_, e) in errors.items()}
     Path(str(out) + ".stats.json").write_text(json.dumps(st, indent=2))
     return st

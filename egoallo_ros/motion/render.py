@@ -46,7 +46,7 @@ def render_clip(path: str | Path, out: str | Path, model: Any, num_frames: int =
     src = ret.source_joints - np.array([0.0, 0.0, 0.0])
     # Bring the source into the same floor-normalized world as the target.
     src = src + (seq.p_world_root[0] - ret.p_world_root[0])
-    used = {clip.skeleton.index(n) for n in proc.rig.orient.values()}
+    used = {clip.skeleton.index(n) for n in rt.rig.orient.values()}
     src_par = np.where(np.isin(clip.skeleton.parents, list(used)), clip.skeleton.parents, -1)
     T = tgt.shape[0]
     if frames is None:

@@ -1,5 +1,5 @@
 """
-Retarget a BVH skeleton (the Bandai-Namco 22-joint rig) onto the 52-joint body model.
+Retarget a BVH skeleton (any rig described by a rig map, `motion.rig`) onto the body model.
 
 Method (rest-pose alignment, then per-frame rotation transfer):
 
@@ -10,15 +10,18 @@ Method (rest-pose alignment, then per-frame rotation transfer):
    motion: per frame, the body is turned to face +Z, each bone is swung onto the body
    model's rest direction for that bone, and the resulting frame is snapped to the nearest
    axis-aligned frame; a vote over frames picks that frame `P[j]` (rigs of this kind have
-   axis-aligned joint frames in their bind pose). Then `R_rest[j] = swing(P[j] v_j -> d_j)
-   P[j]`, with v_j the source bone (local) and d_j the target's rest bone direction, so that
-   source and target bones coincide exactly in the rest pose, while the twist about each bone
-   comes from the rig's own axes.
+   axis-aligned joint frames in their bind pose), or the rig map fixes it. Rigs whose
+   zero-rotation pose is a rest pose (CMU, Mixamo, exports of the body model) take `P[j]` from
+   that pose, turned to face +Z. Then `R_rest[j] = swing(P[j] v_j -> d_j) P[j]`, with v_j the
+   source bone (local) and d_j the target's rest bone direction, so that source and target
+   bones coincide exactly in the rest pose, while the twist about each bone comes from the
+   rig's own axes.
 3. Per frame, target joint world rotation = `R_src[j](t) R_rest[j]^T` (the source's rotation
    away from its rest pose, applied to the target's identity rest frame). Consequently every
    mapped target bone points exactly along its source bone, and twist follows the source.
-   The two source spine joints drive the three target spine joints: spine1 follows Spine,
-   spine3 follows Chest, spine2 the geodesic midpoint. Hands get a fixed relaxed pose.
+   An unmapped spine joint or neck takes the geodesic interpolation of its mapped neighbours
+   along the spine (Bandai: spine2 halfway between Spine and Chest); any other unmapped body
+   joint follows its parent. Hands get a fixed relaxed pose.
 4. Root: pelvis orientation from Hips; pelvis position placed so that the target's hip-joint
    midpoint lands on the source's (legs start where the source legs start).
 5. Y-up -> Z-up (rotation about +X by 90 degrees) for the world frame.
@@ -62,58 +65,13 @@ class SourceRig:
     #: foot is aligned flat-to-flat instead of bone-to-bone (joint placements differ: the
     #: Bandai toe joint sits much lower relative to the ankle than the body model's)
     flat_pitch: dict[str, float] | None = None
-
-
-def _sided(name: str) -> list[tuple[str, int]]:
-    return [(name.replace("#", "L"), 0), (name.replace("#", "R"), 1)]
-
-
-def _bandai() -> SourceRig:
-    orient = {0: "Hips", 3: "Spine", 9: "Chest", 12: "Neck", 15: "Head"}
-    bones: dict[str, tuple[tuple[str, str], tuple[int, int]]] = {
-        "Hips": (("UpperLeg_R", "UpperLeg_L"), (2, 1)),
-        "Spine": (("Spine", "Chest"), (3, 9)),
-        "Chest": (("Chest", "Neck"), (9, 12)),
-        "Neck": (("Neck", "Head"), (12, 15)),
-    }
-    leaves: dict[str, str | None] = {"Head": None}
-    points: list[tuple[int, str]] = [(9, "Chest"), (12, "Neck"), (15, "Head")]
-    leg = {"UpperLeg_#": (1, 4), "LowerLeg_#": (4, 7), "Foot_#": (7, 10)}
-    arm = {"Shoulder_#": (13, 16), "UpperArm_#": (16, 18), "LowerArm_#": (18, 20)}
-    child = {"UpperLeg_#": "LowerLeg_#", "LowerLeg_#": "Foot_#", "Foot_#": "Toes_#",
-             "Shoulder_#": "UpperArm_#", "UpperArm_#": "LowerArm_#", "LowerArm_#": "Hand_#"}
-    for group in (leg, arm):
-        for pat, (a, b) in group.items():
-            for name, side in _sided(pat):
-                s = name[-1]
-                ta, tb = a + side, b + side
-                orient[ta] = name
-                bones[name] = ((name, child[pat].replace("#", s)), (ta, tb))
-                points.append((ta, name))
-                if pat in ("Foot_#", "LowerArm_#"):
-                    points.append((tb, child[pat].replace("#", s)))
-    for s, side in (("L", 0), ("R", 1)):
-        orient[10 + side] = f"Toes_{s}"
-        orient[20 + side] = f"Hand_{s}"
-        leaves[f"Toes_{s}"] = f"Foot_{s}"
-        leaves[f"Hand_{s}"] = f"LowerArm_{s}"
-    # Voted over every 20th clip of both Bandai datasets with `calibrate_rest_axes` (majority
-    # 0.99-1.0 for torso, legs and feet; 0.6-0.76 for the arms, whose twist varies with the
-    # motion, which is why a single clip's vote is not trusted and the pooled one is fixed
-    # here). Torso: X up, Y forward, Z left; legs: X down; feet: X forward; left arm: the
-    # identity, right arm: X along +X with Y, Z flipped (the rig mirrors the right side).
-    rest_axes = {"Hips": "+Y-X+Z", "Spine": "+Y+Z+X", "Chest": "+Y+Z+X", "Neck": "+Y+Z+X",
-                 "Head": "+Y+Z+X", "UpperLeg_L": "-Y+X+Z", "LowerLeg_L": "-Y+X+Z",
-                 "UpperLeg_R": "+Y+X-Z", "LowerLeg_R": "+Y+X-Z", "Foot_L": "+Z+X+Y",
-                 "Toes_L": "+Z+X+Y", "Foot_R": "-Z+X-Y", "Toes_R": "-Z+X-Y"}
-    for s in "LR":
-        for n in ("Shoulder", "UpperArm", "LowerArm", "Hand"):
-            rest_axes[f"{n}_{s}"] = "+X+Y+Z" if s == "L" else "+X-Y-Z"
-    # Median over the static-foot frames (both joints < 3 mm/frame) of every 40th clip:
-    # 39.6 degrees (quartiles 36.9, 39.6; the clips are post-processed to one stance).
-    flat = {"Foot_L": 39.6, "Foot_R": 39.6}
-    return SourceRig(orient, bones, leaves, tuple(points), "UpperLeg_L", "UpperLeg_R",
-                     (3, 6, 9), rest_axes, flat)
+    name: str = "custom"
+    scale: float = 0.01  # file units -> metres
+    up: str = "y"  # the file's up axis
+    #: where the rest frames of joints without a `rest_axes` entry come from: "zero" (the
+    #: file's zero-rotation pose) or "vote" (see `Retargeter.axis_votes`)
+    rest_pose: str = "zero"
+    fit: str = "limbs"  # β fit: "limbs" (long limb bones) or "all" (every mapped bone)
 
 
 def axes_to_matrix(spec: str) -> np.ndarray:
@@ -138,8 +96,8 @@ def matrix_to_axes(M: np.ndarray) -> str:
     return out
 
 
-#: The Bandai-Namco-Research-Motiondataset skeleton (22 joints).
-BANDAI_RIG = _bandai()
+#: The spine from pelvis to head (52-index): unmapped joints on it are interpolated.
+_SPINE = (0, 3, 6, 9, 12, 15)
 
 _PERMS = np.array([
     m for m in (
@@ -185,13 +143,12 @@ def relaxed_hand_rots() -> np.ndarray:
 class Retargeter:
     """Retargets clips of one source rig onto one shaped target skeleton."""
 
-    def __init__(self, target: TargetSkeleton, rig: SourceRig = BANDAI_RIG,
-                 scale: float = 0.01, up: str = "y") -> None:
-        """`scale` converts file units to metres; `up` is the file's up axis ('y' or 'z')."""
+    def __init__(self, target: TargetSkeleton, rig: SourceRig) -> None:
+        """The rig's `scale` converts file units to metres; `up` is its up axis ('y' or 'z')."""
         self.target = target
         self.rig = rig
-        self.scale = scale
-        self.up = up.lower()
+        self.scale = rig.scale
+        self.up = rig.up.lower()
         J = target.joints_rest
         self._d = {name: _unit(J[tb] - J[ta]) for name, (_, (ta, tb)) in rig.bones.items()}
         for name, pitch in (rig.flat_pitch or {}).items():
@@ -254,25 +211,32 @@ class Retargeter:
         """
         Source rest orientations R_rest (J, 3, 3), axis frames P (J, 3, 3), agreement.
 
-        P comes from the rig's fixed table when it has one, else from this clip's vote.
-        Agreement: the worst per-joint fraction of this clip's frames that vote for P.
+        P comes from the rig's fixed table for the joints it lists, else from the file's zero
+        pose (`rest_pose: zero`) or this clip's vote. Agreement: the worst per-joint fraction
+        of this clip's frames that vote for P (1.0 when nothing was voted).
         """
         sk = clip.skeleton
         v = self._bone_local(clip)
-        votes = self.axis_votes(clip, R, p)
+        table = self.rig.rest_axes or {}
+        order = list(self.rig.bones) + list(self.rig.leaves)
+        voting = self.rig.rest_pose == "vote"
+        votes = self.axis_votes(clip, R, p) if voting else {}
+        zero = None if voting or all(n in table for n in order) else self.zero_pose_frames(clip)
         J = sk.num_joints
         P = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()
         R_rest = P.copy()
         agreement = 1.0
-        order = list(self.rig.bones) + list(self.rig.leaves)
         for name in order:
             j = sk.index(name)
-            if self.rig.rest_axes is not None:
-                P[j] = axes_to_matrix(self.rig.rest_axes[name])
+            if name in table:
+                P[j] = axes_to_matrix(table[name])
+            elif zero is not None:
+                P[j] = zero[j]
             else:
                 P[j] = _PERMS[votes[name].argmax()]
-            k = int(np.argmax(np.einsum("kab,ab->k", _PERMS, P[j])))
-            agreement = min(agreement, votes[name][k] / votes[name].sum())
+            if voting:
+                k = int(np.argmax(np.einsum("kab,ab->k", _PERMS, P[j])))
+                agreement = min(agreement, votes[name][k] / votes[name].sum())
         for name in order:
             j = sk.index(name)
             src = name if name in self.rig.bones else self.rig.leaves[name]
@@ -283,6 +247,25 @@ class Retargeter:
             R_rest[j] = swing(P[js] @ v[src], self._d[src]) @ P[j]
         return R_rest, P, float(agreement)
 
+    def zero_pose_frames(self, clip: BvhClip) -> np.ndarray:
+        """
+        Joint frames (J, 3, 3) of the file's zero-rotation pose, Y-up, turned to face +Z.
+
+        With every rotation channel at zero each joint frame is the file's world frame; the
+        hips line of that pose gives the facing direction.
+        """
+        sk = clip.skeleton
+        _, trans = clip.local_transforms()
+        off = np.median(trans, axis=0)
+        C = Y_UP_TO_Z_UP.T @ (Y_UP_TO_Z_UP if self.up == "y" else np.eye(3))
+        il, ir = sk.index(self.rig.hip_l), sk.index(self.rig.hip_r)
+        root = int(np.nonzero(sk.parents < 0)[0][0])
+        left = C @ (_point_in_frame(sk.parents, off, root, il)
+                    - _point_in_frame(sk.parents, off, root, ir))
+        fwd = np.cross(left, np.array([0.0, 1.0, 0.0]))
+        R0 = rot_y(-np.arctan2(fwd[0], fwd[2])) @ C
+        return np.broadcast_to(R0, (sk.num_joints, 3, 3)).copy()
+
     # -- retarget ----------------------------------------------------------------------------
     def target_world_rots(self, clip: BvhClip, R: np.ndarray, R_rest: np.ndarray) -> np.ndarray:
         """World rotations (T, 22, 3, 3) of the 22 target body joints, Y-up source frame."""
@@ -292,8 +275,17 @@ class Retargeter:
         for k, name in self.rig.orient.items():
             j = sk.index(name)
             out[:, k] = R[:, j] @ R_rest[j].T
-        s1, s2, s3 = self.rig.spine_pair
-        out[:, s2] = slerp_matrix(out[:, s1], out[:, s3], 0.5)
+        for k in range(1, 22):
+            if k in self.rig.orient:
+                continue
+            if k in _SPINE:
+                i = _SPINE.index(k)
+                lo = max(a for a in range(i) if _SPINE[a] in self.rig.orient)
+                hi = min(b for b in range(i + 1, len(_SPINE)) if _SPINE[b] in self.rig.orient)
+                out[:, k] = slerp_matrix(out[:, _SPINE[lo]], out[:, _SPINE[hi]],
+                                         (i - lo) / (hi - lo))
+            else:
+                out[:, k] = out[:, SMPLH_PARENTS[k]]
         return out
 
     def retarget(self, clip: BvhClip) -> Retargeted:

@@ -22,7 +22,7 @@ import numpy as np
 from egoallo_ros.motion.bvh import BvhClip
 from egoallo_ros.motion.retarget import Retargeter, SourceRig
 from egoallo_ros.motion.sequence import PosedSequence
-from egoallo_ros.motion.skeleton import skeleton_from_model, TargetSkeleton
+from egoallo_ros.motion.skeleton import skeleton_from_model, SMPLH_PARENTS, TargetSkeleton
 
 NUM_BETAS = 16
 #: Segments between target joints (52-index; a tuple means the midpoint of those joints) that
@@ -51,49 +51,75 @@ def source_rest_joints(retargeter: Retargeter, clip: BvhClip) -> np.ndarray:
     return pos
 
 
-def _lengths(points: dict[int, np.ndarray]) -> np.ndarray:
+#: Ridge weight of the β fit per rig `fit` mode: "all" fits a skeleton that is the body
+#: model's own (an export), where every bone is informative and β must be recovered.
+FIT_REG = {"limbs": 1e-3, "all": 1e-7}
+
+
+def fit_segments(rig: SourceRig) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+    """The segments β is fitted to: `SEGMENTS`, or for `fit: all` every mapped bone."""
+    if rig.fit != "all":
+        return SEGMENTS
+    out = []
+    for k in sorted(rig.orient):
+        if k == 0:
+            continue
+        a = int(SMPLH_PARENTS[k])
+        while a not in rig.orient:
+            a = int(SMPLH_PARENTS[a])
+        out.append(((a,), (k,)))
+    return tuple(out)
+
+
+def _lengths(points: dict[int, np.ndarray],
+             segments: tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]) -> np.ndarray:
     def at(spec: tuple[int, ...]) -> np.ndarray:
         return np.mean([points[k] for k in spec], axis=0)
-    return np.array([np.linalg.norm(at(a) - at(b)) for a, b in SEGMENTS])
+    return np.array([np.linalg.norm(at(a) - at(b)) for a, b in segments])
 
 
 def source_lengths(rig: SourceRig, names: tuple[str, ...], rest: np.ndarray) -> np.ndarray:
     """Segment lengths (S,) of the source rest pose `rest` (J, 3)."""
-    return _lengths({t: rest[names.index(n)] for t, n in rig.points})
+    points = {t: rest[names.index(n)] for t, n in rig.points}
+    points[0] = rest[names.index(rig.orient[0])]
+    return _lengths(points, fit_segments(rig))
 
 
-def target_lengths(target: TargetSkeleton) -> np.ndarray:
+def target_lengths(target: TargetSkeleton, rig: SourceRig) -> np.ndarray:
     """Segment lengths (S,) of a shaped body's rest pose."""
-    return _lengths({k: target.joints_rest[k] for k in range(22)})
+    return _lengths({k: target.joints_rest[k] for k in range(22)}, fit_segments(rig))
 
 
-def fit_betas(model: Any, clip: BvhClip, rig: SourceRig, scale: float = 0.01, up: str = "y",
-              reg: float = 1e-3, iters: int = 6) -> tuple[np.ndarray, float]:
+def fit_betas(model: Any, clip: BvhClip, rig: SourceRig, iters: int = 6
+              ) -> tuple[np.ndarray, float]:
     """
     β (16,) whose rest bone lengths best match `clip`'s skeleton; and the RMS residual (m).
 
-    Minimizes sum((L_model(β) - L_source)^2) + reg * |β|^2 (reg in m^2 per unit β^2).
+    Minimizes sum((L_model(β) - L_source)^2) + reg * |β|^2 (reg in m^2 per unit β^2,
+    `FIT_REG` of the rig's fit mode).
     """
     betas = np.zeros(NUM_BETAS)
     names = clip.skeleton.names
+    reg = FIT_REG[rig.fit]
     for outer in range(2):  # the source rest pose depends (slightly) on the target's
         target = skeleton_from_model(model, betas)
-        rest = source_rest_joints(Retargeter(target, rig, scale, up), clip)
+        rest = source_rest_joints(Retargeter(target, rig), clip)
         L_src = source_lengths(rig, names, rest)
         for _ in range(iters):
-            f0 = target_lengths(skeleton_from_model(model, betas)) - L_src
+            f0 = target_lengths(skeleton_from_model(model, betas), rig) - L_src
             Jac = np.empty((f0.size, NUM_BETAS))
             h = 0.05
             for i in range(NUM_BETAS):
                 b = betas.copy()
                 b[i] += h
-                Jac[:, i] = (target_lengths(skeleton_from_model(model, b)) - L_src - f0) / h
+                Jac[:, i] = (target_lengths(skeleton_from_model(model, b), rig) - L_src
+                             - f0) / h
             A = Jac.T @ Jac + reg * np.eye(NUM_BETAS)
             step = np.linalg.solve(A, -(Jac.T @ f0 + reg * betas))
             betas = betas + step
             if np.linalg.norm(step) < 1e-4:
                 break
-    resid = target_lengths(skeleton_from_model(model, betas)) - L_src
+    resid = target_lengths(skeleton_from_model(model, betas), rig) - L_src
     return betas, float(np.sqrt(np.mean(resid ** 2)))
 
 
