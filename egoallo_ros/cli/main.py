@@ -15,6 +15,7 @@ import sys
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "egoallo_ros.cli.body",
     "egoallo_ros.cli.data",
+    "egoallo_ros.cli.export",
     "egoallo_ros.cli.model",
     "egoallo_ros.cli.bags",
     "egoallo_ros.cli.viz",

@@ -358,13 +358,16 @@ def format_bvh(skeleton: BvhSkeleton, local_rots: np.ndarray, root_pos: np.ndarr
     BVH text of a motion: local rotations (T, J, 3, 3) and root translations (T, 3).
 
     Channels follow `skeleton.channels` (rotations in their listed order; a non-root joint's
-    position channels carry its OFFSET); angles in degrees, file units as given.
+    position channels carry its OFFSET); angles in degrees, file units as given. Joints are
+    written depth first, so a reader's joint order is that of the file, not `skeleton`'s.
     """
     sk = skeleton
     T = local_rots.shape[0]
     lines = ["HIERARCHY"]
+    order: list[int] = []
 
     def joint(j: int, depth: int) -> None:
+        order.append(j)
         pad = "  " * depth
         kind = "ROOT" if sk.parents[j] < 0 else "JOINT"
         lines.append(f"{pad}{kind} {sk.names[j]}")
@@ -383,7 +386,8 @@ def format_bvh(skeleton: BvhSkeleton, local_rots: np.ndarray, root_pos: np.ndarr
 
     joint(int(np.nonzero(sk.parents < 0)[0][0]), 0)
     cols = []
-    for j, chans in enumerate(sk.channels):
+    for j in order:
+        chans = sk.channels[j]
         rot = "".join(c[0] for c in chans if c in _ROT)
         angles = np.degrees(matrix_to_euler(local_rots[:, j], rot)) if rot else None
         r = 0

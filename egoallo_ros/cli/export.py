@@ -1,0 +1,51 @@
+"""The export subcommand: an estimate npz to BVH, CSV or a one-sample npz."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _export(args: argparse.Namespace) -> int:
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.motion.export import (
+        check_estimate,
+        estimate_bvh,
+        estimate_csv,
+        read_estimate,
+    )
+
+    data = read_estimate(args.estimate)
+    check_estimate(data, args.sample, args.estimate)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.format == "npz":
+        np.savez(out, **{k: v[args.sample:args.sample + 1] if v.ndim and v.shape[0] == len(
+            data["Ts_world_root"]) and k not in ("Ts_world_cpf", "timestamps_ns", "frame_nums")
+            else v for k, v in data.items()})
+    else:
+        model = BodyModel.load(args.body_model)
+        text = (estimate_bvh if args.format == "bvh" else estimate_csv)(data, model, args.sample)
+        out.write_text(text, encoding="ascii")
+    T = data["Ts_world_root"].shape[1]
+    print(f"{out}: {args.format}, sample {args.sample}, {T} frames")
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add `export` to the `egoallo` command."""
+    p = subparsers.add_parser(
+        "export", help="estimate npz -> BVH (SMPL-H skeleton) / CSV / npz",
+        description="Write one sample of an estimate (egoallo estimate's npz) as a BVH of the "
+                    "SMPL-H skeleton with the estimated shape (metres, Y up; opens in "
+                    "Blender; `cpf-from-bvh --rig smpl` reads it back), a CSV of world joint "
+                    "positions and rotations per stamp, or an npz holding that sample only.")
+    p.add_argument("estimate", help="estimate .npz (egoallo estimate --out)")
+    p.add_argument("--format", choices=("bvh", "csv", "npz"), required=True)
+    p.add_argument("--out", required=True, help="output file")
+    p.add_argument("--sample", type=int, default=0, help="which sample of the estimate")
+    p.add_argument("--body-model", default=None, help="SMPL-H-layout npz (default: shipped)")
+    p.set_defaults(func=_export)
