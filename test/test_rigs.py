@@ -193,8 +193,8 @@ def test_other_namings_recover_the_motion(tmp_path: Path, walk: Walk, spec: tupl
     # On the body the motion was written from, retargeting gives that motion back.
     r = Retargeter(walk.target, src).retarget(clip)
     assert abs(r.fps - seq.fps) < 1e-3
-    ang = np.linalg.norm(so3_matrix_log(np.swapaxes(r.local_rots[:, :21], -1, -2)
-                              @ seq.local_rots[:, :21]), axis=-1)
+    rel = np.swapaxes(r.local_rots[:, :21], -1, -2) @ seq.local_rots[:, :21]
+    ang = np.linalg.norm(so3_matrix_log(rel), axis=-1)
     assert np.degrees(ang).max() < 0.05
     _, p = forward_kinematics(r.R_world_root, r.p_world_root, r.local_rots,
                               walk.target.t_parent_joint)

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -61,9 +62,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--vrs", default=None, help="VRS file for T_device_cpf (MPS input)")
     p.add_argument("--hands", default=None,
                    help="hand observations from `egoallo detect-hands` (hands.npz)")
+    p.add_argument("--mps-hands", default=None, metavar="CSV",
+                   help="Aria MPS wrist_and_palm_poses(_v2).csv: confident wrists guide the "
+                        "body (needs --vrs and --guidance post|inner)")
     p.add_argument("--guidance-mode", default=None,
-                   help="no_hands, hamer_wrist, hamer_reproj2, … (default: hamer_wrist with "
-                        "--hands, else no_hands)")
+                   help="no_hands, aria_wrist_only, aria_hamer, hamer_wrist, hamer_reproj2, … "
+                        "(default: aria_wrist_only with --mps-hands, aria_hamer with both, "
+                        "hamer_wrist with --hands, else no_hands)")
     p.set_defaults(func=_estimate)
 
     p = subparsers.add_parser("evaluate-set",
@@ -149,12 +154,34 @@ def _export_checkpoint(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mps_wrists(args: argparse.Namespace, trajectory: Any) -> Any:
+    """MPS wrist/palm rows (`--mps-hands`) at the trajectory's output frames, world frame."""
+    from egoallo_ros.hands.observations import aria_wrists_along, read_wrist_and_palm_poses
+    from egoallo_ros.io.aria import load_device_calibration, T_device_cpf_from_calibration
+
+    if args.vrs is None:
+        raise ValueError("--mps-hands needs --vrs (the glasses' calibration: the MPS wrists "
+                         "are in the device frame, the trajectory in the CPF's)")
+    samples = read_wrist_and_palm_poses(args.mps_hands)
+    T_device_cpf = T_device_cpf_from_calibration(load_device_calibration(args.vrs))
+    aria = aria_wrists_along(samples, trajectory.timestamps_ns, trajectory.T_world_cpf,
+                             T_device_cpf)
+    n = int(aria.valid.sum())
+    print(f"{args.mps_hands}: {n} confident wrist observations at the output frames"
+          + (" (a v1 file has no palm normals; use wrist_and_palm_poses_v2.csv)"
+             if n == 0 and np.isnan(samples.palm_normal).all() else ""))
+    return aria
+
+
 def _estimate(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
     from egoallo_ros.diffusion.sampler import SamplerConfig
     from egoallo_ros.io.inputs import load_trajectory
     from egoallo_ros.pipeline.estimate import estimate, load_default_denoiser
 
+    if (args.mps_hands or args.hands) and args.guidance == "off":
+        raise ValueError("hand observations (--mps-hands, --hands) act through the guidance: "
+                         "add --guidance post (or inner)")
     trajectory = load_trajectory(args.input, vrs=args.vrs)
     if args.floor_z is not None:
         trajectory.floor_z = float(args.floor_z)
@@ -177,8 +204,12 @@ def _estimate(args: argparse.Namespace) -> int:
             frames = correspond(trajectory.timestamps_ns[1:], detections,
                                 frame_stamps_ns=image_stamps)
             hands = to_guidance(frames, T_camera_cpf)
-        mode = args.guidance_mode or ("hamer_wrist" if hands is not None else "no_hands")
-        guidance = make_guidance(body_model, trajectory, mode=mode, hands=hands)
+        aria = _mps_wrists(args, trajectory) if args.mps_hands else None
+        mode = args.guidance_mode or (
+            "aria_hamer" if aria is not None and hands is not None else
+            "aria_wrist_only" if aria is not None else
+            "hamer_wrist" if hands is not None else "no_hands")
+        guidance = make_guidance(body_model, trajectory, mode=mode, hands=hands, aria=aria)
     result = estimate(trajectory, denoiser, body_model, args.samples,
                       SamplerConfig(steps=args.steps), args.seed, guidance=guidance,
                       guidance_inner=args.guidance == "inner",

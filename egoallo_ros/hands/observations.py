@@ -258,3 +258,21 @@ def aria_wrist_observations(samples: WristPalmSamples, target_ns: np.ndarray,
     f = torch.as_tensor
     return AriaWristObservations(f(valid), f(np.where(valid, conf, 0.0)), f(wrist), f(palm),
                                  f(n_world))
+
+
+def aria_wrists_along(samples: WristPalmSamples, timestamps_ns: np.ndarray,
+                      T_world_cpf: np.ndarray, T_device_cpf: np.ndarray,
+                      min_confidence: float = 0.7) -> object:
+    """
+    `aria_wrist_observations` at a CPF trajectory's output frames (poses 1..N).
+
+    timestamps_ns (N+1,), T_world_cpf (N+1, 7): the input trajectory; the device poses are
+    T_world_cpf · T_device_cpf⁻¹ (the MPS rows are in the device frame).
+    """
+    from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+
+    T_cpf_device = se3_inverse(np.asarray(T_device_cpf, dtype=np.float64))
+    T = np.asarray(T_world_cpf, dtype=np.float64)[1:]
+    T_world_device = se3_compose(T, np.broadcast_to(T_cpf_device, T.shape))
+    return aria_wrist_observations(samples, np.asarray(timestamps_ns)[1:], T_world_device,
+                                   min_confidence=min_confidence)

@@ -84,13 +84,17 @@ def frame_time(timestamps_ns: np.ndarray) -> float:
     return float(np.median(np.diff(timestamps_ns.astype(np.int64)))) * 1e-9
 
 
+def _rotation(T: np.ndarray) -> np.ndarray:
+    """Rotation matrices (T, 3, 3) of wxyz_xyz poses (T, 7) stored as float32."""
+    return quat_to_matrix(T[:, :4] / np.linalg.norm(T[:, :4], axis=-1, keepdims=True))
+
+
 def estimate_bvh(data: dict[str, np.ndarray], model: Any, sample: int = 0) -> str:
     """BVH text of one sample of an estimate (see the module doc)."""
     target = estimate_skeleton(data, model, sample)
     T_root = np.asarray(data["Ts_world_root"][sample], np.float64)
     C_T = Y_UP_TO_Z_UP.T
-    R_root = C_T @ quat_to_matrix(T_root[:, :4] / np.linalg.norm(T_root[:, :4], axis=-1,
-                                                                   keepdims=True))
+    R_root = C_T @ _rotation(T_root)
     p_root = T_root[:, 4:] @ C_T.T
     local = np.concatenate([R_root[:, None], _local_rots(data, sample)], axis=1)
     return format_bvh(body_skeleton(target.joints_rest), local, p_root,
@@ -99,13 +103,14 @@ def estimate_bvh(data: dict[str, np.ndarray], model: Any, sample: int = 0) -> st
 
 def estimate_csv(data: dict[str, np.ndarray], model: Any, sample: int = 0) -> str:
     """
-    CSV text: `timestamp_ns`, then per joint `NAME_x, _y, _z` (world, m) and `NAME_qw, _qx,
-    _qy, _qz` (world rotation); joint positions are the estimate's own (per-frame shape).
+    CSV text of one sample: a row per stamp, world joint positions and rotations.
+
+    Columns: `timestamp_ns`, then per joint `NAME_x, _y, _z` (world, m) and `NAME_qw, _qx,
+    _qy, _qz` (world rotation); the positions are the estimate's own (per-frame shape).
     """
     target = estimate_skeleton(data, model, sample)
     T_root = np.asarray(data["Ts_world_root"][sample], np.float64)
-    R_root = quat_to_matrix(T_root[:, :4] / np.linalg.norm(T_root[:, :4], axis=-1,
-                                                           keepdims=True))
+    R_root = _rotation(T_root)
     R, _ = forward_kinematics(R_root, T_root[:, 4:], _local_rots(data, sample),
                               target.t_parent_joint)
     q = matrix_to_quat(R)  # (T, 52, 4)

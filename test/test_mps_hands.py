@@ -1,0 +1,73 @@
+"""Aria MPS hand tracking as a hand source, on the sample's real wrist_and_palm_poses files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from egoallo_ros.cli.main import main
+from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+from egoallo_ros.hands.observations import read_wrist_and_palm_poses
+from egoallo_ros.io.inputs import load_trajectory
+from egoallo_ros.io.trajectory import CpfTrajectory
+
+RIGHT_WRIST_52 = 21
+
+
+def _observed(aria_dir: Path, traj: CpfTrajectory, T_device_cpf: np.ndarray
+              ) -> list[tuple[int, np.ndarray]]:
+    """(output frame, world wrist) of each confident right-wrist row, recomputed here."""
+    v2 = read_wrist_and_palm_poses(aria_dir / "mps_sample" / "hand_tracking"
+                                   / "wrist_and_palm_poses_v2.csv")
+    out = []
+    stamps = traj.timestamps_ns[1:]
+    for i in np.nonzero(v2.confidence[:, 1] > 0.7)[0]:
+        k = int(np.argmin(np.abs(stamps - v2.stamps_ns[i])))
+        if abs(int(stamps[k]) - int(v2.stamps_ns[i])) > 1e9 / 30:
+            continue
+        T_world_device = se3_compose(traj.T_world_cpf[k + 1], se3_inverse(T_device_cpf))
+        pose = np.concatenate([[1.0, 0, 0, 0], v2.wrist[i, 1]])
+        out.append((k, se3_compose(T_world_device, pose)[4:]))
+    return out
+
+
+def test_mps_wrists_guide_estimate(tmp_path: Path, aria_dir: Path) -> None:
+    from egoallo_ros.io.aria import load_device_calibration, T_device_cpf_from_calibration
+
+    vrs = aria_dir / "aea" / "recording.vrs"
+    full = load_trajectory(aria_dir / "mps_sample" / "trajectory" / "closed_loop_trajectory.csv",
+                           vrs=vrs)
+    # The walk's confident right-wrist rows are near its end: the last 3 s hold them.
+    keep = full.timestamps_ns >= full.timestamps_ns[-1] - 3_000_000_000
+    traj = CpfTrajectory(full.timestamps_ns[keep], full.T_world_cpf[keep], full.floor_z)
+    traj_npz = traj.save(tmp_path / "traj.npz")
+    T_device_cpf = T_device_cpf_from_calibration(load_device_calibration(vrs))
+    observed = _observed(aria_dir, traj, T_device_cpf)
+    assert len(observed) >= 3
+    csv = aria_dir / "mps_sample" / "hand_tracking" / "wrist_and_palm_poses_v2.csv"
+    common = [str(traj_npz), "--steps", "5", "--guidance", "post", "--vrs", str(vrs)]
+    assert main(["estimate", *common, "--out", str(tmp_path / "plain.npz")]) == 0
+    assert main(["estimate", *common, "--mps-hands", str(csv),
+                 "--out", str(tmp_path / "mps.npz")]) == 0
+
+    def errors(pred: Path) -> np.ndarray:
+        joints = np.load(pred)["joints_world"][0]
+        return np.array([np.linalg.norm(joints[k, RIGHT_WRIST_52] - w) for k, w in observed])
+
+    plain, guided = errors(tmp_path / "plain.npz"), errors(tmp_path / "mps.npz")
+    assert guided.max() < 0.08, guided
+    assert guided.mean() < 0.5 * plain.mean(), (guided, plain)
+    # Without --guidance the observations would be ignored: refused instead.
+    assert main(["estimate", str(traj_npz), "--mps-hands", str(csv), "--vrs", str(vrs),
+                 "--out", str(tmp_path / "x.npz")]) == 2
+
+
+def test_mps_hands_v1_has_no_usable_rows(aria_dir: Path) -> None:
+    from egoallo_ros.hands.observations import aria_wrists_along
+
+    v1 = read_wrist_and_palm_poses(aria_dir / "mps_sample" / "hand_tracking"
+                                   / "wrist_and_palm_poses.csv")
+    t = v1.stamps_ns[:5]
+    T = np.tile([1.0, 0, 0, 0, 0, 0, 0], (5, 1))
+    assert not aria_wrists_along(v1, t, T, T[0]).valid.any()  # the wrist cost needs normals
