@@ -21,10 +21,10 @@ from egoallo_ros.hands.observations import (
     aria_wrist_observations,
     correspond,
     match_nearest_mutual,
-    read_wrist_and_palm_poses,
     TimedHand,
     to_guidance,
 )
+from egoallo_ros.io.aria import read_wrist_and_palm_poses
 from egoallo_ros.io.camera import PinholeCamera, T_camera_cpf
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "aria"

@@ -8,7 +8,7 @@ import numpy as np
 
 from egoallo_ros.cli.main import main
 from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
-from egoallo_ros.hands.observations import read_wrist_and_palm_poses
+from egoallo_ros.io.aria import read_wrist_and_palm_poses
 from egoallo_ros.io.inputs import load_trajectory
 from egoallo_ros.io.trajectory import CpfTrajectory
 
@@ -71,3 +71,24 @@ def test_mps_hands_v1_has_no_usable_rows(aria_dir: Path) -> None:
     t = v1.stamps_ns[:5]
     T = np.tile([1.0, 0, 0, 0, 0, 0, 0], (5, 1))
     assert not aria_wrists_along(v1, t, T, T[0]).valid.any()  # the wrist cost needs normals
+
+
+def test_aria_to_bag_writes_mps_wrists(tmp_path: Path, aria_dir: Path) -> None:
+    from egoallo_ros.io import bags
+    from egoallo_ros.io.aria_bag import aria_to_bag
+
+    report = aria_to_bag(aria_dir / "mps_sample", tmp_path / "aria.mcap", progress=False)
+    csv = read_wrist_and_palm_poses(aria_dir / "mps_sample" / "hand_tracking"
+                                    / "wrist_and_palm_poses_v2.csv")
+    inside = (csv.stamps_ns >= report.start_ns) & (csv.stamps_ns <= report.end_ns)
+    assert report.counts[bags.MPS_WRIST_PALM] == int(inside.sum()) > 100
+    msgtype, count, latched = bags.bag_summary(tmp_path / "aria.mcap")[bags.MPS_WRIST_PALM]
+    assert msgtype == "std_msgs/msg/Float64MultiArray" and not latched
+    got = bags.read_wrist_palm(tmp_path / "aria.mcap")
+    assert got is not None
+    np.testing.assert_array_equal(got.stamps_ns, csv.stamps_ns[inside])
+    np.testing.assert_array_equal(got.confidence, csv.confidence[inside])
+    np.testing.assert_array_equal(got.wrist, csv.wrist[inside])
+    np.testing.assert_array_equal(got.palm, csv.palm[inside])
+    np.testing.assert_array_equal(got.palm_normal, csv.palm_normal[inside])
+    assert (got.confidence[:, 1] > 0.7).sum() >= 3  # the walk's confident right wrist

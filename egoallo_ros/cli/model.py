@@ -156,8 +156,12 @@ def _export_checkpoint(args: argparse.Namespace) -> int:
 
 def _mps_wrists(args: argparse.Namespace, trajectory: Any) -> Any:
     """MPS wrist/palm rows (`--mps-hands`) at the trajectory's output frames, world frame."""
-    from egoallo_ros.hands.observations import aria_wrists_along, read_wrist_and_palm_poses
-    from egoallo_ros.io.aria import load_device_calibration, T_device_cpf_from_calibration
+    from egoallo_ros.hands.observations import aria_wrists_along
+    from egoallo_ros.io.aria import (
+        load_device_calibration,
+        read_wrist_and_palm_poses,
+        T_device_cpf_from_calibration,
+    )
 
     if args.vrs is None:
         raise ValueError("--mps-hands needs --vrs (the glasses' calibration: the MPS wrists "

@@ -14,6 +14,8 @@ from typing import Sequence, TYPE_CHECKING
 
 import numpy as np
 
+from egoallo_ros.io.aria import WristPalmSamples
+
 if TYPE_CHECKING:  # the guidance imports torch; at run time this module stays numpy-only
     from egoallo_ros.guidance.observations import HandObservations
 
@@ -159,59 +161,6 @@ def read_hands_npz(path: Path | str) -> tuple[list[TimedHand], np.ndarray | None
 
 
 # --- Aria MPS wrist and palm poses (§8.5) ---------------------------------------------------
-
-
-@dataclass(frozen=True)
-class WristPalmSamples:
-    """MPS wrist/palm estimates in the device frame, per CSV row and side (0 left, 1 right).
-
-    stamps_ns (M,); confidence (M, 2) (−1 = not tracked); wrist, palm (M, 2, 3) metres;
-    palm_normal (M, 2, 3) unit, NaN where the file has no normals (v1 files).
-    """
-
-    stamps_ns: np.ndarray
-    confidence: np.ndarray
-    wrist: np.ndarray
-    palm: np.ndarray
-    palm_normal: np.ndarray
-
-
-def read_wrist_and_palm_poses(path: Path | str) -> WristPalmSamples:
-    """Read ``wrist_and_palm_poses.csv`` (v1, or v2 with normals) with pandas.
-
-    Columns as MPS writes them (checked on the sample files): ``tracking_timestamp_us``,
-    ``{left,right}_tracking_confidence``, ``t{x,y,z}_{side}_{wrist,palm}_device`` and in v2
-    ``n{x,y,z}_{side}_palm_device``.
-    """
-    import pandas as pd
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"wrist and palm poses not found: {path}")
-    df = pd.read_csv(path)
-    if "tracking_timestamp_us" not in df.columns:
-        raise ValueError(f"{path}: no tracking_timestamp_us column; not an MPS wrist/palm CSV")
-    M = len(df)
-    conf = np.full((M, 2), -1.0)
-    wrist = np.zeros((M, 2, 3))
-    palm = np.zeros((M, 2, 3))
-    normal = np.full((M, 2, 3), np.nan)
-    for s, side in enumerate(SIDES):
-        col = f"{side}_tracking_confidence"
-        if col not in df.columns:
-            raise ValueError(f"{path}: missing column {col}")
-        conf[:, s] = df[col].to_numpy(np.float64)
-        for name, arr in (("wrist", wrist), ("palm", palm)):
-            cols = [f"t{a}_{side}_{name}_device" for a in "xyz"]
-            arr[:, s] = df[cols].to_numpy(np.float64)
-        ncols = [f"n{a}_{side}_palm_device" for a in "xyz"]
-        if all(c in df.columns for c in ncols):
-            n = df[ncols].to_numpy(np.float64)
-            norm = np.linalg.norm(n, axis=-1, keepdims=True)
-            normal[:, s] = np.where(norm > 1e-9, n / np.where(norm > 1e-9, norm, 1.0), np.nan)
-    order = np.argsort(df["tracking_timestamp_us"].to_numpy(np.int64), kind="stable")
-    stamps = df["tracking_timestamp_us"].to_numpy(np.int64)[order] * 1000
-    return WristPalmSamples(stamps, conf[order], wrist[order], palm[order], normal[order])
 
 
 def aria_wrist_observations(samples: WristPalmSamples, target_ns: np.ndarray,

@@ -27,6 +27,7 @@ from egoallo_ros.io.bags import (
     DEVICE_FRAME,
     DEVICE_POSE,
     FLOOR_HEIGHT,
+    MPS_WRIST_PALM,
     POINTS,
     RGB_FRAME,
     RGB_IMAGE,
@@ -214,12 +215,18 @@ def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
         stream.append((s, 3, RGB_IMAGE, lambda s=s, j=jpeg: rc.compressed_image(s, RGB_FRAME, j)))
         stream.append((s, 4, RGB_INFO, lambda s=s: rc.camera_info(
             s, RGB_FRAME, pinhole.width, pinhole.height, fx, fy, cx, cy)))
+    hands = _wrist_palm_rows(csv, t0, t_end)
+    for i, s in enumerate(hands.stamps_ns.tolist() if hands is not None else []):
+        assert hands is not None
+        stream.append((s, 5, MPS_WRIST_PALM, lambda s=s, i=i: rc.wrist_palm_array(
+            s, hands.confidence[i], hands.wrist[i], hands.palm[i], hands.palm_normal[i])))
     stream.sort(key=lambda e: (e[0], e[1]))
     for s, _, topic, make in stream:
         add(s, topic, make)
 
     with BagWriter(out, storage=storage, overwrite=overwrite) as writer:
-        for topic, msgtype, latched in _aria_topic_table(T_device_cpf is not None, bool(images)):
+        for topic, msgtype, latched in _aria_topic_table(T_device_cpf is not None, bool(images),
+                                                         hands is not None):
             writer.add_topic(topic, msgtype, latched=latched)
         for stamp, _, topic, make, latched in tqdm(events, desc="aria-to-bag", unit="msg",
                                                    disable=not progress, file=sys.stderr):
@@ -228,7 +235,26 @@ def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
     return report
 
 
-def _aria_topic_table(with_cpf: bool, with_images: bool) -> list[tuple[str, str, bool]]:
+def _wrist_palm_rows(csv: Path, t0: int, t_end: int) -> aria.WristPalmSamples | None:
+    """
+    The MPS hand tracking rows within the bag's time span, or None without hand tracking.
+
+    Looks for ``hand_tracking/wrist_and_palm_poses_v2.csv`` (with palm normals), else v1, in
+    the MPS folder that holds the trajectory CSV (beside its ``trajectory/`` or in it).
+    """
+    for folder in (csv.parent.parent / "hand_tracking", csv.parent / "hand_tracking"):
+        for name in ("wrist_and_palm_poses_v2.csv", "wrist_and_palm_poses.csv"):
+            if (folder / name).is_file():
+                rows = aria.read_wrist_and_palm_poses(folder / name)
+                keep = (rows.stamps_ns >= t0) & (rows.stamps_ns <= t_end)
+                return aria.WristPalmSamples(rows.stamps_ns[keep], rows.confidence[keep],
+                                             rows.wrist[keep], rows.palm[keep],
+                                             rows.palm_normal[keep])
+    return None
+
+
+def _aria_topic_table(with_cpf: bool, with_images: bool,
+                      with_hands: bool = False) -> list[tuple[str, str, bool]]:
     """(topic, type, latched) of an Aria bag, in registration order."""
     table = [(DEVICE_POSE, rc.POSE_STAMPED, False), (TF, rc.TF_MESSAGE, False),
              (FLOOR_HEIGHT, rc.FLOAT64, True), (POINTS, rc.POINT_CLOUD2, True),
@@ -237,4 +263,6 @@ def _aria_topic_table(with_cpf: bool, with_images: bool) -> list[tuple[str, str,
         table += [(CPF_POSE, rc.POSE_STAMPED, False), (TF_STATIC, rc.TF_MESSAGE, True)]
     if with_images:
         table += [(RGB_IMAGE, rc.COMPRESSED_IMAGE, False), (RGB_INFO, rc.CAMERA_INFO, False)]
+    if with_hands:
+        table += [(MPS_WRIST_PALM, rc.FLOAT64_ARRAY, False)]
     return table

@@ -33,6 +33,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from egoallo_ros.io import ros_convert as rc
+from egoallo_ros.io.aria import WristPalmSamples
 from egoallo_ros.io.trajectory import CpfTrajectory, validate_timestamps
 
 TYPESTORE = rc.TYPESTORE
@@ -51,6 +52,9 @@ POINTS = "/aria/points"
 RGB_IMAGE = "/aria/camera_rgb/image/compressed"
 RGB_INFO = "/aria/camera_rgb/camera_info"
 CALIBRATION = "/aria/calibration"
+#: Aria MPS wrist and palm estimates, one std_msgs/Float64MultiArray per CSV row (see
+#: `ros_convert.wrist_palm_array`; the message type has no header, so the stamp is inside).
+MPS_WRIST_PALM = "/aria/mps/wrist_and_palm"
 TF = "/tf"
 TF_STATIC = "/tf_static"
 
@@ -296,3 +300,18 @@ def read_cpf_trajectory(bag: Path | str, floor_z: float | None = None,
         return cpf_from_device(DeviceTrajectory(stamps, Ts), T_device_cpf, floor_z)
     except ValueError as exc:
         raise ValueError(f"{bag}: {exc}") from None
+
+
+def read_wrist_palm(bag: Path | str) -> WristPalmSamples | None:
+    """The MPS wrist/palm rows of an Aria bag (`MPS_WRIST_PALM`), or None if it has none."""
+    rows = []
+    with open_bag(bag) as reader:
+        for conn, _, raw in iter_messages(reader, [MPS_WRIST_PALM]):
+            msg = deserialize(raw, conn.msgtype, bag)
+            rows.append(np.asarray(msg.data, dtype=np.float64))
+    if not rows:
+        return None
+    a = np.stack([r for r in rows if r.shape == (rc.WRIST_PALM_SIZE,)])
+    sides = a[:, 1:].reshape(-1, 2, 10)
+    return WristPalmSamples(a[:, 0].astype(np.int64), sides[..., 0], sides[..., 1:4],
+                            sides[..., 4:7], sides[..., 7:10])

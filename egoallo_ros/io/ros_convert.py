@@ -115,6 +115,22 @@ def float64_array(values: np.ndarray, label: str) -> Any:
                             data=v)
 
 
+#: Values of one MPS wrist/palm message: the stamp (ns), then per side (left, right) the
+#: tracking confidence (-1: not tracked), wrist xyz, palm xyz and palm normal xyz (NaN:
+#: unknown, v1 files), in the device frame, metres.
+WRIST_PALM_SIZE = 21
+WRIST_PALM_LABEL = ("stamp_ns,{left,right}:confidence,wrist_xyz,palm_xyz,palm_normal_xyz "
+                    "(aria_device frame, m; confidence -1 = not tracked)")
+
+
+def wrist_palm_array(stamp: int, confidence: np.ndarray, wrist: np.ndarray, palm: np.ndarray,
+                     palm_normal: np.ndarray) -> Any:
+    """std_msgs/Float64MultiArray of one MPS row: confidence (2,), wrist, palm, normal (2, 3)."""
+    sides = np.concatenate([np.asarray(confidence, np.float64)[:, None], wrist, palm,
+                            palm_normal], axis=1)  # (2, 10)
+    return float64_array(np.concatenate([[float(stamp)], sides.ravel()]), WRIST_PALM_LABEL)
+
+
 def clock(stamp: int) -> Any:
     """rosgraph_msgs/Clock."""
     return T[CLOCK](clock=time_msg(stamp))
