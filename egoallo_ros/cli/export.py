@@ -9,6 +9,11 @@ from typing import Any
 import numpy as np
 
 
+#: Estimate keys with a leading sample axis (`Estimate.to_npz_dict`).
+PER_SAMPLE = ("Ts_world_root", "body_quats", "left_hand_quats", "right_hand_quats", "contacts",
+              "betas", "joints_world")
+
+
 def _export(args: argparse.Namespace) -> int:
     from egoallo_ros.body.model import BodyModel
     from egoallo_ros.motion.export import (
@@ -23,9 +28,9 @@ def _export(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.format == "npz":
-        np.savez(out, **{k: v[args.sample:args.sample + 1] if v.ndim and v.shape[0] == len(
-            data["Ts_world_root"]) and k not in ("Ts_world_cpf", "timestamps_ns", "frame_nums")
-            else v for k, v in data.items()})
+        one: dict[str, Any] = {k: v[args.sample:args.sample + 1] if k in PER_SAMPLE else v
+                               for k, v in data.items()}
+        np.savez(out, **one)
     else:
         model = BodyModel.load(args.body_model)
         text = (estimate_bvh if args.format == "bvh" else estimate_csv)(data, model, args.sample)
