@@ -92,3 +92,23 @@ def test_aria_to_bag_writes_mps_wrists(tmp_path: Path, aria_dir: Path) -> None:
     np.testing.assert_array_equal(got.palm, csv.palm[inside])
     np.testing.assert_array_equal(got.palm_normal, csv.palm_normal[inside])
     assert (got.confidence[:, 1] > 0.7).sum() >= 3  # the walk's confident right wrist
+
+
+def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path) -> None:
+    """The bag path: aria-to-bag (with the VRS: CPF, /tf_static), then estimate BAG."""
+    from egoallo_ros.io import bags
+
+    bag = tmp_path / "aria.mcap"
+    assert main(["aria-to-bag", "--mps", str(aria_dir / "mps_sample"), "--vrs",
+                 str(aria_dir / "aea" / "recording.vrs"), "--out", str(bag),
+                 "--no-progress"]) == 0
+    T_device_cpf = bags.read_T_device_cpf(bag)
+    assert T_device_cpf is not None
+    traj = load_trajectory(bag)
+    observed = _observed(aria_dir, traj, T_device_cpf)
+    assert len(observed) >= 3
+    assert main(["estimate", str(bag), "--steps", "3", "--guidance", "post", "--mps-hands",
+                 str(bag), "--out", str(tmp_path / "mps.npz")]) == 0
+    joints = np.load(tmp_path / "mps.npz")["joints_world"][0]
+    err = np.array([np.linalg.norm(joints[k, RIGHT_WRIST_52] - w) for k, w in observed])
+    assert err.max() < 0.08, err

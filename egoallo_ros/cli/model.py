@@ -62,9 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--vrs", default=None, help="VRS file for T_device_cpf (MPS input)")
     p.add_argument("--hands", default=None,
                    help="hand observations from `egoallo detect-hands` (hands.npz)")
-    p.add_argument("--mps-hands", default=None, metavar="CSV",
-                   help="Aria MPS wrist_and_palm_poses(_v2).csv: confident wrists guide the "
-                        "body (needs --vrs and --guidance post|inner)")
+    p.add_argument("--mps-hands", default=None, metavar="CSV|BAG",
+                   help="Aria MPS wrist_and_palm_poses(_v2).csv (needs --vrs) or a bag from "
+                        "aria-to-bag: confident wrists guide the body (--guidance post|inner)")
     p.add_argument("--guidance-mode", default=None,
                    help="no_hands, aria_wrist_only, aria_hamer, hamer_wrist, hamer_reproj2, … "
                         "(default: aria_wrist_only with --mps-hands, aria_hamer with both, "
@@ -155,24 +155,40 @@ def _export_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _mps_wrists(args: argparse.Namespace, trajectory: Any) -> Any:
-    """MPS wrist/palm rows (`--mps-hands`) at the trajectory's output frames, world frame."""
+    """
+    MPS wrist/palm rows (`--mps-hands`) at the trajectory's output frames, world frame.
+
+    A CSV needs `--vrs` for T_device_cpf (its rows are in the device frame); a bag written by
+    aria-to-bag carries both (its MPS wrist topic and /tf_static).
+    """
     from egoallo_ros.hands.observations import aria_wrists_along
+    from egoallo_ros.io import bags
     from egoallo_ros.io.aria import (
         load_device_calibration,
         read_wrist_and_palm_poses,
         T_device_cpf_from_calibration,
     )
 
-    if args.vrs is None:
-        raise ValueError("--mps-hands needs --vrs (the glasses' calibration: the MPS wrists "
-                         "are in the device frame, the trajectory in the CPF's)")
-    samples = read_wrist_and_palm_poses(args.mps_hands)
-    T_device_cpf = T_device_cpf_from_calibration(load_device_calibration(args.vrs))
+    path = Path(args.mps_hands)
+    if path.is_dir() or path.suffix in (".mcap", ".db3"):
+        samples = bags.read_wrist_palm(path)
+        if samples is None:
+            raise ValueError(f"{path}: no {bags.MPS_WRIST_PALM} topic (aria-to-bag writes it "
+                             "when the MPS folder has hand_tracking/)")
+        T_device_cpf = bags.read_T_device_cpf(path)
+        if T_device_cpf is None:
+            raise ValueError(f"{path}: no {bags.DEVICE_FRAME} -> {bags.CPF_FRAME} in /tf_static")
+    else:
+        if args.vrs is None:
+            raise ValueError("--mps-hands CSV needs --vrs (the glasses' calibration: the MPS "
+                             "wrists are in the device frame, the trajectory in the CPF's)")
+        samples = read_wrist_and_palm_poses(path)
+        T_device_cpf = T_device_cpf_from_calibration(load_device_calibration(args.vrs))
     aria = aria_wrists_along(samples, trajectory.timestamps_ns, trajectory.T_world_cpf,
                              T_device_cpf)
     n = int(aria.valid.sum())
-    print(f"{args.mps_hands}: {n} confident wrist observations at the output frames"
-          + (" (a v1 file has no palm normals; use wrist_and_palm_poses_v2.csv)"
+    print(f"{path}: {n} confident wrist observations at the output frames"
+          + (" (v1 rows have no palm normals; use wrist_and_palm_poses_v2.csv)"
              if n == 0 and np.isnan(samples.palm_normal).all() else ""))
     return aria
 

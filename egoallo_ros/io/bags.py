@@ -315,3 +315,14 @@ def read_wrist_palm(bag: Path | str) -> WristPalmSamples | None:
     sides = a[:, 1:].reshape(-1, 2, 10)
     return WristPalmSamples(a[:, 0].astype(np.int64), sides[..., 0], sides[..., 1:4],
                             sides[..., 4:7], sides[..., 7:10])
+
+
+def read_T_device_cpf(bag: Path | str) -> np.ndarray | None:
+    """T_device_cpf (7,) from an Aria bag's /tf_static, or None if it has none."""
+    from egoallo_ros.io.tf_tree import StaticTfTree
+
+    tree = StaticTfTree()
+    with open_bag(bag) as reader:
+        for conn, _, raw in iter_messages(reader, [TF_STATIC]):
+            tree.add_transforms(deserialize(raw, conn.msgtype, bag).transforms)
+    return tree.lookup(DEVICE_FRAME, CPF_FRAME)
