@@ -98,8 +98,20 @@ def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path) ->
     """The bag path: aria-to-bag (with the VRS: CPF, /tf_static), then estimate BAG."""
     from egoallo_ros.io import bags
 
+    # The sample's last 3 s (where the confident rows are), as an MPS folder of its own.
+    mps = aria_dir / "mps_sample"
+    (tmp_path / "mps" / "trajectory").mkdir(parents=True)
+    (tmp_path / "mps" / "hand_tracking").symlink_to(mps / "hand_tracking")
+    for f in (mps / "trajectory").iterdir():
+        if f.name != "closed_loop_trajectory.csv":
+            (tmp_path / "mps" / "trajectory" / f.name).symlink_to(f)
+    lines = (mps / "trajectory" / "closed_loop_trajectory.csv").read_text().splitlines()
+    t_us = [int(line.split(",")[1]) for line in lines[1:]]
+    (tmp_path / "mps" / "trajectory" / "closed_loop_trajectory.csv").write_text("\n".join(
+        [lines[0]] + [line for line, t in zip(lines[1:], t_us) if t >= t_us[-1] - 3_000_000])
+        + "\n")
     bag = tmp_path / "aria.mcap"
-    assert main(["aria-to-bag", "--mps", str(aria_dir / "mps_sample"), "--vrs",
+    assert main(["aria-to-bag", "--mps", str(tmp_path / "mps"), "--vrs",
                  str(aria_dir / "aea" / "recording.vrs"), "--out", str(bag),
                  "--no-progress"]) == 0
     T_device_cpf = bags.read_T_device_cpf(bag)
