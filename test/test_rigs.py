@@ -279,7 +279,7 @@ def test_prepare_bandai_unchanged_and_rigs_mixed(tmp_path: Path, model: BodyMode
     """
     Today's Bandai training data, now through the rig map, next to a CMU-named clip.
 
-    The reference is `prepare-data`'s output before rig maps (commit 79f61e8, the walk clip,
+    The reference is `prepare-data`'s output before rig maps (commit 79f61e855a1d, the walk clip,
     seed 0, one shape augmentation). It is compared to float32 rounding and the β fit's
     tolerance: the old code itself changes those last bits with torch's thread count.
     """
