@@ -62,6 +62,13 @@ def _expected_device_rows(mps: Path) -> pd.DataFrame:
     return df.iloc[::max(1, int(fps // 30))]
 
 
+def _hand_rows_within(mps: Path, rows: pd.DataFrame) -> int:
+    """MPS wrist/palm rows between the first and the last pose written (raw CSV column)."""
+    t = pd.read_csv(mps / "hand_tracking" / "wrist_and_palm_poses_v2.csv")["tracking_timestamp_us"]
+    first, last = rows["tracking_timestamp_us"].iloc[0], rows["tracking_timestamp_us"].iloc[-1]
+    return int(((t >= first) & (t <= last)).sum())
+
+
 def test_aria_to_bag_round_trip(aria_bag: tuple[Path, AriaBagReport],
                                 aria_paths: tuple[Path, Path]) -> None:
     path, report = aria_bag
@@ -76,6 +83,7 @@ def test_aria_to_bag_round_trip(aria_bag: tuple[Path, AriaBagReport],
         bags.CALIBRATION: (rc.STRING, 1, True),
         bags.RGB_IMAGE: (rc.COMPRESSED_IMAGE, 8, False),
         bags.RGB_INFO: (rc.CAMERA_INFO, 8, False),
+        bags.MPS_WRIST_PALM: (rc.FLOAT64_ARRAY, _hand_rows_within(mps, rows), False),
     }
     assert summary == expected
 
