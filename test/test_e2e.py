@@ -135,9 +135,8 @@ def test_counts_and_30hz_stamps(runs: list[Run]) -> None:
         assert got[1] == (count + frames if topic == "/tf" else count), topic
     for topic in PER_FRAME:
         assert summary[topic][1] == frames, topic
-    shapes = summary[f"{P}/urdf"][1]
-    assert 1 <= shapes <= frames // HOP
-    assert summary[f"{P}/betas"][1] == summary[f"{P}/height"][1] == shapes
+    # One wearer, one held shape: the latched body goes out once.
+    assert summary[f"{P}/urdf"][1] == summary[f"{P}/betas"][1] == summary[f"{P}/height"][1] == 1
     assert all(summary[f"{P}/{t}"][2] for t in ("urdf", "betas", "height"))
     assert summary["/diagnostics"][1] >= 2
 
@@ -235,6 +234,27 @@ def test_feet_near_the_floor(runs: list[Run]) -> None:
     assert walking.mean() > 0.8
     assert abs(float(np.median(feet[walking]))) < 0.15, np.median(feet[walking])
     assert np.mean(np.abs(feet[walking]) < 0.3) > 0.9
+
+
+def test_body_shape_is_constant(runs: list[Run]) -> None:
+    """Bones measured on the published skeleton are constant and are the URDF's bones."""
+    run = runs[0]
+    markers = run.messages(f"{P}/markers")
+    J = np.stack([np.array([[p.x, p.y, p.z] for p in m.markers[0].points + m.markers[2].points])
+                  for m in markers])  # (T, 52, 3): 22 body joints, then 30 hand joints
+    parents = [urdf.parent_of(j) for j in range(1, 52)]
+    bones = np.linalg.norm(J[:, 1:] - J[:, parents], axis=-1)  # (T, 51)
+    assert float(np.max(bones.max(axis=0) - bones.min(axis=0))) < 0.002
+    robot, = run.messages(f"{P}/urdf")
+    root = ET.fromstring(robot.data)
+    origins = {j.get("name"): np.array(j.find("origin").get("xyz").split(), dtype=float)
+               for j in root.iter("joint") if j.find("origin") is not None}
+    urdf_bones = np.array([np.linalg.norm(origins[f"{urdf.link_name(j, 'wearer')}_"
+                                                 f"{urdf.AXES[0]}"]) for j in range(1, 52)])
+    np.testing.assert_allclose(urdf_bones, np.median(bones, axis=0), atol=0.002)
+    betas, = run.messages(f"{P}/betas")
+    np.testing.assert_allclose(run.npz["betas"][0], np.broadcast_to(
+        np.asarray(betas.data), run.npz["betas"][0].shape), atol=1e-12)
 
 
 # --- determinism and bad bags ---------------------------------------------------------------

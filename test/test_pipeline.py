@@ -13,7 +13,7 @@ from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.estimate import estimate, local_quats_of
-from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+from egoallo_ros.pipeline.stream import ShapeHold, StreamConfig, StreamingEstimator
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +79,40 @@ def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDe
     assert stamps == list(traj.timestamps_ns[1:])
     joints = np.stack([f.joints_world for f in emitted])
     lengths = _bone_lengths(joints, body_model)
-    # Betas vary per frame, so bones may vary a little, never wildly.
-    assert np.all(np.abs(lengths - lengths.mean(0)) < 0.05)
+    # One held shape for the stream: every frame has its β and its bones (float32 FK).
+    betas = np.stack([f.betas for f in emitted])
+    np.testing.assert_array_equal(betas, np.broadcast_to(betas[0], betas.shape))
+    rest = body_model.with_shape(torch.as_tensor(betas[0], dtype=torch.float32))
+    want = rest.t_parent_joint.norm(dim=-1).double().numpy()
+    np.testing.assert_allclose(lengths, np.broadcast_to(want, lengths.shape), atol=1e-4)
     with pytest.raises(ValueError, match="does not follow"):
         stream.feed(int(traj.timestamps_ns[-1]), traj.T_world_cpf[-1])
+
+
+def test_shape_hold_keeps_one_body_until_it_really_changes(body_model: BodyModel) -> None:
+    """Noisy windows of one wearer keep the first shape; a lasting other wearer re-shapes it."""
+    rng = np.random.default_rng(0)
+    hold = ShapeHold(body_model, tolerance_m=0.03, horizon=48)
+    small, tall = np.zeros(16), np.zeros(16)
+    small[0], tall[0] = -1.5, 1.5
+
+    def window(mean: np.ndarray) -> np.ndarray:
+        return mean + 0.3 * rng.standard_normal((16, 16))  # 16 frames' sampled β
+
+    assert hold.update(window(small)) and hold.betas is not None  # the first window holds
+    first = hold.betas.copy()
+    assert not any(hold.update(window(small)) for _ in range(30))
+    np.testing.assert_array_equal(hold.betas, first)
+    changed = [hold.update(window(tall)) for _ in range(30)]
+    # A new wearer 3 β₀ taller: re-shaped once (twice if the evidence was still mixed), never
+    # before the windows of one horizon (48 frames) differ, never again once held.
+    height = [hold.size(b)[-1] for b in (small, tall)]
+    assert height[1] - height[0] > 0.1
+    assert 1 <= hold.changes == sum(changed) <= 2 and not any(changed[:2])
+    assert not any(changed[10:])
+    assert np.max(np.abs(hold.size(hold.betas) - hold.size(tall))) < 0.03
+    with pytest.raises(ValueError):
+        ShapeHold(body_model, tolerance_m=0.0, horizon=10)
 
 
 def test_streaming_post_guidance_reduces_skating(body_model: BodyModel,

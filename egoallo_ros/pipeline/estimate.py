@@ -47,7 +47,12 @@ class Estimate:
     state: DenoiseState
 
     def to_npz_dict(self) -> dict[str, np.ndarray]:
-        """The official output keys (§11), plus `joints_world`."""
+        """The official output keys (§11), plus `joints_world` and `stream_betas`.
+
+        `betas (S, T, 16)` stay per frame as sampled (each window its own); `stream_betas
+        (S, 16)` is their mean over the sequence, the one shape a consumer should build the
+        body from (what the streaming estimator holds, `pipeline.stream.ShapeHold`).
+        """
         S, T = self.Ts_world_root.shape[:2]
         body_quats = matrix_to_quat(self.state.body_rotmats).numpy()
         if self.state.hand_rotmats is not None:
@@ -62,6 +67,7 @@ class Estimate:
             "right_hand_quats": hands[:, :, 15:],
             "contacts": self.state.contacts.numpy(),
             "betas": self.state.betas.numpy(),
+            "stream_betas": self.state.betas.mean(dim=-2).numpy(),
             "frame_nums": np.arange(1, T + 1),
             "timestamps_ns": self.timestamps_ns,
             "joints_world": self.joints_world,

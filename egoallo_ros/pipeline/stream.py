@@ -9,6 +9,11 @@ returns the new frames) and `flush` when the stream ends or breaks, so the frame
 are emitted too and no accepted pose is left without its frame. The estimator node, process-bag
 and the benchmarks all drive it this way.
 
+The body keeps one shape (`ShapeHold`): each window's sampled β only updates a running mean,
+and the frames are posed with a held β that changes only when that mean's bone lengths or
+height move beyond `shape_tolerance_m` — so a stream's bones and height are constant and the
+latched URDF goes out once per body.
+
 Hand observations (`push_hand`, camera frame, with `set_T_camera_cpf`) join the guidance of
 every window they fall in, matched to its frames as offline does (§8.2,
 `hands.observations.correspond`).
@@ -20,13 +25,14 @@ had arrived when it ran.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import time
 
 import numpy as np
 import torch
 
 from egoallo_ros.body.model import BodyModel
+from egoallo_ros.body.urdf import height_proxy
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
 from egoallo_ros.guidance.observations import HandObservations
@@ -148,6 +154,69 @@ class ContinuityGate:
         return GateResult(poses, True, dropped)
 
 
+class ShapeHold:
+    """One body shape for a stream: sampled β averaged over recent windows, held with hysteresis.
+
+    Why: each window samples its own β, and the frames' bones and height would follow it
+    (up to 6 cm of shin over 11 s of the demo bag). The held β starts at the first window's.
+    It is replaced by the mean β of the windows of the last `horizon` frames only when that
+    mean puts a bone length or the height further from the held body than `tolerance_m` plus
+    twice the standard error of the difference (the windows' own scatter, over the windows
+    behind each side): a confident, lasting difference — a different wearer, or a held shape
+    from a single outlying window — not the window-to-window scatter of one wearer.
+    """
+
+    def __init__(self, body_model: BodyModel, tolerance_m: float, horizon: int) -> None:
+        """Bones or height moving by more than `tolerance_m` (m) re-shape the body."""
+        if tolerance_m <= 0 or horizon < 1:
+            raise ValueError("ShapeHold needs tolerance_m > 0 and horizon >= 1")
+        self._body_model, self.tolerance_m, self.horizon = body_model, tolerance_m, horizon
+        #: (frames, β (16,), size (52,)) of the windows of the last `horizon` frames.
+        self._recent: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        #: (16,) the held β; None before the first window.
+        self.betas: np.ndarray | None = None
+        self._held_size = np.zeros(52)
+        self._held_windows = 0
+        #: Times the held β changed after the first (a re-shaped body).
+        self.changes = 0
+
+    def size(self, betas: np.ndarray) -> np.ndarray:
+        """(52,) the 51 bone lengths and the standing height (m) of a body with β (16,)."""
+        with torch.inference_mode():
+            shaped = self._body_model.with_shape(torch.as_tensor(betas, dtype=torch.float32))
+            offsets = shaped.t_parent_joint.double().numpy()
+        return np.append(np.linalg.norm(offsets, axis=-1), height_proxy(offsets))
+
+    def update(self, betas: np.ndarray) -> bool:
+        """Add one window's sampled β (F, 16) of its F new frames; True if the held β changed."""
+        frames, window_mean = len(betas), np.asarray(betas, dtype=np.float64).mean(axis=0)
+        if not frames or not float32_safe(window_mean):
+            return False
+        self._recent.append((frames, window_mean, self.size(window_mean)))
+        while sum(n for n, _, _ in self._recent) - self._recent[0][0] >= self.horizon:
+            self._recent.popleft()
+        if self.betas is None:
+            self._hold(window_mean, self.size(window_mean), 1)
+            return True
+        n = len(self._recent)
+        if sum(f for f, _, _ in self._recent) < self.horizon or n < 2:
+            return False
+        weights = np.array([f for f, _, _ in self._recent], dtype=np.float64)
+        sizes = np.stack([s for _, _, s in self._recent])
+        scatter = sizes.std(axis=0, ddof=1)
+        margin = self.tolerance_m + 2.0 * scatter * np.sqrt(1.0 / self._held_windows + 1.0 / n)
+        if not np.any(np.abs(np.average(sizes, axis=0, weights=weights) - self._held_size)
+                      > margin):
+            return False
+        mean = np.average(np.stack([b for _, b, _ in self._recent]), axis=0, weights=weights)
+        self._hold(mean, self.size(mean), n)
+        self.changes += 1
+        return True
+
+    def _hold(self, betas: np.ndarray, size: np.ndarray, windows: int) -> None:
+        self.betas, self._held_size, self._held_windows = betas.copy(), size, windows
+
+
 @dataclass(frozen=True)
 class StreamConfig:
     """Streaming settings: a window of 128 frames re-sampled every `hop` frames."""
@@ -169,6 +238,11 @@ class StreamConfig:
     #: Guidance mode of windows with hand observations (`push_hand`): "hamer_wrist" (hand
     #: pose + wrist) or "hamer_reproj2" (+ keypoint reprojection). Others use "no_hands".
     hand_mode: str = "hamer_wrist"
+    #: The held body shape changes only when the windows of the last `shape_horizon` frames
+    #: put a bone length or the height further away than this (m) plus their own scatter
+    #: (`ShapeHold`); 225 frames = 7.5 s at 30 Hz.
+    shape_tolerance_m: float = 0.03
+    shape_horizon: int = 225
 
     def __post_init__(self) -> None:
         """Reject settings that cannot stream."""
@@ -176,6 +250,8 @@ class StreamConfig:
             raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
         if self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1:
             raise ValueError("steps, warm_steps and num_samples must be ≥ 1")
+        if not self.shape_tolerance_m > 0 or self.shape_horizon < 1:
+            raise ValueError("shape_tolerance_m must be > 0 and shape_horizon >= 1")
         if not 1 <= self.t_restart <= 1000:
             raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
         if self.guidance not in ("off", "post", "inner"):
@@ -205,7 +281,7 @@ class FrameEstimate:
     Ts_world_joint: np.ndarray
     #: (52, 3) world joint positions, pelvis first.
     joints_world: np.ndarray
-    #: (16,) body shape coefficients.
+    #: (16,) body shape coefficients: the stream's held β (`ShapeHold`), not the window's.
     betas: np.ndarray
     #: (21,) raw predicted contact values.
     contacts: np.ndarray
@@ -251,6 +327,8 @@ class StreamingEstimator:
         self._hands: deque[TimedHand] = deque(maxlen=4 * (config.window + 1))
         self._T_camera_cpf: np.ndarray | None = None
         self._hand_frames = 0
+        #: The stream's body shape; kept over `reset` (the same wearer).
+        self.shape = ShapeHold(self._body_model, config.shape_tolerance_m, config.shape_horizon)
         #: The last window run (None before the first).
         self.last_window: WindowRun | None = None
 
@@ -274,7 +352,8 @@ class StreamingEstimator:
         """Forget the buffer and what was emitted (e.g. after a tracking gap).
 
         Hand observations stay: they are matched by stamp, and those that arrived ahead of
-        the poses after the gap are still needed.
+        the poses after the gap are still needed. The held body shape stays too: a gap or a
+        clock step does not change the wearer.
         """
         self._stamps.clear()
         self._poses.clear()
@@ -314,12 +393,23 @@ class StreamingEstimator:
             return None
         return to_guidance(frames, self._T_camera_cpf)
 
-    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[FrameEstimate]:
+    @property
+    def pending_frames(self) -> int:
+        """Frames buffered that no window has emitted yet."""
+        return self._new_frames
+
+    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray,
+             defer: bool = False) -> list[FrameEstimate]:
         """Append one 30 Hz CPF pose (7,) wxyz_xyz; the frames of the window it completes.
 
-        Stamps must increase. Usually no window is due and the list is empty.
+        Stamps must increase. Usually no window is due and the list is empty. `defer`
+        (back-pressure: the caller has more poses waiting) postpones a due window while fewer
+        than `window // 2` frames wait, so one window then emits several hops: fewer windows
+        per frame, every frame still emitted and pinned to the ones before.
         """
         self._push(timestamp_ns, T_world_cpf)
+        if defer and self._emitted and self._new_frames < self.config.window // 2:
+            return []
         return self._run_window() if self._due() else []
 
     def flush(self) -> list[FrameEstimate]:
@@ -379,8 +469,11 @@ class StreamingEstimator:
                             fast=self.config.fast)
         first_new = len(prefix_rows)
         new = state.apply(lambda x: x[:, first_new:])
+        self.shape.update(new.betas.mean(dim=0).double().numpy())
+        assert self.shape.betas is not None
+        held = torch.as_tensor(self.shape.betas, dtype=torch.float32).expand(new.betas.shape)
         with torch.inference_mode():
-            posed = pose_bodies(self._body_model, new, Ts[1 + first_new:])
+            posed = pose_bodies(self._body_model, replace(new, betas=held), Ts[1 + first_new:])
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
         packed = state.pack().numpy()
@@ -399,7 +492,7 @@ class StreamingEstimator:
                 local_quats=local[0, k].double().numpy(),
                 Ts_world_joint=Ts_world_joint[0, k].double().numpy(),
                 joints_world=joints[0, k].double().numpy(),
-                betas=new.betas[0, k].double().numpy(),
+                betas=self.shape.betas.copy(),
                 contacts=new.contacts[0, k].double().numpy(),
                 window_index=self._window_index,
             )
