@@ -56,7 +56,6 @@
     urdf_beta_tolerance: 0.05
     max_queue: 4096
     idle_flush_s: 1.0                 # no pose for this long: emit the partial last hop
-    worker_period_s: 0.01
     max_abs_position_m: 10000.0       # CPF poses and floor heights further out are dropped
     max_speed_mps: 20.0
     resync_poses: 3                   # CPF poses that confirm a stream break before a reset
@@ -69,5 +68,4 @@
     camera_info_topic: /aria/camera_rgb/camera_info
     min_score: 0.5
     max_pixels: 16000000              # larger images are dropped before decoding
-    worker_period_s: 0.005
     diagnostics_period_s: 1.0

@@ -814,9 +814,11 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
         msg.header.frame_id = "camera_rgb_optical"
         img_pub.publish(msg)
         time.sleep(0.01)
-    wait_for(lambda: node.counts["received"] >= 30 and node._slot is None, 5, "images handled")
-    time.sleep(0.1)
     c = node.counts
+    # Handled: nothing in the mailbox, and the image the worker holds is finished (counted).
+    wait_for(lambda: c["received"] >= 30 and node._slot is None and c["received"] == (
+        c["processed"] + c["dropped_busy"] + c["skipped_no_camera_info"]), 5, "images handled")
+    time.sleep(0.1)
     assert c["processed"] >= 3 and c["dropped_busy"] >= 5
     assert c["received"] == c["processed"] + c["dropped_busy"] + c["skipped_no_camera_info"]
     assert len(left) == c["processed"] and not right  # low-score right hand filtered out

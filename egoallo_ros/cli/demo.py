@@ -250,8 +250,8 @@ class _CapturingEstimator:
         self._inner = inner
         self._sink = sink
 
-    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[Any]:
-        frames = self._inner.feed(timestamp_ns, T_world_cpf)
+    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray, defer: bool = False) -> list[Any]:
+        frames = self._inner.feed(timestamp_ns, T_world_cpf, defer)
         self._sink.extend(frames)
         return frames
 

@@ -1,15 +1,25 @@
 """Estimator node: a sliding buffer of 30 Hz CPF poses in, the full body out, per frame.
 
 Why this shape: a diffusion window takes tens to hundreds of milliseconds, far longer than a
-33 ms frame. Subscriptions only queue (one lock, no model work) in their own callback group;
-a worker timer in a MutuallyExclusiveCallbackGroup drains that queue into the
-`StreamingEstimator` (`feed`, which runs a window whenever a hop is full). Under a
-MultiThreadedExecutor inputs, diagnostics and the window never block each other. All estimator
-calls happen on the worker, so the estimator needs no locking of its own.
+33 ms frame. Subscriptions only queue (one lock, no model work) in their own callback group and
+trigger a guard condition; its callback, the worker, in a MutuallyExclusiveCallbackGroup,
+drains that queue into the `StreamingEstimator` (`feed`, which runs a window whenever a hop is
+full). Nothing polls: an idle node wakes only for /diagnostics and the idle-flush check
+(`idle_flush_s / 4`). Under a MultiThreadedExecutor inputs, diagnostics and the window never
+block each other. All estimator calls happen on the worker, so the estimator needs no locking
+of its own.
+
+Back-pressure: when poses are still queued behind the one being fed, the worker is behind, and
+the due window is deferred (`feed(defer=True)`) until the queue is drained or half a window
+waits, so one window emits several hops (`windows_skipped` counts the hops that got no window
+of their own; every frame is still published). If the queue still fills (`max_queue`), the
+oldest poses are dropped (`dropped_queue_full`) and the stream goes on over that gap without a
+reset (`gaps_bridged`): a gap we made ourselves is not a discontinuity of the input.
 
 Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
 revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
-every joint), root/head/teleop poses, markers, foot contacts; β and height are latched. The
+every joint), root/head/teleop poses, markers, foot contacts. The body keeps the stream's held
+shape (`pipeline.stream.ShapeHold`): URDF, β and height are latched once per body. The
 messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes into bags),
 published as their CDR bytes, so a live run and a processed bag carry the same messages.
 
@@ -106,7 +116,9 @@ def default_estimator_factory(settings: Any) -> Any:
                           num_samples=settings.num_samples, seed=settings.seed,
                           guidance=settings.guidance, warm_start=settings.warm_start,
                           warm_steps=settings.warm_steps, t_restart=settings.t_restart,
-                          hand_mode=settings.hand_guidance_mode)
+                          hand_mode=settings.hand_guidance_mode,
+                          shape_tolerance_m=settings.shape_tolerance_m,
+                          shape_horizon=settings.shape_horizon)
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
     denoiser = None
@@ -169,7 +181,8 @@ class EstimatorNode(Node):
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
                        "dropped_queue_full": 0, "dropped_invalid": 0,
                        **{f"dropped_{why}": 0 for why in GATE_REASONS},
-                       "floor_dropped_invalid": 0, "window_errors": 0, "idle_flushes": 0}
+                       "floor_dropped_invalid": 0, "window_errors": 0, "idle_flushes": 0,
+                       "windows_skipped": 0, "gaps_bridged": 0}
         if self.use_hands:
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
                             "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
@@ -186,6 +199,7 @@ class EstimatorNode(Node):
 
         self._io_group = MutuallyExclusiveCallbackGroup()
         self._worker_group = MutuallyExclusiveCallbackGroup()
+        self._bridge = False  # the queue dropped poses: take the next one across the gap
         ns = f"/humans/bodies/{bid}"
         self.joint_pub = self.create_publisher(JointState, f"{ns}/joint_states", BURST_QOS)
         self.tf_pub = (self.create_publisher(TFMessage, "/tf", TF_QOS)
@@ -222,7 +236,10 @@ class EstimatorNode(Node):
                     callback_group=self._io_group)
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static,
                                      TF_STATIC_QOS, callback_group=self._io_group)
-        self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
+        self._wake = self.create_guard_condition(self._work, callback_group=self._worker_group)
+        if self.idle_flush_s > 0:
+            self.create_timer(self.idle_flush_s / 4, self._work,
+                              callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
         self.get_logger().info(
@@ -301,6 +318,15 @@ class EstimatorNode(Node):
                                         "off when robot_state_publisher does the joints).")
         self.publish_markers: bool = declare(self, "publish_markers", True,
                                              "Publish the skeleton MarkerArray.")
+        self.shape_tolerance_m: float = declare(
+            self, "shape_tolerance_m", 0.03,
+            "The held body shape (bones, height, URDF) changes only when recent windows put a "
+            "bone or the height further away than this (m) plus their own scatter.",
+            float_range=(1e-4, 1.0))
+        self.shape_horizon: int = declare(
+            self, "shape_horizon", 225,
+            "Frames of recent windows whose mean β may replace the held shape.",
+            int_range=(1, 1_000_000))
         self.urdf_beta_tolerance: float = declare(
             self, "urdf_beta_tolerance", 0.05,
             "Republish the URDF when any beta moves by more than this.",
@@ -314,8 +340,6 @@ class EstimatorNode(Node):
             "Once no CPF pose has arrived for this long (end of a stream or bag), emit the "
             "frames no window has covered yet; 0 = never (whole hops only).",
             float_range=(0.0, 3600.0))
-        self.worker_period_s: float = declare(self, "worker_period_s", 0.01,
-                                              "Worker poll period, s.", float_range=(1e-4, 1.0))
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
@@ -372,6 +396,7 @@ class EstimatorNode(Node):
             T[:4] /= np.linalg.norm(T[:4])
             self._make_room()
             self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
+        self._wake.trigger()
 
     def _make_room(self) -> None:
         """At `max_queue`, drop the oldest pose or hand (counted); floor and /tf_static stay."""
@@ -380,8 +405,11 @@ class EstimatorNode(Node):
         for i, (kind, _) in enumerate(self._queue):
             if kind in ("pose", "hand"):
                 del self._queue[i]
-                self.counts["dropped_queue_full" if kind == "pose"
-                            else "hands_dropped_queue_full"] += 1
+                if kind == "pose":
+                    self.counts["dropped_queue_full"] += 1
+                    self._bridge = True
+                else:
+                    self.counts["hands_dropped_queue_full"] += 1
                 return
 
     def _on_hand(self, msg: PoseArray, side: str) -> None:
@@ -395,10 +423,12 @@ class EstimatorNode(Node):
                 return
             self._make_room()
             self._queue.append(("hand", item))
+        self._wake.trigger()
 
     def _on_tf_static(self, msg: Any) -> None:
         with self._lock:
             self._queue.append(("tf_static", list(msg.transforms)))
+        self._wake.trigger()
 
     def _on_floor(self, msg: Float64) -> None:
         with self._lock:
@@ -409,13 +439,15 @@ class EstimatorNode(Node):
                                        throttle_duration_sec=5.0)
                 return
             self._queue.append(("floor", float(msg.data)))
+        self._wake.trigger()
 
     # -- worker group ------------------------------------------------------------------------
     def _work(self) -> None:
         """Feed queued poses to the estimator; run (and publish) every window that is due.
 
-        With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
-        emitted too (a later pose continues from them, as from any window).
+        Runs when an input arrives (the guard condition) and on the idle check. With the queue
+        empty and no pose for `idle_flush_s`, the frames short of a hop are emitted too (a
+        later pose continues from them, as from any window).
         """
         while True:
             with self._lock:
@@ -424,6 +456,9 @@ class EstimatorNode(Node):
                             and time.monotonic() - self._last_recv >= self.idle_flush_s)
                     break
                 kind, item = self._queue.popleft()
+                behind = any(k == "pose" for k, _ in self._queue)
+                bridge = kind == "pose" and self._bridge
+                self._bridge = self._bridge and not bridge
             if kind == "floor":
                 self._floor_z = item
                 self.estimator.set_floor_z(item)
@@ -434,16 +469,24 @@ class EstimatorNode(Node):
             if kind == "hand":
                 self._add_hand(*item)
                 continue
-            self._offer(*item)
+            self._offer(*item, behind=behind, bridge=bridge)
         if idle and self.idle_flush_s > 0:
             self._count_drops(self._gate.expire())  # a break nothing confirmed
             if self._guarded(self._flush):
                 self.counts["idle_flushes"] += 1
 
-    def _offer(self, stamp: int, T: np.ndarray, recv: float) -> None:
-        """Pass one queued pose through the continuity gate into the estimator."""
+    def _offer(self, stamp: int, T: np.ndarray, recv: float, behind: bool = False,
+               bridge: bool = False) -> None:
+        """Pass one queued pose through the continuity gate into the estimator.
+
+        `behind`: more poses are queued (defer the window). `bridge`: the queue dropped poses
+        before this one; a forward gap is then ours and is crossed without a reset.
+        """
         self._check_rate(stamp)
         last = self._gate.last_stamp
+        if bridge and last is not None and stamp > last:
+            self._gate.reset()  # forget the old stream's last pose: no break to confirm
+            self.counts["gaps_bridged"] += 1
         result = self._gate.offer(stamp, T)
         self._count_drops(result.dropped)
         if result.restart:
@@ -453,8 +496,10 @@ class EstimatorNode(Node):
         self._last_recv = recv
         for s, T_s in result.accepted:
             self._recv_wall[s] = recv
-            frames = self._guarded(lambda: self.estimator.feed(s, T_s))
+            pending = self.estimator.pending_frames
+            frames = self._guarded(lambda: self.estimator.feed(s, T_s, defer=behind))
             if frames:
+                self.counts["windows_skipped"] += max(0, (pending + 1) // self.hop - 1)
                 self._publish_frames(frames)
 
     def _guarded(self, run: Callable[[], Any]) -> Any:
@@ -597,6 +642,7 @@ class EstimatorNode(Node):
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
              ("window_time_s_max", float(np.max(win)) if win else 0.0),
              ("window_hand_frames", self._hand_frames),
+             ("shape_changes", self.estimator.shape.changes),
              ("hands_waiting_extrinsic", len(self._hands_waiting)),
              ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
         self.diag_pub.publish(diagnostic_array(self, status))

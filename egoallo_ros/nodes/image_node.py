@@ -1,8 +1,9 @@
 """Image node: RGB frames in, per-side 3D hand observations out (PoseArray + markers).
 
 Why it drops frames: hand detection is slower than the camera. The subscription (sensor-data
-QoS) only parks the newest frame in a one-slot mailbox; a worker in its own
-MutuallyExclusiveCallbackGroup takes it. A frame that arrives while one is still waiting
+QoS) only parks the newest frame in a one-slot mailbox and triggers a guard condition; its
+callback, the worker, in its own MutuallyExclusiveCallbackGroup, takes it (nothing polls: an
+idle node wakes only for /diagnostics). A frame that arrives while one is still waiting
 replaces it and is counted as `dropped_busy`, so the node always works on the newest image and
 never builds a backlog.
 
@@ -133,8 +134,6 @@ class ImageNode(Node):
             self, "max_pixels", 16_000_000,
             "Images with more pixels are dropped before decoding (a bound on memory).",
             int_range=(1, 1_000_000_000))
-        self.worker_period_s: float = declare(self, "worker_period_s", 0.005,
-                                              "Worker poll period, s.", float_range=(1e-4, 1.0))
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
@@ -165,7 +164,7 @@ class ImageNode(Node):
                                  qos_profile_sensor_data, callback_group=self._io_group)
         self.create_subscription(CameraInfo, self.camera_info_topic, self._on_info,
                                  qos_profile_sensor_data, callback_group=self._io_group)
-        self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
+        self._wake = self.create_guard_condition(self._work, callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
 
@@ -180,6 +179,7 @@ class ImageNode(Node):
             if self._slot is not None:
                 self.counts["dropped_busy"] += 1
             self._slot = msg
+        self._wake.trigger()
 
     def _work(self) -> None:
         with self._lock:

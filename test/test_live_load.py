@@ -1,0 +1,128 @@
+"""Live load over real DDS: an idle bringup sleeps, an overload burst degrades without a reset.
+
+The idle test runs `egoallo_bringup` as a subprocess (tiny random model, the synthetic body of
+`test_nodes`) and reads its CPU time from /proc. The burst test sends the estimator poses far
+faster than its windows run, through rclpy on loopback.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import subprocess
+import threading
+import time
+from typing import Any
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+
+from test_nodes import (  # noqa: E402
+    _bringup_command,
+    BASE_NS,
+    body_npz,
+    diag_values,
+    Graph,
+    graph,
+    PERIOD_NS,
+    pose_msg,
+    REPO,
+    T_world_device,
+    wait_for,
+)
+
+from egoallo_ros.nodes.common import (  # noqa: E402
+    CPF_STREAM_QOS,
+    DEFAULT_QOS,
+    LATCHED_QOS,
+    stamp_to_ns,
+)
+from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
+
+__all__ = ["body_npz", "graph"]  # fixtures shared with test_nodes
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/<pid>/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
+def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
+    """No busy polling: with no input, the bringup's workers sleep (< 10 % of a core)."""
+    cmd, env = _bringup_command(body_npz)
+    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
+                 60, "bringup to start")
+        assert proc.poll() is None, "".join(lines)
+        time.sleep(1.0)  # discovery settles
+        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        time.sleep(4.0)
+        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    share = (cpu1 - cpu0) / (wall1 - wall0)
+    assert share < 0.10, f"idle bringup used {share:.1%} of a core"
+
+
+def test_overload_burst_degrades_without_a_reset(graph: Graph, body_npz: Path) -> None:
+    """300 CPF poses at once into slow windows: degraded, counted, never reset.
+
+    Windows merge (several hops each), the queue bound drops and bridges, every kept pose
+    gets its frame, and the counters are on /diagnostics.
+    """
+    est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 20,
+            "warm_steps": 20, "max_queue": 120, "diagnostics_period_s": 0.2}.items()]))
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    urdfs = graph.collect(String, "/humans/bodies/wearer/urdf", LATCHED_QOS)
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    pub = graph.probe.create_publisher(PoseStamped, "egoallo/cpf_pose", CPF_STREAM_QOS)
+    wait_for(lambda: pub.get_subscription_count() >= 1, 10, "the estimator to subscribe")
+    stamps = [BASE_NS + round(k * PERIOD_NS) for k in range(300)]
+    for s in stamps:
+        pub.publish(pose_msg(s, T_world_device((s - BASE_NS) * 1e-9)))
+    seen: list[tuple[int, float]] = []
+
+    def drained() -> bool:
+        """Everything received, nothing queued or pending, no new frame for 2 s."""
+        if est.counts["received"] < len(stamps) or est._queue or est.estimator.pending_frames:
+            seen.clear()
+            return False
+        if not seen or seen[-1][0] != est.counts["frames_published"]:
+            seen.append((est.counts["frames_published"], time.monotonic()))
+        return time.monotonic() - seen[-1][1] > 2.0
+
+    wait_for(drained, 300, f"the burst to drain ({est.counts})")
+    c: dict[str, Any] = dict(est.counts)
+    assert c["resets"] == 0 and c["window_errors"] == 0, c
+    assert c["windows_skipped"] > 0, c  # one window emitted several hops
+    # The queue bound's drops are gaps of our own: crossed, each run of drops once.
+    assert (c["gaps_bridged"] >= 1) == (c["dropped_queue_full"] > 0), c
+    # Every pose the queue kept has its frame (the first anchors), in stamp order.
+    assert c["frames_published"] == len(stamps) - 1 - c["dropped_queue_full"], str(c)
+    wait_for(lambda: len(joints) == c["frames_published"], 20, "every joint state")
+    js = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert js == sorted(set(js)) and set(js) <= set(stamps[1:])
+    assert len(urdfs) == 1  # one body, sent once
+    wait_for(lambda: any(d.get("windows_skipped") == str(c["windows_skipped"])
+                         and d.get("gaps_bridged") == str(c["gaps_bridged"])
+                         and d.get("resets") == "0"
+                         for d in diag_values(diags, "estimator")), 5,
+             "the back-pressure counters on /diagnostics")
