@@ -14,6 +14,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "guidance per LM iteration, streaming latency and real-time factor on the "
                     "demo bag, offline throughput and peak memory, in one run.")
     add_arguments(p)
+    p.add_argument("--soak", type=float, default=None, metavar="SECONDS",
+                   help="instead: the real Aria walk at 1 kHz through the real nodes over DDS "
+                        "for SECONDS (output rate, latency, RSS over time, drops by cause)")
     p.set_defaults(func=_bench)
 
 
@@ -52,4 +55,24 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.soak is not None:
+        return _soak(args)
     return run_from_args(args)
+
+
+def _soak(args: argparse.Namespace) -> int:
+    """`--soak SECONDS`: print the soak report as JSON (and write it with --json)."""
+    import json
+
+    from egoallo_ros.cli.demo import DEMO_BAG, ensure_loopback_env
+    from egoallo_ros.soak import run_soak
+
+    if not args.soak > 0:
+        raise ValueError(f"--soak needs a positive number of seconds, got {args.soak}")
+    ensure_loopback_env()
+    report = run_soak(args.soak, str(DEMO_BAG), log=lambda s: print(s, flush=True))
+    text = json.dumps(report, indent=1)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0

@@ -1,0 +1,201 @@
+"""`egoallo bench --soak SECONDS`: the real Aria walk at 1 kHz through the real nodes over DDS.
+
+Why a soak beside the benchmarks: a live bringup fails over minutes, not over one clip (a
+backlog that grows, memory that creeps, resets under overload). The demo bag's 1 kHz device
+poses are published in real time, ping-ponged (forward, then backward in time order with the
+clock still running forward) so the walk stays continuous for as long as asked, into the pose
+node and the estimator with their default parameters (the shipped prior), as `egoallo_bringup`
+runs them: the pose node on its own single-threaded executor, the estimator on a
+multi-threaded one. The bag's `/tf_static` and floor height are published latched first.
+
+Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
+its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max and the drops and
+degradations by cause (pose node and estimator counters).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from egoallo_ros.io import bags
+from egoallo_ros.io import ros_convert as rc
+
+
+def _rss_mb() -> float:
+    """Resident set size of this process now (MB), from /proc (0 where there is none)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into the bag's poses and their new stamps (ns) for `seconds` of walking.
+
+    Forward, then backward, ...: each step keeps the bag's own step length, so the motion and
+    the 1 kHz rate stay continuous at the turns.
+    """
+    steps = np.diff(stamps)
+    n = len(stamps)
+    order: list[int] = []
+    out: list[int] = [int(stamps[0])]
+    k, direction = 0, 1
+    total = int(seconds * 1e9)
+    order.append(0)
+    while out[-1] - out[0] < total:
+        if not 0 <= k + direction < n:
+            direction = -direction
+        step = steps[k if direction > 0 else k - 1]
+        k += direction
+        order.append(k)
+        out.append(out[-1] + int(step))
+    return np.array(order), np.array(out, dtype=np.int64)
+
+
+def run_soak(seconds: float, bag: str, interval_s: float = 5.0,
+             log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Soak the nodes for `seconds` of live input; the report (see the module docstring).
+
+    The DDS environment must already be loopback-only (the CLI sees to it).
+    """
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    from egoallo_ros.nodes.bag_player import message_class
+    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
+    from egoallo_ros.nodes.estimator_node import EstimatorNode
+    from egoallo_ros.nodes.pose_node import PoseNode
+
+    with bags.open_bag(bag) as reader:
+        records = [(c.topic, c.msgtype, bytes(raw)) for c, _, raw in bags.iter_messages(
+            reader, [bags.DEVICE_POSE, bags.TF_STATIC, bags.FLOOR_HEIGHT])]
+    poses = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
+             if topic == bags.DEVICE_POSE]
+    if len(poses) < 2:
+        raise ValueError(f"{bag}: fewer than 2 poses on {bags.DEVICE_POSE}")
+    order, stamps = _ping_pong_stamps(
+        np.array([rc.stamp_ns(p.header.stamp) for p in poses], dtype=np.int64), seconds)
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    single = SingleThreadedExecutor(context=context)
+    multi = MultiThreadedExecutor(num_threads=3, context=context)
+    nodes: list[Any] = []
+    try:
+        pose = PoseNode(context=context)
+        est = EstimatorNode(context=context)
+        driver = Node("egoallo_soak_driver", context=context)
+        nodes += [pose, est, driver]
+        single.add_node(pose)
+        for node in (est, driver):
+            multi.add_node(node)
+        threads = [threading.Thread(target=ex.spin, daemon=True) for ex in (single, multi)]
+        for t in threads:
+            t.start()
+        latched = [driver.create_publisher(message_class(t), topic,
+                                           TF_STATIC_QOS if topic == bags.TF_STATIC
+                                           else LATCHED_QOS)
+                   for topic, t, _ in records if topic != bags.DEVICE_POSE]
+        for pub, (_, _, raw) in zip(latched, [r for r in records if r[0] != bags.DEVICE_POSE]):
+            pub.publish(raw)
+        received: list[tuple[int, float]] = []
+        lock = threading.Lock()
+
+        def on_joints(msg: JointState) -> None:
+            with lock:
+                received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
+
+        driver.create_subscription(JointState, f"/humans/bodies/{est.body_id}/joint_states",
+                                   on_joints, BURST_QOS)
+        pose_pub = driver.create_publisher(type(poses[0]), pose.input_topic, QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        deadline = time.monotonic() + 60.0
+        while pose._T_device_cpf is None or est._floor_z is None:
+            if time.monotonic() > deadline:
+                raise TimeoutError("soak: the nodes never got /tf_static and the floor")
+            time.sleep(0.05)
+        log(f"soak: {seconds:.0f} s of {bag} at 1 kHz (ping-pong), {len(stamps)} poses")
+        sent_wall = np.zeros(len(stamps))
+        rss = [(0.0, _rss_mb())]
+        start = time.monotonic()
+        next_sample = interval_s
+        for i, (k, s) in enumerate(zip(order, stamps)):
+            due = start + (s - stamps[0]) * 1e-9
+            delay = due - time.monotonic()
+            if delay > 0.002:
+                time.sleep(delay)
+            msg = poses[k]
+            msg.header.stamp = ns_to_stamp(int(s))
+            pose_pub.publish(msg)
+            sent_wall[i] = time.monotonic()
+            if sent_wall[i] - start >= next_sample:
+                rss.append((sent_wall[i] - start, _rss_mb()))
+                next_sample += interval_s
+        end_input = time.monotonic()
+        # Drain: the last windows and the idle flush.
+        deadline = end_input + 30.0 + est.idle_flush_s
+        while time.monotonic() < deadline and (est._queue or est.estimator.pending_frames):
+            time.sleep(0.1)
+        time.sleep(0.5)
+        rss.append((time.monotonic() - start, _rss_mb()))
+        with lock:
+            got = list(received)
+        counts = {"pose": {"received": pose.received, "published": pose.published,
+                           "resets": pose.resets, **pose.drop_counts},
+                  "estimator": dict(est.counts)}
+    finally:
+        for ex in (single, multi):
+            ex.shutdown(timeout_sec=5.0)
+        for node in reversed(nodes):
+            node.destroy_node()
+        rclpy.shutdown(context=context)
+    return _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s)
+
+
+def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,
+            end_input: float, got: list[tuple[int, float]], rss: list[tuple[float, float]],
+            counts: dict[str, Any], interval_s: float) -> dict[str, Any]:
+    """Rates, latencies and memory per interval and overall."""
+    frame_stamps = np.array([s for s, _ in got], dtype=np.int64)
+    recv = np.array([w for _, w in got])
+    # A grid stamp can be emitted once the first device pose at or after it was published.
+    first = np.clip(np.searchsorted(stamps, frame_stamps, side="left"), 0, len(stamps) - 1)
+    latency = recv - sent_wall[first] if len(got) else np.zeros(0)
+
+    def stats(x: np.ndarray) -> dict[str, float | None]:
+        if not len(x):
+            return {"p50_s": None, "p95_s": None, "max_s": None}
+        return {"p50_s": float(np.percentile(x, 50)), "p95_s": float(np.percentile(x, 95)),
+                "max_s": float(np.max(x))}
+
+    intervals = []
+    t = 0.0
+    while t < end_input - start:
+        sel = (recv - start >= t) & (recv - start < t + interval_s)
+        intervals.append({"t_s": t, "output_hz": float(sel.sum()) / interval_s,
+                          **stats(latency[sel])})
+        t += interval_s
+    rss_mb = [m for _, m in rss]
+    input_s = end_input - start
+    return {
+        "soak_seconds": seconds, "input_seconds": input_s,
+        "input_poses": int(len(stamps)), "input_hz": float(len(stamps) / max(input_s, 1e-9)),
+        "frames": int(len(got)),
+        "output_hz": float(np.sum(recv <= end_input) / max(input_s, 1e-9)) if len(got) else 0.0,
+        "latency": stats(latency), "intervals": intervals,
+        "rss_mb": {"start": rss_mb[0], "end": rss_mb[-1], "max": max(rss_mb),
+                   "samples": [(round(t, 1), round(m, 1)) for t, m in rss]},
+        "drops": counts,
+    }
