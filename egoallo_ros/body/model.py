@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+import zipfile
+import zlib
 
 import numpy as np
 import torch
@@ -67,8 +69,17 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"body model file not found: {path}")
     try:
+        return _check_npz(path)
+    except (OSError, EOFError, NotImplementedError, zipfile.BadZipFile, zlib.error) as exc:
+        # A damaged zip fails in zipfile, zlib or numpy, with their own types.
+        raise ValueError(f"{path}: not a readable npz file ({type(exc).__name__}: "
+                         f"{exc})") from None
+
+
+def _check_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
         npz = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except ValueError as exc:
         raise ValueError(f"{path}: not a readable npz file ({exc})") from exc
     with npz:
         required = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "f",

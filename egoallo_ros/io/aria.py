@@ -76,18 +76,24 @@ def read_closed_loop_trajectory(path: Path | str) -> DeviceTrajectory:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"MPS trajectory not found: {path}")
-    df = pd.read_csv(path, usecols=lambda c: c in TRAJECTORY_COLUMNS)
-    missing = [c for c in TRAJECTORY_COLUMNS if c not in df.columns]
-    if missing:
-        raise ValueError(f"{path}: missing columns {missing}; is this an MPS trajectory CSV?")
-    if len(df) == 0:
-        raise ValueError(f"{path}: no poses")
-    t_ns = df["tracking_timestamp_us"].to_numpy(np.int64) * 1000
-    q = df[["qw_world_device", "qx_world_device", "qy_world_device",
-            "qz_world_device"]].to_numpy(np.float64)
+    try:  # pandas' parser errors and non-numeric cells say nothing of the file
+        df = pd.read_csv(path, usecols=lambda c: c in TRAJECTORY_COLUMNS)
+        missing = [c for c in TRAJECTORY_COLUMNS if c not in df.columns]
+        if missing:
+            raise ValueError(f"missing columns {missing}; is this an MPS trajectory CSV?")
+        if len(df) == 0:
+            raise ValueError("no poses")
+        t_ns = df["tracking_timestamp_us"].to_numpy(np.int64) * 1000
+        q = df[["qw_world_device", "qx_world_device", "qy_world_device",
+                "qz_world_device"]].to_numpy(np.float64)
+        t = df[["tx_world_device", "ty_world_device", "tz_world_device"]].to_numpy(np.float64)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
     q = q / np.linalg.norm(q, axis=1, keepdims=True)  # CSV rounding (9 decimals)
-    t = df[["tx_world_device", "ty_world_device", "tz_world_device"]].to_numpy(np.float64)
-    return DeviceTrajectory(t_ns, np.concatenate([q, t], axis=1))
+    try:
+        return DeviceTrajectory(t_ns, np.concatenate([q, t], axis=1))
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def stride(timestamps_ns: np.ndarray, target_hz: float = 30.0) -> int:

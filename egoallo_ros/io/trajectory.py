@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -105,14 +107,21 @@ class CpfTrajectory:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"trajectory file not found: {path}")
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in NPZ_KEYS if k not in data.files]
-            if missing:
-                raise ValueError(f"{path}: missing keys {missing} (has {sorted(data.files)})")
-            floor = np.asarray(data["floor_z"])
-            if floor.size != 1:
-                raise ValueError(f"{path}: floor_z must be a scalar, got shape {floor.shape}")
-            try:
-                return cls(data["timestamps_ns"], data["Ts_world_cpf"], float(floor))
-            except ValueError as e:
-                raise ValueError(f"{path}: {e}") from None
+        try:  # a damaged zip fails in zipfile, zlib or numpy, with their own types
+            with np.load(path, allow_pickle=False) as data:
+                files = sorted(data.files)
+                arrays = {k: data[k] for k in NPZ_KEYS if k in files}
+        except (ValueError, OSError, EOFError, NotImplementedError, zipfile.BadZipFile,
+                zlib.error) as exc:
+            raise ValueError(f"{path}: not a readable npz file ({type(exc).__name__}: "
+                             f"{exc})") from None
+        missing = [k for k in NPZ_KEYS if k not in arrays]
+        if missing:
+            raise ValueError(f"{path}: missing keys {missing} (has {files})")
+        floor = np.asarray(arrays["floor_z"])
+        if floor.size != 1:
+            raise ValueError(f"{path}: floor_z must be a scalar, got shape {floor.shape}")
+        try:
+            return cls(arrays["timestamps_ns"], arrays["Ts_world_cpf"], float(floor))
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{path}: {e}") from None

@@ -55,7 +55,7 @@ def config_from_yaml(text: str, source: str = "<string>") -> DenoiserConfig:
         raise ValueError(f"{source}: unknown config fields {unknown}")
     try:
         config = DenoiserConfig(**fields)
-    except TypeError as exc:  # e.g. a field given as a mapping or list
+    except (TypeError, ValueError) as exc:  # a field given as a mapping, or out of range
         raise ValueError(f"{source}: {exc}") from exc
     for name, value in derived.items():
         implied = getattr(config, name)
@@ -91,13 +91,22 @@ def load_denoiser(path: str | Path, device: torch.device | str = "cpu") -> EgoDe
     config_path = ckpt_dir.parent / CONFIG_FILE
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing (it sits next to {ckpt_dir.name}/)")
-    config = config_from_yaml(config_path.read_text(), str(config_path))
+    try:
+        text = config_path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{config_path}: not UTF-8 text ({exc})") from None
+    config = config_from_yaml(text, str(config_path))
     model = EgoDenoiser(config)
     weights = ckpt_dir / WEIGHTS_FILE
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights} is missing")
     state: dict[str, torch.Tensor] = {}
-    with safe_open(str(weights), framework="pt") as f:
-        for key in f.keys():
-            state[key] = f.get_tensor(key).float()
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            for key in f.keys():
+                state[key] = f.get_tensor(key).float()
+    except Exception as exc:  # noqa: B902 - safetensors' own error type is not exported
+        raise ValueError(f"{weights}: not a readable safetensors file ({exc})") from None
     non_finite = sorted(k for k, v in state.items() if not torch.isfinite(v).all())
     if non_finite:
         raise ValueError(f"{weights}: {len(non_finite)} tensor(s) hold NaN or Inf, e.g. "
