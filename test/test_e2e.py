@@ -249,8 +249,8 @@ def test_body_shape_is_constant(runs: list[Run]) -> None:
     root = ET.fromstring(robot.data)
     origins = {j.get("name"): np.array(j.find("origin").get("xyz").split(), dtype=float)
                for j in root.iter("joint") if j.find("origin") is not None}
-    urdf_bones = np.array([np.linalg.norm(origins[f"{urdf.link_name(j, 'wearer')}_"
-                                                 f"{urdf.AXES[0]}"]) for j in range(1, 52)])
+    first_dof = [f"{urdf.link_name(j, 'wearer')}_{urdf.AXES[0]}" for j in range(1, 52)]
+    urdf_bones = np.linalg.norm([origins[name] for name in first_dof], axis=-1)
     np.testing.assert_allclose(urdf_bones, np.median(bones, axis=0), atol=0.002)
     betas, = run.messages(f"{P}/betas")
     np.testing.assert_allclose(run.npz["betas"][0], np.broadcast_to(

@@ -343,6 +343,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             Parameter("steps", value=steps), Parameter("seed", value=seed),
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
+            Parameter("back_pressure", value=False),  # same windows in every run, any load
             Parameter("guidance", value="post" if hands and guidance == "off" else guidance),
             Parameter("use_hands", value=hands)])
         nodes.append(est)

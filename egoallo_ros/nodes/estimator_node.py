@@ -9,12 +9,14 @@ full). Nothing polls: an idle node wakes only for /diagnostics and the idle-flus
 block each other. All estimator calls happen on the worker, so the estimator needs no locking
 of its own.
 
-Back-pressure: when poses are still queued behind the one being fed, the worker is behind, and
-the due window is deferred (`feed(defer=True)`) until the queue is drained or half a window
-waits, so one window emits several hops (`windows_skipped` counts the hops that got no window
-of their own; every frame is still published). If the queue still fills (`max_queue`), the
-oldest poses are dropped (`dropped_queue_full`) and the stream goes on over that gap without a
-reset (`gaps_bridged`): a gap we made ourselves is not a discontinuity of the input.
+Back-pressure (`back_pressure`): when poses are still queued behind the one being fed, the
+worker is behind, and the due window is deferred (`feed(defer=True)`) until the queue is
+drained or half a window waits, so one window emits several hops (`windows_skipped` counts the
+hops that got no window of their own; every frame is still published). If the queue still
+fills (`max_queue`), the oldest poses are dropped (`dropped_queue_full`) and the stream goes on
+over that gap without a reset (`gaps_bridged`): a gap we made ourselves is not a discontinuity
+of the input. Idle means no pose has *arrived* for `idle_flush_s` (a worker that is behind
+does not flush mid-stream).
 
 Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
 revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
@@ -163,7 +165,7 @@ class EstimatorNode(Node):
         self._lock = threading.Lock()
         self._queue: deque[tuple[str, Any]] = deque()
         self._recv_wall: dict[int, float] = {}
-        self._last_recv: float | None = None  # monotonic receipt time of the newest pose
+        self._last_recv: float | None = None  # monotonic time the newest pose arrived
         self._gate = ContinuityGate(
             int(self._period_ns * (1 - STEP_TOLERANCE)),
             int(self._period_ns * (1 + STEP_TOLERANCE)), self.max_speed_mps, self.resync_poses)
@@ -319,7 +321,7 @@ class EstimatorNode(Node):
         self.publish_markers: bool = declare(self, "publish_markers", True,
                                              "Publish the skeleton MarkerArray.")
         self.shape_tolerance_m: float = declare(
-            self, "shape_tolerance_m", 0.03,
+            self, "shape_tolerance_m", 0.05,
             "The held body shape (bones, height, URDF) changes only when recent windows put a "
             "bone or the height further away than this (m) plus their own scatter.",
             float_range=(1e-4, 1.0))
@@ -331,6 +333,10 @@ class EstimatorNode(Node):
             self, "urdf_beta_tolerance", 0.05,
             "Republish the URDF when any beta moves by more than this.",
             float_range=(0.0, 100.0))
+        self.back_pressure: bool = declare(
+            self, "back_pressure", True,
+            "When poses are queued behind the one fed, defer the due window so one window "
+            "emits several hops (windows then depend on load: off for reproducible replays).")
         self.max_queue: int = declare(self, "max_queue", 4096,
                                       "Bound on queued inputs (the oldest pose or hand is "
                                       "dropped, counted).",
@@ -395,7 +401,8 @@ class EstimatorNode(Node):
                 return
             T[:4] /= np.linalg.norm(T[:4])
             self._make_room()
-            self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, time.monotonic())))
+            self._last_recv = time.monotonic()
+            self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, self._last_recv)))
         self._wake.trigger()
 
     def _make_room(self) -> None:
@@ -493,11 +500,11 @@ class EstimatorNode(Node):
             self._guarded(self._flush)
             self._reset(f"CPF stream discontinuity ({(result.accepted[0][0] - last) * 1e-9:.3f}"
                         f" s step, confirmed by {len(result.accepted)} poses)")
-        self._last_recv = recv
         for s, T_s in result.accepted:
             self._recv_wall[s] = recv
             pending = self.estimator.pending_frames
-            frames = self._guarded(lambda: self.estimator.feed(s, T_s, defer=behind))
+            frames = self._guarded(lambda: self.estimator.feed(
+                s, T_s, defer=behind and self.back_pressure))
             if frames:
                 self.counts["windows_skipped"] += max(0, (pending + 1) // self.hop - 1)
                 self._publish_frames(frames)

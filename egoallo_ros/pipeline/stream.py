@@ -241,7 +241,7 @@ class StreamConfig:
     #: The held body shape changes only when the windows of the last `shape_horizon` frames
     #: put a bone length or the height further away than this (m) plus their own scatter
     #: (`ShapeHold`); 225 frames = 7.5 s at 30 Hz.
-    shape_tolerance_m: float = 0.03
+    shape_tolerance_m: float = 0.05
     shape_horizon: int = 225
 
     def __post_init__(self) -> None:
