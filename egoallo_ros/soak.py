@@ -1,8 +1,9 @@
 """`egoallo bench --soak SECONDS`: the real Aria walk at 1 kHz through the real nodes over DDS.
 
 Why a soak beside the benchmarks: a live bringup fails over minutes, not over one clip (a
-backlog that grows, memory that creeps, resets under overload). The demo bag's 1 kHz device
-poses are published in real time, ping-ponged (forward, then backward in time order with the
+backlog that grows, memory that creeps, resets under overload). The real Aria walk's 1 kHz
+device poses (the MPS `closed_loop_trajectory.csv`; without it the demo bag's own device poses)
+are published in real time, ping-ponged (forward, then backward in time order with the
 clock still running forward) so the walk stays continuous for as long as asked, into the pose
 node and the estimator with their default parameters (the shipped prior), as `egoallo_bringup`
 runs them: the pose node on its own single-threaded executor, the estimator on a
@@ -60,11 +61,13 @@ def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, n
     return np.array(order), np.array(out, dtype=np.int64)
 
 
-def run_soak(seconds: float, bag: str, interval_s: float = 5.0,
+def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s: float = 5.0,
              log: Callable[[str], None] = print) -> dict[str, Any]:
     """Soak the nodes for `seconds` of live input; the report (see the module docstring).
 
-    The DDS environment must already be loopback-only (the CLI sees to it).
+    `bag` gives `/tf_static` and the floor height (and the device poses without
+    `device_csv`, an MPS trajectory of the same recording). The DDS environment must already be
+    loopback-only (the CLI sees to it).
     """
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
@@ -83,6 +86,20 @@ def run_soak(seconds: float, bag: str, interval_s: float = 5.0,
             reader, [bags.DEVICE_POSE, bags.TF_STATIC, bags.FLOOR_HEIGHT])]
     poses = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
              if topic == bags.DEVICE_POSE]
+    if device_csv is not None:
+        from geometry_msgs.msg import PoseStamped
+
+        from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
+        from egoallo_ros.io.aria import read_closed_loop_trajectory
+
+        traj = read_closed_loop_trajectory(device_csv)
+        poses = []
+        for s, T in zip(traj.timestamps_ns.tolist(), traj.T_world_device):
+            msg = PoseStamped()
+            msg.header.stamp, msg.header.frame_id = ns_to_stamp(int(s)), bags.WORLD_FRAME
+            p, q = msg.pose.position, msg.pose.orientation
+            (p.x, p.y, p.z), (q.x, q.y, q.z, q.w) = wxyz_xyz_to_pose(T)
+            poses.append(msg)
     if len(poses) < 2:
         raise ValueError(f"{bag}: fewer than 2 poses on {bags.DEVICE_POSE}")
     order, stamps = _ping_pong_stamps(
@@ -126,7 +143,8 @@ def run_soak(seconds: float, bag: str, interval_s: float = 5.0,
             if time.monotonic() > deadline:
                 raise TimeoutError("soak: the nodes never got /tf_static and the floor")
             time.sleep(0.05)
-        log(f"soak: {seconds:.0f} s of {bag} at 1 kHz (ping-pong), {len(stamps)} poses")
+        log(f"soak: {seconds:.0f} s of {device_csv or bag} in real time (ping-pong), "
+            f"{len(stamps)} poses")
         sent_wall = np.zeros(len(stamps))
         rss = [(0.0, _rss_mb())]
         start = time.monotonic()
@@ -161,7 +179,8 @@ def run_soak(seconds: float, bag: str, interval_s: float = 5.0,
         for node in reversed(nodes):
             node.destroy_node()
         rclpy.shutdown(context=context)
-    return _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s)
+    report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s)
+    return {"source": device_csv or bag, **report}
 
 
 def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,

@@ -70,7 +70,11 @@ def _soak(args: argparse.Namespace) -> int:
     if not args.soak > 0:
         raise ValueError(f"--soak needs a positive number of seconds, got {args.soak}")
     ensure_loopback_env()
-    report = run_soak(args.soak, str(DEMO_BAG), log=lambda s: print(s, flush=True))
+    # The real 1 kHz walk of the same recording when the shared Aria sample is there.
+    csv = (Path(__file__).resolve().parents[3] / "shared" / "data" / "aria" / "mps_sample"
+           / "trajectory" / "closed_loop_trajectory.csv")
+    report = run_soak(args.soak, str(DEMO_BAG), str(csv) if csv.is_file() else None,
+                      log=lambda s: print(s, flush=True))
     text = json.dumps(report, indent=1)
     print(text)
     if args.json:
