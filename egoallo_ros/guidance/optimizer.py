@@ -19,7 +19,7 @@ from egoallo_ros.geometry import quat_to_matrix
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.params import GuidanceParams, MODE_ALIASES, MODES
 from egoallo_ros.guidance.problem import GuidanceProblem, NUM_BODY
-from egoallo_ros.guidance.solver import LMResult, solve_lm
+from egoallo_ros.guidance.solver import LMResult, pinned_solver, solve_lm
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.state import DenoiseState
 
@@ -37,11 +37,19 @@ def build_problem(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseStat
 
 def guide(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
           params: GuidanceParams, hands: HandObservations | None = None,
-          aria: AriaWristObservations | None = None) -> tuple[DenoiseState, LMResult]:
-    """Run the LM on `state` and return the guided state (input dtype) and the LM history."""
+          aria: AriaWristObservations | None = None,
+          fixed_frames: int = 0) -> tuple[DenoiseState, LMResult]:
+    """Run the LM on `state` and return the guided state (input dtype) and the LM history.
+
+    The first `fixed_frames` frames stay as they are (`solver.pinned_solver`): their residuals
+    still shape the others (streaming guides only the frames a window emits).
+    """
+    if not 0 <= fixed_frames <= state.body_rotmats.shape[1]:
+        raise ValueError(f"fixed_frames must be in [0, {state.body_rotmats.shape[1]}], "
+                         f"got {fixed_frames}")
     with torch.no_grad():
         problem = build_problem(body_model, T_world_cpf, state, params, hands, aria)
-        result = solve_lm(problem)
+        result = solve_lm(problem, linear_solver=pinned_solver(fixed_frames))
         R = quat_to_matrix(result.quats).to(state.body_rotmats.dtype)
         hand_rotmats = state.hand_rotmats
         if problem.optimize_hands:

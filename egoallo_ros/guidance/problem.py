@@ -640,7 +640,8 @@ class GuidanceProblem:
         fj = self.free_joints
         if fj:
             def chain(x: Tensor) -> Tensor:
-                return x[:, :, fj].permute(0, 2, 1, 3, 4).reshape(-1, x.shape[1], 3, 3)
+                # Explicit batch size: with T = 2 the second band has no frames.
+                return x[:, :, fj].permute(0, 2, 1, 3, 4).reshape(S * len(fj), x.shape[1], 3, 3)
             has_vel = any(j < nb for j in fj)
             chains = BlockBanded(chain(jd), chain(j1), chain(j2) if has_vel else None)
         return LinearSystem(coupled, chains, cj, fj, g)

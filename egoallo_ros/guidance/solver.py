@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from egoallo_ros.guidance.banded import BlockBanded
 from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
 
 #: (linear system, λ (S,)) -> δ (S, T, J, 3); swap in a dense solver for references.
@@ -21,6 +22,35 @@ LinearSolver = Callable[[LinearSystem, Tensor], Tensor]
 def banded_solver(system: LinearSystem, damping: Tensor) -> Tensor:
     """The structured O(T) solve."""
     return system.solve(damping)
+
+
+def _decouple(band: BlockBanded, fixed: int) -> None:
+    """Cut the first `fixed` frames out of `band` in place: identity blocks, no coupling."""
+    band.diag[:, :fixed] = torch.eye(band.diag.shape[-1], dtype=band.diag.dtype,
+                                     device=band.diag.device)
+    for off in (band.off1, band.off2):
+        if off is not None:
+            off[:, :fixed] = 0.0
+
+
+def pinned_solver(fixed: int) -> LinearSolver:
+    """The banded solve with the first `fixed` frames held where they are (δ = 0 there).
+
+    Why: a streamed window guides only the frames it emits; the frames before them are already
+    published and must not move, yet their residuals (smoothness, velocity, skate across the
+    seam) must still pull the new frames. Dropping their rows and columns from JᵀJ and g gives
+    exactly the reduced normal equations of the free frames, so LM's predicted decrease stays
+    consistent. Edits the system in place (it is rebuilt every iteration).
+    """
+    def solve(system: LinearSystem, damping: Tensor) -> Tensor:
+        if fixed > 0:
+            system.g[:, :fixed] = 0.0
+            for band in (system.coupled, system.chains):
+                if band is not None:
+                    _decouple(band, fixed)
+        return system.solve(damping)
+
+    return solve
 
 
 @dataclass
