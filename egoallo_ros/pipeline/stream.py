@@ -15,12 +15,20 @@ every window they fall in, matched to its frames as offline does (§8.2,
 They usually arrive later than the poses (detection is slower than the head stream), so the
 newest frames of a window often have none: the frames a window emits are guided by whatever
 had arrived when it ran.
+
+Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so every pose has its frame
+within one pose period plus one window, and never a burst. Such a window must cost well under
+two pose periods, so it is cheap everywhere it can be: a 64-frame window (the published frames
+pinned in it carry the longer context), warm-started with a single network call, and body
+guidance `"live"` — a few LM iterations over only the frames the window emits, with the two
+published frames before them held fixed (`guide(..., fixed_frames=...)`) so smoothness and
+foot contact act across the seam without moving what was published.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import time
 
 import numpy as np
@@ -30,11 +38,12 @@ from egoallo_ros.body.model import BodyModel
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
 from egoallo_ros.guidance.observations import HandObservations
-from egoallo_ros.guidance.optimizer import make_guidance
-from egoallo_ros.guidance.params import MODE_ALIASES
+from egoallo_ros.guidance.optimizer import guide, make_guidance
+from egoallo_ros.guidance.params import GuidanceParams, MODE_ALIASES
 from egoallo_ros.hands.observations import correspond, TimedHand, to_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
+from egoallo_ros.model.state import DenoiseState
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 
 
@@ -46,6 +55,9 @@ _HAND_MAX_DT_NS = 50_000_000
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 #: The speed check never asks for less than this distance (tracking noise over 1 ms steps).
 _MIN_JUMP_S = 0.01
+#: Published frames held fixed before the emitted ones in "live" guidance: the velocity
+#: smoothness term spans three frames, so two carry every seam residual.
+_LIVE_CONTEXT = 2
 
 
 def float32_safe(values: np.ndarray | float) -> bool:
@@ -148,6 +160,10 @@ class ContinuityGate:
         return GateResult(poses, True, dropped)
 
 
+#: StreamConfig.guidance values.
+GUIDANCE_MODES = ("off", "post", "inner", "live")
+
+
 @dataclass(frozen=True)
 class StreamConfig:
     """Streaming settings: a window of 128 frames re-sampled every `hop` frames."""
@@ -159,8 +175,11 @@ class StreamConfig:
     num_samples: int = 1
     seed: int = 0
     #: "off", "post" (body-only LM guidance on each window's result) or "inner" (also at
-    #: every denoising step). Guidance costs ~20 LM iterations per window: see the README.
+    #: every denoising step); both cost ~20 LM iterations over the whole window (see the
+    #: README). "live": `guidance_iters` iterations over only the frames a window emits.
     guidance: str = "off"
+    #: LM iterations of "live" guidance.
+    guidance_iters: int = 4
     #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
     #: noised to `t_restart`, with `warm_steps` network calls.
     warm_start: bool = True
@@ -174,12 +193,13 @@ class StreamConfig:
         """Reject settings that cannot stream."""
         if not 1 <= self.hop <= self.window:
             raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
-        if self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1:
-            raise ValueError("steps, warm_steps and num_samples must be ≥ 1")
+        if (self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1
+                or self.guidance_iters < 1):
+            raise ValueError("steps, warm_steps, num_samples and guidance_iters must be ≥ 1")
         if not 1 <= self.t_restart <= 1000:
             raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
-        if self.guidance not in ("off", "post", "inner"):
-            raise ValueError(f"guidance must be off, post or inner, got {self.guidance!r}")
+        if self.guidance not in GUIDANCE_MODES:
+            raise ValueError(f"guidance must be one of {GUIDANCE_MODES}, got {self.guidance!r}")
         if MODE_ALIASES.get(self.hand_mode, self.hand_mode) not in HAND_MODES:
             raise ValueError(f"hand_mode must be one of {HAND_MODES}, got {self.hand_mode!r}")
 
@@ -188,6 +208,13 @@ class StreamConfig:
         """The sampler settings these streaming settings imply."""
         return FastSamplerConfig(steps=self.warm_steps, t_restart=self.t_restart,
                                  cold_steps=self.steps, warm_start=self.warm_start)
+
+
+#: Teleoperation: a frame per pose within about a pose period, never a burst (module docstring).
+#: t_restart 200: with one network call the restart level is also the only denoising step; the
+#: pinned frames say most of what a continuing body is, so less noise keeps more of it.
+LOW_LATENCY = StreamConfig(window=64, hop=2, steps=10, warm_steps=1, t_restart=200,
+                           guidance="live", guidance_iters=2)
 
 
 @dataclass(frozen=True)
@@ -314,6 +341,31 @@ class StreamingEstimator:
             return None
         return to_guidance(frames, self._T_camera_cpf)
 
+    def _guide_live(self, state: DenoiseState, first_new: int,
+                    stamps: list[int]) -> DenoiseState:
+        """`state` (S, N, …) with its frames from `first_new` on guided, the ones before held.
+
+        The LM sees only the emitted frames and up to `_LIVE_CONTEXT` published ones before
+        them, so its cost follows the hop, not the window.
+        """
+        lo = max(first_new - _LIVE_CONTEXT, 0)
+        hands = self._hand_observations(stamps[lo:])
+        mode = "no_hands" if hands is None else self.config.hand_mode
+        params = replace(GuidanceParams.defaults(mode, "post"),
+                         max_iters=self.config.guidance_iters)
+        T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:]))
+        guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
+                          params, hands=hands, fixed_frames=first_new - lo)
+        if lo == 0:
+            return guided
+        head = state.apply(lambda x: x[:, :lo])
+        hand_rotmats = None
+        if head.hand_rotmats is not None and guided.hand_rotmats is not None:
+            hand_rotmats = torch.cat((head.hand_rotmats, guided.hand_rotmats), dim=1)
+        return DenoiseState(torch.cat((head.betas, guided.betas), dim=1),
+                            torch.cat((head.body_rotmats, guided.body_rotmats), dim=1),
+                            torch.cat((head.contacts, guided.contacts), dim=1), hand_rotmats)
+
     def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[FrameEstimate]:
         """Append one 30 Hz CPF pose (7,) wxyz_xyz; the frames of the window it completes.
 
@@ -363,10 +415,11 @@ class StreamingEstimator:
             prefix_rows.append(self._emitted[s])
         prefix = (torch.as_tensor(np.stack(prefix_rows, axis=1), dtype=torch.float32)
                   if prefix_rows else None)
-        cfg = SamplerConfig(steps=self.config.steps, window=self.config.window,
-                            overlap=min(32, self.config.window - 1))
+        # The buffer never holds more than one window: no overlap, so no second, truncated
+        # window over its last frames (a third more network work for less context).
+        cfg = SamplerConfig(steps=self.config.steps, window=self.config.window, overlap=0)
         guidance = None
-        if self.config.guidance != "off":
+        if self.config.guidance in ("post", "inner"):
             window = CpfTrajectory(np.array(self._stamps, dtype=np.int64),
                                    np.stack(self._poses), self._floor_z)
             hands = self._hand_observations(stamps)
@@ -378,6 +431,8 @@ class StreamingEstimator:
                             guidance_post=guidance is not None, x_0_prefix=prefix,
                             fast=self.config.fast)
         first_new = len(prefix_rows)
+        if self.config.guidance == "live":
+            state = self._guide_live(state, first_new, stamps)
         new = state.apply(lambda x: x[:, first_new:])
         with torch.inference_mode():
             posed = pose_bodies(self._body_model, new, Ts[1 + first_new:])
