@@ -17,7 +17,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "egoallo_ros"
 #: docs/architecture.md, bottom to top. Equal ranks may not import each other.
 RANKS = {
     "geometry": 0, "body": 1, "io": 2, "model": 2, "motion": 2, "diffusion": 3, "viz": 3,
-    "guidance": 4, "hands": 5, "pipeline": 6, "train": 6, "bench": 7, "nodes": 7, "cli": 8,
+    "guidance": 4, "hands": 5, "pipeline": 6, "train": 6, "bench": 7, "latency_bench": 7,
+    "nodes": 7, "cli": 8,
 }
 #: Where rclpy and the generated ROS message packages may be imported.
 ROS_USERS = {"nodes", "cli"}

@@ -36,19 +36,60 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--accuracy", nargs="+", default=None, metavar="NPZ",
                    help="cpf-from-bvh npz clips: MPJPE of the streaming settings vs the full "
                         "30-step offline sampler (needs a trained checkpoint to mean anything)")
+    p.add_argument("--latency", action="store_true",
+                   help="also measure the consumer-side latency (p50/p95/max, bursts, jitter, "
+                        "RTF, foot skate) of the old streaming defaults and the low-latency "
+                        "mode side by side (egoallo_ros/latency_bench.py; shipped checkpoint, "
+                        "eager, --threads or 1 thread)")
+    p.add_argument("--latency-only", action="store_true",
+                   help="run only the --latency comparison")
+    p.add_argument("--latency-json", default=None, metavar="FILE",
+                   help="write the --latency report as JSON")
+    p.add_argument("--val-data", default=None, metavar="H5",
+                   help="with --latency: MPJPE and foot skate of both modes and of the offline "
+                        "30-step sampler (with and without post guidance) on held-out slices "
+                        "of this training set (read only)")
+    p.add_argument("--val-windows", type=int, default=4, metavar="N",
+                   help="held-out slices of 256 frames for --val-data")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Build the settings from parsed options and run."""
     from egoallo_ros.bench import main_from_args
 
+    if args.latency_only:
+        return _latency(args)
     overrides = {"model_config": args.model_config, "threads": args.threads,
                  "onnx": not args.no_onnx, "guidance": not args.no_guidance}
     if args.no_compile:
         overrides["torch_compile"] = False
     if args.accuracy:
         overrides["accuracy_clips"] = tuple(Path(p) for p in args.accuracy)
-    return main_from_args(args.json, args.quick, args.checkpoint, args.plot, **overrides)
+    rc = main_from_args(args.json, args.quick, args.checkpoint, args.plot, **overrides)
+    return _latency(args) if args.latency and rc == 0 else rc
+
+
+def _latency(args: argparse.Namespace) -> int:
+    """The old defaults beside the low-latency mode (`latency_bench`), as the node runs them."""
+    import sys
+
+    import torch
+
+    from egoallo_ros.bench import DEMO_BAG, write_json
+    from egoallo_ros.body.model import BodyModel
+    from egoallo_ros.io.bags import read_cpf_trajectory
+    from egoallo_ros.latency_bench import format_latency_table, run_latency_bench
+    from egoallo_ros.pipeline.estimate import load_default_denoiser
+
+    torch.set_num_threads(args.threads or 1)
+    denoiser = load_default_denoiser(args.checkpoint).eval()
+    report = run_latency_bench(denoiser, BodyModel.load(), read_cpf_trajectory(DEMO_BAG),
+                               val_data=args.val_data, val_windows=args.val_windows,
+                               log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(format_latency_table(report))
+    if args.latency_json:
+        print(f"wrote {write_json(report, args.latency_json)}")
+    return 0
 
 
 def _bench(args: argparse.Namespace) -> int:
