@@ -1,0 +1,132 @@
+"""The low-latency streaming mode (`LOW_LATENCY`) on the shipped checkpoint and the demo bag.
+
+Structural properties only (no timing): a frame per pose within one pose, the input stamps,
+published frames that the next windows continue from unchanged, nothing left after a flush;
+and the live guidance that makes it possible (`guide(..., fixed_frames=k)`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from egoallo_ros.body.model import BodyModel
+from egoallo_ros.diffusion.sampler import sample, SamplerConfig
+from egoallo_ros.guidance.optimizer import build_problem, guide
+from egoallo_ros.guidance.params import GuidanceParams
+from egoallo_ros.io.bags import read_cpf_trajectory
+from egoallo_ros.io.trajectory import CpfTrajectory
+from egoallo_ros.model.backends import Denoiser
+from egoallo_ros.model.state import DenoiseState
+from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
+from egoallo_ros.pipeline.metrics import foot_skate
+from egoallo_ros.pipeline.stream import FrameEstimate, LOW_LATENCY, StreamingEstimator
+
+DEMO_BAG = Path(__file__).resolve().parents[1] / "data" / "demo" / "aria_sample.mcap"
+#: Poses streamed per run: 24 windows of the 64-frame preset, the buffer full for the last ones.
+POSES = 75
+
+
+@pytest.fixture(scope="module")
+def body_model() -> BodyModel:
+    return BodyModel.load()
+
+
+@pytest.fixture(scope="module")
+def denoiser() -> Denoiser:
+    return load_default_denoiser()
+
+
+@pytest.fixture(scope="module")
+def demo() -> CpfTrajectory:
+    traj = read_cpf_trajectory(DEMO_BAG)
+    return CpfTrajectory(traj.timestamps_ns[:POSES], traj.T_world_cpf[:POSES], traj.floor_z)
+
+
+def _copy(f: FrameEstimate) -> dict[str, np.ndarray]:
+    return {k: np.array(getattr(f, k)) for k in ("T_world_root", "local_quats", "joints_world")}
+
+
+def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser,
+                                       demo: CpfTrajectory) -> None:
+    """≤ 2 frames per feed, at most one pose waiting, input stamps, published frames kept."""
+    assert LOW_LATENCY.hop <= 2 and LOW_LATENCY.window + 1 < POSES
+    stream = StreamingEstimator(denoiser, body_model, LOW_LATENCY)
+    stream.set_floor_z(demo.floor_z)
+    frames: list[FrameEstimate] = []
+    published: list[dict[str, np.ndarray]] = []
+    for i, (stamp, pose) in enumerate(zip(demo.timestamps_ns, demo.T_world_cpf)):
+        out = stream.feed(int(stamp), pose)
+        assert len(out) <= 2
+        frames += out
+        published += [_copy(f) for f in out]
+        # Pose i completes frame i (N + 1 poses give N frames); only the newest may wait.
+        assert len(frames) >= i - 1
+        if i >= 2 and out:
+            # The emitted frame sits where the pose that made it was: aligned to its CPF.
+            np.testing.assert_allclose(out[-1].T_world_cpf, pose, atol=1e-6)
+    # POSES − 1 = 74 frames: the 2-frame windows leave none to flush; one more pose leaves one.
+    traj = read_cpf_trajectory(DEMO_BAG)
+    frames += stream.feed(int(traj.timestamps_ns[POSES]), traj.T_world_cpf[POSES])
+    assert len(frames) == POSES - 1
+    rest = stream.flush()
+    assert len(rest) == 1 and stream.flush() == []
+    frames += rest
+    assert [f.timestamp_ns for f in frames] == [int(s) for s in traj.timestamps_ns[1:POSES + 1]]
+    # Nothing published is touched afterwards (no shared buffers behind the arrays).
+    for f, before in zip(frames, published):
+        for k, v in before.items():
+            np.testing.assert_array_equal(getattr(f, k), v)
+    # The next windows continue from exactly what was published: the pinned states, posed
+    # again independently, give the published joints (so a frame never jumps afterwards).
+    pinned = dict(stream._emitted)  # stamp → packed x₀ (S, D) the next window pins
+    check = [f for f in frames if f.timestamp_ns in pinned][:-1]
+    assert len(check) >= LOW_LATENCY.window - 2
+    state = DenoiseState.unpack(torch.as_tensor(np.stack(
+        [pinned[f.timestamp_ns] for f in check], axis=1)), denoiser.config.include_hands)
+    Ts = torch.as_tensor(np.stack([f.T_world_cpf for f in check]), dtype=torch.float32)
+    with torch.inference_mode():
+        joints = pose_bodies(body_model, state, Ts).joints_world()[0].numpy()
+    np.testing.assert_allclose(joints, np.stack([f.joints_world for f in check]), atol=1e-4)
+
+
+def test_live_guidance_reduces_skating(body_model: BodyModel, denoiser: Denoiser,
+                                       demo: CpfTrajectory) -> None:
+    """The live LM over each window's new frames lowers the streamed foot skate."""
+    joints = {}
+    for mode in ("off", "live"):
+        stream = StreamingEstimator(denoiser, body_model, replace(LOW_LATENCY, guidance=mode))
+        stream.set_floor_z(demo.floor_z)
+        frames = [f for s, T in zip(demo.timestamps_ns, demo.T_world_cpf)
+                  for f in stream.feed(int(s), T)] + stream.flush()
+        joints[mode] = np.stack([f.joints_world for f in frames])
+    assert not np.allclose(joints["off"], joints["live"])
+    assert foot_skate(joints["live"]) < foot_skate(joints["off"])
+
+
+def test_guide_holds_fixed_frames(body_model: BodyModel, denoiser: Denoiser,
+                                  demo: CpfTrajectory) -> None:
+    """`fixed_frames` leaves those frames where they were and still lowers the cost.
+
+    (Up to the retraction's renormalization of q ⊗ exp(0); the stream never reads them back.)
+    """
+    Ts = torch.as_tensor(demo.T_world_cpf[:13], dtype=torch.float32)
+    state = sample(denoiser, Ts, demo.floor_z, 1, SamplerConfig(steps=3),
+                   torch.Generator().manual_seed(0))
+    T_world_cpf = torch.as_tensor(demo.T_world_cpf[1:13])
+    params = replace(GuidanceParams.defaults("no_hands", "post"), max_iters=4)
+    problem = build_problem(body_model, T_world_cpf, state, params)
+    q0 = problem.q_init
+    for fixed in (0, 2, 10):
+        guided, result = guide(body_model, T_world_cpf, state, params, fixed_frames=fixed)
+        q = result.quats
+        torch.testing.assert_close(q[:, :fixed], q0[:, :fixed], rtol=0.0, atol=1e-6)
+        assert (q[:, fixed:] - q0[:, fixed:]).abs().amax() > 1e-3
+        assert float(result.costs[-1, 0]) < float(result.costs[0, 0])
+        assert guided.body_rotmats.shape == state.body_rotmats.shape
+    with pytest.raises(ValueError, match="fixed_frames"):
+        guide(body_model, T_world_cpf, state, params, fixed_frames=13)
