@@ -16,12 +16,16 @@ They usually arrive later than the poses (detection is slower than the head stre
 newest frames of a window often have none: the frames a window emits are guided by whatever
 had arrived when it ran.
 
-Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so every pose has its frame
-within one pose period plus one window, and never a burst. Such a window must cost well under
-two pose periods, so it is cheap everywhere it can be: a 64-frame window (the published frames
-pinned in it carry the longer context), warm-started with a single network call, and body
-guidance `"live"` — a few LM iterations over only the frames the window emits, with the two
-published frames before them held fixed (`guide(..., fixed_frames=...)`) so smoothness and
+Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
+time as the poses do, never in a burst. A frame sampled as the newest of its window has no
+later head motion to go on (the gait phase is read from it), so the `lookahead` = 4 newest
+frames of each window stay provisional: sampled, not emitted, re-sampled by the next window.
+They are never published (no corrections topic): a consumer would have to undo a pose it
+already acted on. Each frame thus arrives 4–5 poses (≈ 0.15 s) plus one window after its
+pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
+be: 64 frames (the pinned published frames carry the longer context), two network calls, and
+body guidance `"live"` — a few LM iterations over only the frames the window emits, with the
+two published frames before them held fixed (`guide(..., fixed_frames=...)`) so smoothness and
 foot contact act across the seam without moving what was published.
 """
 
@@ -170,6 +174,9 @@ class StreamConfig:
 
     window: int = 128
     hop: int = 16
+    #: Newest frames of each window kept provisional: sampled, neither emitted nor pinned, so
+    #: an emitted frame has seen this many later poses (flush emits them too).
+    lookahead: int = 0
     #: Steps of a window with nothing to warm-start from (the first after a reset).
     steps: int = 10
     num_samples: int = 1
@@ -193,6 +200,9 @@ class StreamConfig:
         """Reject settings that cannot stream."""
         if not 1 <= self.hop <= self.window:
             raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
+        if not 0 <= self.lookahead <= self.window - self.hop:
+            raise ValueError(f"lookahead must be in [0, window - hop = "
+                             f"{self.window - self.hop}], got {self.lookahead}")
         if (self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1
                 or self.guidance_iters < 1):
             raise ValueError("steps, warm_steps, num_samples and guidance_iters must be ≥ 1")
@@ -210,11 +220,12 @@ class StreamConfig:
                                  cold_steps=self.steps, warm_start=self.warm_start)
 
 
-#: Teleoperation: a frame per pose within about a pose period, never a burst (module docstring).
-#: t_restart 200: with one network call the restart level is also the only denoising step; the
-#: pinned frames say most of what a continuing body is, so less noise keeps more of it.
-LOW_LATENCY = StreamConfig(window=64, hop=2, steps=10, warm_steps=1, t_restart=200,
-                           guidance="live", guidance_iters=2)
+#: Teleoperation: two frames every two poses, each 4 poses late, never a burst (module
+#: docstring). t_restart 1000: restarting the new frames from the held last frame at t ≤ 600
+#: made them stand still, and live guidance then froze the feet (a held-out walk, hop 2 without
+#: lookahead: 272–294 mm, 153 mm from full noise); the pinned frames enter through inpainting.
+LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=4, steps=10, warm_steps=2,
+                           t_restart=1000, guidance="live", guidance_iters=2)
 
 
 @dataclass(frozen=True)
@@ -343,7 +354,7 @@ class StreamingEstimator:
 
     def _guide_live(self, state: DenoiseState, first_new: int,
                     stamps: list[int]) -> DenoiseState:
-        """`state` (S, N, …) with its frames from `first_new` on guided, the ones before held.
+        """`state` (S, N, …) of the emitted frames, those from `first_new` on guided.
 
         The LM sees only the emitted frames and up to `_LIVE_CONTEXT` published ones before
         them, so its cost follows the hop, not the window.
@@ -353,7 +364,7 @@ class StreamingEstimator:
         mode = "no_hands" if hands is None else self.config.hand_mode
         params = replace(GuidanceParams.defaults(mode, "post"),
                          max_iters=self.config.guidance_iters)
-        T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:]))
+        T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
         guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
                           params, hands=hands, fixed_frames=first_new - lo)
         if lo == 0:
@@ -381,7 +392,7 @@ class StreamingEstimator:
         """
         if len(self._poses) < 2 or not self._new_frames:
             return []
-        return self._run_window()
+        return self._run_window(final=True)
 
     def _push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
         T = np.asarray(T_world_cpf, dtype=np.float64).reshape(7)
@@ -398,12 +409,16 @@ class StreamingEstimator:
         """A window is due: `hop` new frames, or the first frames of a fresh buffer."""
         if len(self._poses) < 2:
             return False
+        due = self.config.hop + self.config.lookahead
         if not self._emitted:
-            return self._new_frames >= min(self.config.hop, self.config.window)
-        return self._new_frames >= self.config.hop
+            return self._new_frames >= min(due, self.config.window)
+        return self._new_frames >= due
 
-    def _run_window(self) -> list[FrameEstimate]:
-        """Sample the buffer's window and return the frames not emitted before, in order."""
+    def _run_window(self, final: bool = False) -> list[FrameEstimate]:
+        """Sample the buffer's window and return the frames not emitted before, in order.
+
+        All but the `lookahead` newest of them, unless `final`.
+        """
         wall, cpu = time.perf_counter(), time.process_time()
         self._hand_frames = 0
         stamps = list(self._stamps)[1:]
@@ -431,20 +446,22 @@ class StreamingEstimator:
                             guidance_post=guidance is not None, x_0_prefix=prefix,
                             fast=self.config.fast)
         first_new = len(prefix_rows)
+        end = len(stamps) if final else len(stamps) - self.config.lookahead
+        state = state.apply(lambda x: x[:, :end])
         if self.config.guidance == "live":
-            state = self._guide_live(state, first_new, stamps)
+            state = self._guide_live(state, first_new, stamps[:end])
         new = state.apply(lambda x: x[:, first_new:])
         with torch.inference_mode():
-            posed = pose_bodies(self._body_model, new, Ts[1 + first_new:])
+            posed = pose_bodies(self._body_model, new, Ts[1 + first_new:1 + end])
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
         packed = state.pack().numpy()
-        for k, s in enumerate(stamps):
+        for k, s in enumerate(stamps[:end]):
             self._emitted[s] = packed[:, k]
         # Keep only what a future window can still pin.
         live = set(stamps)
         self._emitted = {s: v for s, v in self._emitted.items() if s in live}
-        self._new_frames = 0
+        self._new_frames = len(stamps) - end
         self._window_index += 1
         frames = [
             FrameEstimate(
@@ -458,7 +475,7 @@ class StreamingEstimator:
                 contacts=new.contacts[0, k].double().numpy(),
                 window_index=self._window_index,
             )
-            for k in range(len(stamps) - first_new)
+            for k in range(end - first_new)
         ]
         self.last_window = WindowRun(stamps[-1], time.perf_counter() - wall,
                                      time.process_time() - cpu, len(self._poses), len(frames),
