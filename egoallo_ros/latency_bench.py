@@ -10,8 +10,9 @@ in one run (so the ratios hold on a loaded machine):
   feeds it once it has arrived, and each `feed` occupies it for its measured wall time;
 - a frame is *returned* when the `feed` (or the final `flush`) that produced it returns; its
   latency is that time minus its pose's arrival;
-- `max_burst_frames`: most frames one call returned; `output_jitter_ms`: std of the intervals
-  between consecutive returned frames (frames of one call count as 0 ms apart);
+- `max_burst_frames`: most frames one `feed` returned (`flush_frames`: what the final flush
+  returned, the provisional frames of the end of the stream); `output_jitter_ms`: std of the
+  intervals between consecutive returned frames (frames of one call count as 0 ms apart);
 - `streaming_rtf`: stream duration / time spent in `feed` and `flush`;
 - `seam_step_mm` / `inner_step_mm`: median joint displacement between consecutive frames
   across a window boundary and within one (a jump at the seams would show as a gap);
@@ -74,7 +75,7 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     bursts: list[int] = []
     frames: list[FrameEstimate] = []
 
-    def call(fn: Callable[[], list[FrameEstimate]]) -> None:
+    def call(fn: Callable[[], list[FrameEstimate]]) -> int:
         nonlocal now, busy
         t0 = time.perf_counter()
         out = fn()
@@ -89,12 +90,15 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
             frames.append(f)
             returned.append(now)
             latencies.append(now - arrival_of[f.timestamp_ns])
+        return len(out)
 
     for i in range(len(stamps)):
         if arrival[i] > now:
             now = math.ceil(arrival[i] / poll_s - 1e-9) * poll_s if poll_s > 0 else arrival[i]
         call(lambda: estimator.feed(int(stamps[i]), traj.T_world_cpf[i]))
-    call(estimator.flush)
+    flushed = call(estimator.flush)
+    if flushed:
+        bursts.pop()
     duration = float(arrival[-1] - arrival[0]) + (float(np.median(np.diff(arrival)))
                                                   if len(arrival) > 1 else 0.0)
     lat = np.asarray(latencies) if latencies else np.zeros(1)
@@ -109,10 +113,10 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
         "latency_p50_s": float(np.percentile(lat, 50)),
         "latency_p95_s": float(np.percentile(lat, 95)),
         "latency_max_s": float(lat.max()),
-        "max_burst_frames": max(bursts, default=0),
+        "max_burst_frames": max(bursts, default=0), "flush_frames": flushed,
         "output_jitter_ms": float(np.std(np.diff(returned)) * 1e3) if len(returned) > 2
         else 0.0,
-        "windows": len(bursts),
+        "windows": len(bursts) + int(flushed > 0),
         "seam_step_mm": float(np.median(step[seam])) if seam.any() else None,
         "inner_step_mm": float(np.median(step[~seam])) if (~seam).any() else None,
     }
@@ -183,7 +187,7 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
 def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajectory,
                       variants: tuple[LatencyVariant, ...] = LATENCY_VARIANTS,
                       val_data: str | Path | None = None, val_windows: int = 4,
-                      log: Callable[[str], None] = print) -> dict[str, Any]:
+                      val_length: int = 256, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Every variant streamed over `traj` (after one warm-up stream), then accuracy if asked."""
     from egoallo_ros.pipeline.metrics import foot_skate
 
@@ -206,7 +210,7 @@ def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajec
             f"RTF {result['streaming_rtf']:.2f}")
     if val_data is not None:
         out["accuracy"] = accuracy_on_val(denoiser, body_model, val_data, variants,
-                                          max_windows=val_windows)
+                                          length=val_length, max_windows=val_windows)
         log("accuracy: " + ", ".join(
             f"{k} {v['mpjpe_mm']:.1f} mm (skate {v['foot_skate']:.3f})"
             for k, v in out["accuracy"]["mean"].items()))

@@ -50,7 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "30-step sampler (with and without post guidance) on held-out slices "
                         "of this training set (read only)")
     p.add_argument("--val-windows", type=int, default=4, metavar="N",
-                   help="held-out slices of 256 frames for --val-data")
+                   help="held-out slices for --val-data")
+    p.add_argument("--val-length", type=int, default=256, metavar="FRAMES",
+                   help="frames per held-out slice for --val-data")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -85,6 +87,7 @@ def _latency(args: argparse.Namespace) -> int:
     denoiser = load_default_denoiser(args.checkpoint).eval()
     report = run_latency_bench(denoiser, BodyModel.load(), read_cpf_trajectory(DEMO_BAG),
                                val_data=args.val_data, val_windows=args.val_windows,
+                               val_length=args.val_length,
                                log=lambda s: print(s, file=sys.stderr, flush=True))
     print(format_latency_table(report))
     if args.latency_json:
