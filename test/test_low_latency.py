@@ -1,8 +1,8 @@
 """The low-latency streaming mode (`LOW_LATENCY`) on the shipped checkpoint and the demo bag.
 
-Structural properties only (no timing): a frame per pose within one pose, the input stamps,
-published frames that the next windows continue from unchanged, nothing left after a flush;
-and the live guidance that makes it possible (`guide(..., fixed_frames=k)`).
+Structural properties only (no timing): frames at the input cadence with a fixed lag, the
+input stamps, published frames that the next windows continue from unchanged, nothing left
+after a flush; and the live guidance that makes it possible (`guide(..., fixed_frames=k)`).
 """
 
 from __future__ import annotations
@@ -53,30 +53,31 @@ def _copy(f: FrameEstimate) -> dict[str, np.ndarray]:
 
 def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser,
                                        demo: CpfTrajectory) -> None:
-    """≤ 2 frames per feed, at most one pose waiting, input stamps, published frames kept."""
-    assert LOW_LATENCY.hop <= 2 and LOW_LATENCY.window + 1 < POSES
+    """≤ 2 frames per feed, a fixed lag, input stamps and poses, published frames kept."""
+    hop, lookahead = LOW_LATENCY.hop, LOW_LATENCY.lookahead
+    assert hop <= 2 and LOW_LATENCY.window + 1 < POSES
     stream = StreamingEstimator(denoiser, body_model, LOW_LATENCY)
     stream.set_floor_z(demo.floor_z)
+    pose_of = {int(s): T for s, T in zip(demo.timestamps_ns, demo.T_world_cpf)}
     frames: list[FrameEstimate] = []
     published: list[dict[str, np.ndarray]] = []
     for i, (stamp, pose) in enumerate(zip(demo.timestamps_ns, demo.T_world_cpf)):
         out = stream.feed(int(stamp), pose)
-        assert len(out) <= 2
+        assert len(out) <= hop
         frames += out
         published += [_copy(f) for f in out]
-        # Pose i completes frame i (N + 1 poses give N frames); only the newest may wait.
-        assert len(frames) >= i - 1
-        if i >= 2 and out:
-            # The emitted frame sits where the pose that made it was: aligned to its CPF.
-            np.testing.assert_allclose(out[-1].T_world_cpf, pose, atol=1e-6)
-    # POSES − 1 = 74 frames: the 2-frame windows leave none to flush; one more pose leaves one.
-    traj = read_cpf_trajectory(DEMO_BAG)
-    frames += stream.feed(int(traj.timestamps_ns[POSES]), traj.T_world_cpf[POSES])
-    assert len(frames) == POSES - 1
+        # Pose i completes frame i (N + 1 poses give N frames); only the `lookahead` newest
+        # and those short of a hop wait.
+        assert i - len(frames) <= lookahead + hop - 1
+        for f in out:
+            # Each frame is aligned to the CPF pose of its own stamp.
+            np.testing.assert_allclose(f.T_world_cpf, pose_of[f.timestamp_ns], atol=1e-6)
+    waiting = POSES - 1 - len(frames)
+    assert lookahead <= waiting <= lookahead + hop - 1
     rest = stream.flush()
-    assert len(rest) == 1 and stream.flush() == []
+    assert len(rest) == waiting and stream.flush() == []
     frames += rest
-    assert [f.timestamp_ns for f in frames] == [int(s) for s in traj.timestamps_ns[1:POSES + 1]]
+    assert [f.timestamp_ns for f in frames] == [int(s) for s in demo.timestamps_ns[1:]]
     # Nothing published is touched afterwards (no shared buffers behind the arrays).
     for f, before in zip(frames, published):
         for k, v in before.items():
@@ -101,7 +102,7 @@ def test_live_guidance_reduces_skating(body_model: BodyModel, denoiser: Denoiser
     for mode in ("off", "live"):
         stream = StreamingEstimator(denoiser, body_model, replace(LOW_LATENCY, guidance=mode))
         stream.set_floor_z(demo.floor_z)
-        frames = [f for s, T in zip(demo.timestamps_ns, demo.T_world_cpf)
+        frames = [f for s, T in zip(demo.timestamps_ns[:41], demo.T_world_cpf[:41])
                   for f in stream.feed(int(s), T)] + stream.flush()
         joints[mode] = np.stack([f.joints_world for f in frames])
     assert not np.allclose(joints["off"], joints["live"])
