@@ -39,8 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency", action="store_true",
                    help="also measure the consumer-side latency (p50/p95/max, bursts, jitter, "
                         "RTF, foot skate) of the old streaming defaults and the low-latency "
-                        "mode side by side (egoallo_ros/latency_bench.py; shipped checkpoint, "
-                        "eager, --threads or 1 thread)")
+                        "mode side by side (egoallo_ros/latency_bench.py; --checkpoint or the "
+                        "shipped prior, eager, --threads or 1 thread)")
     p.add_argument("--latency-only", action="store_true",
                    help="run only the --latency comparison")
     p.add_argument("--latency-json", default=None, metavar="FILE",
