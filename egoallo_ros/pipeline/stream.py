@@ -20,6 +20,18 @@ every window they fall in, matched to its frames as offline does (§8.2,
 They usually arrive later than the poses (detection is slower than the head stream), so the
 newest frames of a window often have none: the frames a window emits are guided by whatever
 had arrived when it ran.
+
+Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
+time as the poses do, never in a burst. A frame sampled as the newest of its window has no
+later head motion to go on (the gait phase is read from it), so the `lookahead` = 4 newest
+frames of each window stay provisional: sampled, not emitted, re-sampled by the next window.
+They are never published (no corrections topic): a consumer would have to undo a pose it
+already acted on. Each frame thus arrives 4–5 poses (≈ 0.15 s) plus one window after its
+pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
+be: 64 frames (the pinned published frames carry the longer context), two network calls, and
+body guidance `"live"` — a few LM iterations over only the frames the window emits, with the
+two published frames before them held fixed (`guide(..., fixed_frames=...)`) so smoothness and
+foot contact act across the seam without moving what was published.
 """
 
 from __future__ import annotations
@@ -36,11 +48,12 @@ from egoallo_ros.body.urdf import height_proxy
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
 from egoallo_ros.guidance.observations import HandObservations
-from egoallo_ros.guidance.optimizer import make_guidance
-from egoallo_ros.guidance.params import MODE_ALIASES
+from egoallo_ros.guidance.optimizer import guide, make_guidance
+from egoallo_ros.guidance.params import GuidanceParams, MODE_ALIASES
 from egoallo_ros.hands.observations import correspond, TimedHand, to_guidance
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
+from egoallo_ros.model.state import DenoiseState
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 
 
@@ -52,6 +65,9 @@ _HAND_MAX_DT_NS = 50_000_000
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 #: The speed check never asks for less than this distance (tracking noise over 1 ms steps).
 _MIN_JUMP_S = 0.01
+#: Published frames held fixed before the emitted ones in "live" guidance: the velocity
+#: smoothness term spans three frames, so two carry every seam residual.
+_LIVE_CONTEXT = 2
 
 
 def float32_safe(values: np.ndarray | float) -> bool:
@@ -217,19 +233,29 @@ class ShapeHold:
         self.betas, self._held_size, self._held_windows = betas.copy(), size, windows
 
 
+#: StreamConfig.guidance values.
+GUIDANCE_MODES = ("off", "post", "inner", "live")
+
+
 @dataclass(frozen=True)
 class StreamConfig:
     """Streaming settings: a window of 128 frames re-sampled every `hop` frames."""
 
     window: int = 128
     hop: int = 16
+    #: Newest frames of each window kept provisional: sampled, neither emitted nor pinned, so
+    #: an emitted frame has seen this many later poses (flush emits them too).
+    lookahead: int = 0
     #: Steps of a window with nothing to warm-start from (the first after a reset).
     steps: int = 10
     num_samples: int = 1
     seed: int = 0
     #: "off", "post" (body-only LM guidance on each window's result) or "inner" (also at
-    #: every denoising step). Guidance costs ~20 LM iterations per window: see the README.
+    #: every denoising step); both cost ~20 LM iterations over the whole window (see the
+    #: README). "live": `guidance_iters` iterations over only the frames a window emits.
     guidance: str = "off"
+    #: LM iterations of "live" guidance.
+    guidance_iters: int = 4
     #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
     #: noised to `t_restart`, with `warm_steps` network calls.
     warm_start: bool = True
@@ -248,14 +274,18 @@ class StreamConfig:
         """Reject settings that cannot stream."""
         if not 1 <= self.hop <= self.window:
             raise ValueError(f"hop must be in [1, window={self.window}], got {self.hop}")
-        if self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1:
-            raise ValueError("steps, warm_steps and num_samples must be ≥ 1")
+        if not 0 <= self.lookahead <= self.window - self.hop:
+            raise ValueError(f"lookahead must be in [0, window - hop = "
+                             f"{self.window - self.hop}], got {self.lookahead}")
+        if (self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1
+                or self.guidance_iters < 1):
+            raise ValueError("steps, warm_steps, num_samples and guidance_iters must be ≥ 1")
         if not self.shape_tolerance_m > 0 or self.shape_horizon < 1:
             raise ValueError("shape_tolerance_m must be > 0 and shape_horizon >= 1")
         if not 1 <= self.t_restart <= 1000:
             raise ValueError(f"t_restart must be in [1, 1000], got {self.t_restart}")
-        if self.guidance not in ("off", "post", "inner"):
-            raise ValueError(f"guidance must be off, post or inner, got {self.guidance!r}")
+        if self.guidance not in GUIDANCE_MODES:
+            raise ValueError(f"guidance must be one of {GUIDANCE_MODES}, got {self.guidance!r}")
         if MODE_ALIASES.get(self.hand_mode, self.hand_mode) not in HAND_MODES:
             raise ValueError(f"hand_mode must be one of {HAND_MODES}, got {self.hand_mode!r}")
 
@@ -264,6 +294,14 @@ class StreamConfig:
         """The sampler settings these streaming settings imply."""
         return FastSamplerConfig(steps=self.warm_steps, t_restart=self.t_restart,
                                  cold_steps=self.steps, warm_start=self.warm_start)
+
+
+#: Teleoperation: two frames every two poses, each 4 poses late, never a burst (module
+#: docstring). t_restart 1000: restarting the new frames from the held last frame at t ≤ 600
+#: made them stand still, and live guidance then froze the feet (a held-out walk, hop 2 without
+#: lookahead: 272–294 mm, 153 mm from full noise); the pinned frames enter through inpainting.
+LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=4, steps=10, warm_steps=2,
+                           t_restart=1000, guidance="live", guidance_iters=2)
 
 
 @dataclass(frozen=True)
@@ -398,6 +436,31 @@ class StreamingEstimator:
         """Frames buffered that no window has emitted yet."""
         return self._new_frames
 
+    def _guide_live(self, state: DenoiseState, first_new: int,
+                    stamps: list[int]) -> DenoiseState:
+        """`state` (S, N, …) of the emitted frames, those from `first_new` on guided.
+
+        The LM sees only the emitted frames and up to `_LIVE_CONTEXT` published ones before
+        them, so its cost follows the hop, not the window.
+        """
+        lo = max(first_new - _LIVE_CONTEXT, 0)
+        hands = self._hand_observations(stamps[lo:])
+        mode = "no_hands" if hands is None else self.config.hand_mode
+        params = replace(GuidanceParams.defaults(mode, "post"),
+                         max_iters=self.config.guidance_iters)
+        T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
+        guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
+                          params, hands=hands, fixed_frames=first_new - lo)
+        if lo == 0:
+            return guided
+        head = state.apply(lambda x: x[:, :lo])
+        hand_rotmats = None
+        if head.hand_rotmats is not None and guided.hand_rotmats is not None:
+            hand_rotmats = torch.cat((head.hand_rotmats, guided.hand_rotmats), dim=1)
+        return DenoiseState(torch.cat((head.betas, guided.betas), dim=1),
+                            torch.cat((head.body_rotmats, guided.body_rotmats), dim=1),
+                            torch.cat((head.contacts, guided.contacts), dim=1), hand_rotmats)
+
     def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray,
              defer: bool = False) -> list[FrameEstimate]:
         """Append one 30 Hz CPF pose (7,) wxyz_xyz; the frames of the window it completes.
@@ -419,7 +482,7 @@ class StreamingEstimator:
         """
         if len(self._poses) < 2 or not self._new_frames:
             return []
-        return self._run_window()
+        return self._run_window(final=True)
 
     def _push(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> None:
         T = np.asarray(T_world_cpf, dtype=np.float64).reshape(7)
@@ -436,12 +499,16 @@ class StreamingEstimator:
         """A window is due: `hop` new frames, or the first frames of a fresh buffer."""
         if len(self._poses) < 2:
             return False
+        due = self.config.hop + self.config.lookahead
         if not self._emitted:
-            return self._new_frames >= min(self.config.hop, self.config.window)
-        return self._new_frames >= self.config.hop
+            return self._new_frames >= min(due, self.config.window)
+        return self._new_frames >= due
 
-    def _run_window(self) -> list[FrameEstimate]:
-        """Sample the buffer's window and return the frames not emitted before, in order."""
+    def _run_window(self, final: bool = False) -> list[FrameEstimate]:
+        """Sample the buffer's window and return the frames not emitted before, in order.
+
+        All but the `lookahead` newest of them, unless `final`.
+        """
         wall, cpu = time.perf_counter(), time.process_time()
         self._hand_frames = 0
         stamps = list(self._stamps)[1:]
@@ -453,10 +520,11 @@ class StreamingEstimator:
             prefix_rows.append(self._emitted[s])
         prefix = (torch.as_tensor(np.stack(prefix_rows, axis=1), dtype=torch.float32)
                   if prefix_rows else None)
-        cfg = SamplerConfig(steps=self.config.steps, window=self.config.window,
-                            overlap=min(32, self.config.window - 1))
+        # The buffer never holds more than one window: no overlap, so no second, truncated
+        # window over its last frames (a third more network work for less context).
+        cfg = SamplerConfig(steps=self.config.steps, window=self.config.window, overlap=0)
         guidance = None
-        if self.config.guidance != "off":
+        if self.config.guidance in ("post", "inner"):
             window = CpfTrajectory(np.array(self._stamps, dtype=np.int64),
                                    np.stack(self._poses), self._floor_z)
             hands = self._hand_observations(stamps)
@@ -468,21 +536,26 @@ class StreamingEstimator:
                             guidance_post=guidance is not None, x_0_prefix=prefix,
                             fast=self.config.fast)
         first_new = len(prefix_rows)
+        end = len(stamps) if final else len(stamps) - self.config.lookahead
+        state = state.apply(lambda x: x[:, :end])
+        if self.config.guidance == "live":
+            state = self._guide_live(state, first_new, stamps[:end])
         new = state.apply(lambda x: x[:, first_new:])
         self.shape.update(new.betas.mean(dim=0).double().numpy())
         assert self.shape.betas is not None
         held = torch.as_tensor(self.shape.betas, dtype=torch.float32).expand(new.betas.shape)
         with torch.inference_mode():
-            posed = pose_bodies(self._body_model, replace(new, betas=held), Ts[1 + first_new:])
+            posed = pose_bodies(self._body_model, replace(new, betas=held),
+                                Ts[1 + first_new:1 + end])
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
         packed = state.pack().numpy()
-        for k, s in enumerate(stamps):
+        for k, s in enumerate(stamps[:end]):
             self._emitted[s] = packed[:, k]
         # Keep only what a future window can still pin.
         live = set(stamps)
         self._emitted = {s: v for s, v in self._emitted.items() if s in live}
-        self._new_frames = 0
+        self._new_frames = len(stamps) - end
         self._window_index += 1
         frames = [
             FrameEstimate(
@@ -496,7 +569,7 @@ class StreamingEstimator:
                 contacts=new.contacts[0, k].double().numpy(),
                 window_index=self._window_index,
             )
-            for k in range(len(stamps) - first_new)
+            for k in range(end - first_new)
         ]
         self.last_window = WindowRun(stamps[-1], time.perf_counter() - wall,
                                      time.process_time() - cpu, len(self._poses), len(frames),
