@@ -11,6 +11,7 @@ The wheels' exported CMake files hard-code the wheel build machine's Python and 
 those are rewritten to this venv's dirs, inside the venv only.
 
 Idempotent: a second run only checks the stamp and the import (about a second).
+`tools/gen_hri_msgs.py` generates ``hri_msgs`` with the same machinery (`MsgPackage`).
 
 Usage: ``python3 tools/gen_tf2_msgs.py [VENV] [--force] [--jobs N] [--no-install]``
 """
@@ -18,6 +19,7 @@ Usage: ``python3 tools/gen_tf2_msgs.py [VENV] [--force] [--jobs N] [--no-install
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 import hashlib
 import os
 from pathlib import Path
@@ -115,14 +117,30 @@ VERIFY_CODE = (
 )
 
 
+
+
+@dataclass(frozen=True)
+class MsgPackage:
+    """One generated message package: its sources and the import check that proves it works."""
+
+    name: str
+    package_xml: str
+    cmakelists: str
+    msgs: dict[str, str]
+    verify_code: str
+
+
+TF2_MSGS = MsgPackage("tf2_msgs", PACKAGE_XML, CMAKELISTS, MSGS, VERIFY_CODE)
+
+
 def _log(msg: str) -> None:
-    print(f"[gen_tf2_msgs] {msg}", flush=True)
+    print(f"[gen_msgs] {msg}", flush=True)
 
 
-def _sources_digest() -> str:
+def _sources_digest(package: MsgPackage) -> str:
     """Hash of everything that defines the generated package, so edits trigger a rebuild."""
     h = hashlib.sha256()
-    for part in (PACKAGE_XML, CMAKELISTS, *sorted(MSGS.items())):
+    for part in (package.package_xml, package.cmakelists, *sorted(package.msgs.items())):
         h.update(repr(part).encode())
     return h.hexdigest()[:16]
 
@@ -156,11 +174,12 @@ def _venv_query(py: Path, env: dict[str, str], code: str) -> str:
     return out.stdout.strip()
 
 
-def _is_installed(py: Path, env: dict[str, str], stamp: Path) -> bool:
+def _is_installed(py: Path, env: dict[str, str], stamp: Path, package: MsgPackage) -> bool:
     """Check that the stamp matches the sources and the package imports and round-trips."""
-    if not stamp.is_file() or stamp.read_text().strip() != _sources_digest():
+    if not stamp.is_file() or stamp.read_text().strip() != _sources_digest(package):
         return False
-    res = subprocess.run([str(py), "-c", VERIFY_CODE], env=env, capture_output=True, text=True)
+    res = subprocess.run([str(py), "-c", package.verify_code], env=env, capture_output=True,
+                         text=True)
     return res.returncode == 0
 
 
@@ -209,16 +228,17 @@ def _check_tools() -> None:
             raise SystemExit(f"error: `{tool}` not found: install cmake and gcc/g++ (apt)")
 
 
-def build_and_install(venv: Path, py: Path, env: dict[str, str], jobs: int) -> None:
+def build_and_install(venv: Path, py: Path, env: dict[str, str], jobs: int,
+                      package: MsgPackage) -> None:
     """Write the package sources to a temp dir, configure, build and install into the venv."""
     _check_tools()
-    with tempfile.TemporaryDirectory(prefix="tf2_msgs_") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"{package.name}_") as tmp:
         src = Path(tmp) / "src"
         build = Path(tmp) / "build"
         (src / "msg").mkdir(parents=True)
-        (src / "package.xml").write_text(PACKAGE_XML)
-        (src / "CMakeLists.txt").write_text(CMAKELISTS)
-        for name, body in MSGS.items():
+        (src / "package.xml").write_text(package.package_xml)
+        (src / "CMakeLists.txt").write_text(package.cmakelists)
+        for name, body in package.msgs.items():
             (src / "msg" / name).write_text(body)
         gen = ["-G", "Ninja"] if shutil.which("ninja") else []
         configure = [
@@ -241,9 +261,9 @@ def build_and_install(venv: Path, py: Path, env: dict[str, str], jobs: int) -> N
                 raise SystemExit(f'error: `{" ".join(cmd)}` failed ({res.returncode})')
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point: see the module docstring."""
-    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+def main(argv: list[str] | None = None, package: MsgPackage = TF2_MSGS) -> int:
+    """Entry point: see the module docstring (`package`: what to generate)."""
+    ap = argparse.ArgumentParser(description=f"Generate and install {package.name} into a venv.")
     ap.add_argument("venv", nargs="?", default=".venv", help="virtual environment (default .venv)")
     ap.add_argument("--force", action="store_true", help="rebuild even if already installed")
     ap.add_argument("--jobs", type=int, default=1, help="parallel build jobs (default 1)")
@@ -256,9 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     if not py.exists():
         raise SystemExit(f"error: {py} not found: create the venv first")
     env = _ros_env(venv)
-    stamp = venv / "share" / "tf2_msgs" / ".egoallo_gen_stamp"
-    if not args.force and _is_installed(py, env, stamp):
-        _log(f"tf2_msgs already installed in {venv}")
+    stamp = venv / "share" / package.name / ".egoallo_gen_stamp"
+    if not args.force and _is_installed(py, env, stamp, package):
+        _log(f"{package.name} already installed in {venv}")
         return 0
 
     _ensure_dists(py, env, allow_install=not args.no_install)
@@ -270,14 +290,15 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: Python.h not found in {py_inc}: install the Python headers")
     n = rewrite_cmake_includes(venv, py_inc, np_inc)
     _log(f"rewrote include dirs in {n} CMake file(s)")
-    build_and_install(venv, py, env, max(1, args.jobs))
+    build_and_install(venv, py, env, max(1, args.jobs), package)
 
-    res = subprocess.run([str(py), "-c", VERIFY_CODE], env=env, capture_output=True, text=True)
+    res = subprocess.run([str(py), "-c", package.verify_code], env=env, capture_output=True,
+                         text=True)
     if res.returncode != 0:
         sys.stderr.write(res.stderr)
-        raise SystemExit("error: tf2_msgs was built but does not import")
-    stamp.write_text(_sources_digest() + "\n")
-    _log(f"tf2_msgs installed in {venv}")
+        raise SystemExit(f"error: {package.name} was built but does not import")
+    stamp.write_text(_sources_digest(package) + "\n")
+    _log(f"{package.name} installed in {venv}")
     return 0
 
 

@@ -5,7 +5,12 @@ exactly the pose the estimator computed (ROS4HRI's open issue is that they do no
 and the JointState angles are defined together: each SMPL-H ball joint is three revolute joints
 `<joint>_<id>_rx`, `_ry`, `_rz` (about the parent's x, then y, then z: R = Rx(a)·Ry(b)·Rz(c)),
 with massless intermediate links `<joint>_<id>_rx_link`, `_ry_link`, ending in the link
-`<joint>_<id>`. The root link is `body_<id>`; `pelvis_<id>` hangs from it by a fixed joint.
+`<joint>_<id>`. The root link is `body_<id>`, with REP-103 axes as REP-155 asks (x forward, y
+left, z up of the body); `pelvis_<id>` hangs from it by a fixed joint that turns those axes into
+SMPL's (x left, y up, z forward), so every SMPL-H joint frame below keeps the body model's axes.
+`link_transforms` gives every link's parent transform from the JointState angles: what
+robot_state_publisher computes from this URDF, so the estimator's own TF and a
+robot_state_publisher beside it give the same tree.
 
 The rest offsets come from the estimator's own forward kinematics (parent-frame offset of each
 joint, identical for every frame of one shape), so the URDF is the body model at the current β
@@ -23,9 +28,14 @@ import torch
 
 from egoallo_ros.body.joints import JOINT_NAMES, SMPLH_PARENT_INDICES
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.geometry.numpy_se3 import quat_apply, quat_to_matrix, swing
+from egoallo_ros.geometry.numpy_se3 import matrix_to_quat, quat_apply, quat_to_matrix, swing
 
 AXES = ("rx", "ry", "rz")
+#: Rotation of the SMPL root (pelvis) frame in the REP-103 body frame: body x (forward) is
+#: SMPL z, body y (left) is SMPL x, body z (up) is SMPL y.
+R_BODY_ROOT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+#: `T_root_body` (wxyz_xyz): the body frame in the root frame, same origin (the pelvis joint).
+T_ROOT_BODY = np.concatenate([matrix_to_quat(R_BODY_ROOT.T), np.zeros(3)])
 _HEAD = JOINT_NAMES.index("head")
 _FEET = (JOINT_NAMES.index("left_foot"), JOINT_NAMES.index("right_foot"))
 
@@ -113,19 +123,47 @@ def height_proxy(offsets: np.ndarray) -> float:
     return float(J[_HEAD, 1] - min(J[_FEET[0], 1], J[_FEET[1], 1]) + 0.20)
 
 
+def link_transforms(body_id: str, local_quats: np.ndarray, offsets: np.ndarray,
+                    ) -> list[tuple[str, str, np.ndarray]]:
+    """(parent link, child link, `T_parent_child` wxyz_xyz) for every link below `body_<id>`.
+
+    `local_quats (51, 4)` wxyz local joint rotations (as the JointState carries them, via
+    `xyz_angles`), `offsets (51, 3)` the URDF's rest offsets. Order: the fixed pelvis joint,
+    then per joint 1..51 parent → `_rx_link` (offset, Rx(a)), → `_ry_link` (Ry(b)), → joint
+    link (Rz(c)).
+    """
+    angles = xyz_angles(np.asarray(local_quats, dtype=np.float64))
+    half = angles / 2.0
+    zero = np.zeros(3)
+    out = [(root_frame(body_id), link_name(0, body_id),
+            np.concatenate([matrix_to_quat(R_BODY_ROOT), zero]))]
+    for j in range(1, 52):
+        name = link_name(j, body_id)
+        chain = [link_name(parent_of(j), body_id), f"{name}_rx_link", f"{name}_ry_link", name]
+        for k in range(3):
+            q = np.zeros(4)
+            q[0], q[1 + k] = math.cos(half[j - 1, k]), math.sin(half[j - 1, k])
+            t = np.asarray(offsets[j - 1], dtype=np.float64) if k == 0 else zero
+            out.append((chain[k], chain[k + 1], np.concatenate([q, t])))
+    return out
+
+
+def _rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw of a rotation matrix (R = Rz(yaw)·Ry(pitch)·Rx(roll))."""
+    pitch = math.asin(-max(-1.0, min(1.0, R[2, 0])))
+    roll = math.atan2(R[2, 1], R[2, 2])
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    return roll, pitch, yaw
+
+
 def _rpy_z_to(direction: np.ndarray) -> tuple[float, float, float]:
     """URDF roll-pitch-yaw that turns +z onto `direction` (for a cylinder along a bone)."""
     d = direction / max(np.linalg.norm(direction), 1e-12)
     z = np.array([0.0, 0.0, 1.0])
     v = np.cross(z, d)
     if np.linalg.norm(v) < 1e-9:  # (anti)parallel: rpy (π, 0, 0), not swing's (π, 0, π)
-        R = np.eye(3) if np.dot(z, d) > 0 else np.diag([1.0, -1.0, -1.0])
-    else:
-        R = swing(z, d)
-    pitch = math.asin(-max(-1.0, min(1.0, R[2, 0])))
-    roll = math.atan2(R[2, 1], R[2, 2])
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    return roll, pitch, yaw
+        return _rpy(np.eye(3) if np.dot(z, d) > 0 else np.diag([1.0, -1.0, -1.0]))
+    return _rpy(swing(z, d))
 
 
 _MATERIAL = "egoallo_body"
@@ -141,7 +179,10 @@ def _v(xs: Sequence[float]) -> str:
 
 
 def make_urdf(body_id: str, offsets: np.ndarray) -> str:
-    """URDF text for one body: root `body_<id>`, 3 revolute DOF per joint, cylinder bones."""
+    """URDF text for one body: root `body_<id>` (REP-103 axes), 3 revolute DOF per joint.
+
+    `offsets (51, 3)`: each joint's rest offset in its parent's frame; bones are cylinders.
+    """
     offsets = np.asarray(offsets, dtype=np.float64)
     children: dict[int, list[int]] = {j: [] for j in range(52)}
     for j in range(1, 52):
@@ -169,7 +210,8 @@ def make_urdf(body_id: str, offsets: np.ndarray) -> str:
         out.append("  </link>")
     out.append(f"  <joint{_attrs(name=f'pelvis_{body_id}_fixed', type='fixed')}>"
                f"<parent{_attrs(link=root_frame(body_id))}/>"
-               f"<child{_attrs(link=link_name(0, body_id))}/></joint>")
+               f"<child{_attrs(link=link_name(0, body_id))}/>"
+               f"<origin{_attrs(xyz='0 0 0', rpy=_v(_rpy(R_BODY_ROOT)))}/></joint>")
     limit = _attrs(lower=f"{-math.pi:.6f}", upper=f"{math.pi:.6f}", effort="0",
                    velocity="100")
     for j in range(1, 52):

@@ -6,8 +6,9 @@ readers reject, see ros_facts.md). The estimator's outputs are built here once, 
 consumers: `frame_outputs` / `shape_outputs` give one frame's messages keyed by output (the
 `OUTPUT_KEYS` table); `process-bag` writes them into a bag (`frame_messages`, keyed by topic),
 and `nodes/estimator_node.py` publishes their CDR bytes (`to_cdr`) on its rclpy publishers, so
-a processed bag and a live run carry the same messages. Only `/humans/bodies/tracked`
-(hri_msgs, which rosbags lacks) and the node's `/diagnostics` are built in the node.
+a processed bag and a live run carry the same messages. Only the node's `/diagnostics` is built
+in the node. `hri_msgs/IdsList` (which rosbags lacks) is registered here from
+`assets/msg/IdsList.msg`.
 
 Poses are wxyz_xyz 7-vectors; the quaternion order flips only through
 `egoallo_ros.geometry.ros_quat`.
@@ -17,14 +18,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import json
+from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-from rosbags.typesys import get_typestore, Stores
+from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from egoallo_ros.body import urdf
 from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES, LEFT_WRIST, RIGHT_WRIST
-from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
+from egoallo_ros.geometry.numpy_se3 import se3_compose
 from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
 
 #: The one typestore every bag tool uses (Jazzy definitions, incl. tf2_msgs and Marker.texture).
@@ -43,6 +45,13 @@ CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK = "rosgraph_msgs/msg/Clock"
+POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+IDS_LIST = "hri_msgs/msg/IdsList"
+# rosbags' Jazzy store lacks hri_msgs: register IdsList from the definition that
+# tools/gen_hri_msgs.py also generates the rclpy type from (one file).
+TYPESTORE.register(get_types_from_msg(
+    (Path(__file__).resolve().parents[1] / "assets" / "msg" / "IdsList.msg").read_text(),
+    IDS_LIST))
 
 
 # --- primitives -----------------------------------------------------------------------------
@@ -180,35 +189,51 @@ def camera_info(stamp: int, frame_id: str, width: int, height: int, fx: float, f
 
 
 #: Every estimator output, in publishing order: key → (topic, type). `{p}` is the REP-155
-#: per-body namespace. The node maps the same keys onto its publishers.
+#: per-body namespace; topics without a leading slash resolve in the node's namespace (in a
+#: bag, under the root). The node creates its publishers from this table, process-bag writes
+#: it and `viz/inputs.py` reads it: no other list of output topics exists.
 OUTPUT_KEYS: dict[str, tuple[str, str]] = {
+    "urdf": ("{p}/urdf", STRING),
+    "betas": ("{p}/betas", FLOAT64_ARRAY),
+    "height": ("{p}/height", FLOAT64),
     "joint_states": ("{p}/joint_states", JOINT_STATE),
     "tf": ("/tf", TF_MESSAGE),
     "root_pose": ("{p}/root_pose", POSE_STAMPED),
     "head_pose": ("{p}/head_pose", POSE_STAMPED),
-    "urdf": ("{p}/urdf", STRING),
-    "teleop_head": ("/teleop/head_pose", POSE_STAMPED),
-    "teleop_left_wrist": ("/teleop/left_wrist_pose", POSE_STAMPED),
-    "teleop_right_wrist": ("/teleop/right_wrist_pose", POSE_STAMPED),
+    "teleop_head": ("teleop/head_pose", POSE_STAMPED),
+    "teleop_left_wrist": ("teleop/left_wrist_pose", POSE_STAMPED),
+    "teleop_right_wrist": ("teleop/right_wrist_pose", POSE_STAMPED),
+    "teleop_poses": ("teleop/poses", POSE_ARRAY),
     "markers": ("{p}/markers", MARKER_ARRAY),
-    "betas": ("{p}/betas", FLOAT64_ARRAY),
-    "height": ("{p}/height", FLOAT64),
     "foot_contacts": ("{p}/foot_contacts", JOINT_STATE),
+    "tracked": ("/humans/bodies/tracked", IDS_LIST),
     "diagnostics": ("/diagnostics", DIAGNOSTIC_ARRAY),
 }
 #: The latched outputs (transient-local): sent on the first frame and when β moves.
 SHAPE_KEYS = ("urdf", "betas", "height")
+#: The teleop frames, in `teleop_poses` order (head, then the wrists).
+TELEOP_PARTS = ("head", "left_wrist", "right_wrist")
 
 
 @dataclass(frozen=True)
 class OutputNames:
-    """Topics and frames of the estimator outputs (defaults: REP-155 + the teleop frames)."""
+    """Topics and frames of the estimator outputs (defaults: REP-155 + the teleop frames).
+
+    An empty teleop frame name means the default `<part>_<body_id>` (`head_wearer`, …), so
+    the frames of two bodies, or of a body and a robot, never collide.
+    """
 
     body_id: str = "wearer"
     world_frame: str = "world"
-    head_frame: str = "head"
-    left_wrist_frame: str = "left_wrist"
-    right_wrist_frame: str = "right_wrist"
+    head_frame: str = ""
+    left_wrist_frame: str = ""
+    right_wrist_frame: str = ""
+
+    def __post_init__(self) -> None:
+        """Fill the default teleop frame names."""
+        for part in TELEOP_PARTS:
+            if not getattr(self, f"{part}_frame"):
+                object.__setattr__(self, f"{part}_frame", f"{part}_{self.body_id}")
 
     @property
     def prefix(self) -> str:
@@ -218,11 +243,16 @@ class OutputNames:
     @property
     def root_frame(self) -> str:
         """REP-155 body root frame."""
-        return f"body_{self.body_id}"
+        return urdf.root_frame(self.body_id)
+
+    def node_topic(self, key: str) -> str:
+        """The topic name of output `key` as the node creates it (relative ones stay so)."""
+        return OUTPUT_KEYS[key][0].format(p=self.prefix)
 
     def topic(self, key: str) -> str:
-        """The topic of output `key` (an `OUTPUT_KEYS` key)."""
-        return OUTPUT_KEYS[key][0].format(p=self.prefix)
+        """The absolute topic of output `key` (an `OUTPUT_KEYS` key), as a bag records it."""
+        name = self.node_topic(key)
+        return name if name.startswith("/") else f"/{name}"
 
     def topics(self) -> dict[str, str]:
         """Output topic → message type."""
@@ -258,23 +288,26 @@ def foot_contacts(stamp: int, contacts: np.ndarray, body_id: str) -> Any:
                           effort=np.zeros(0))
 
 
-def joint_transforms(stamp: int, names: OutputNames, T_world_root: np.ndarray,
-                     Ts_world_joint: np.ndarray, T_world_cpf: np.ndarray) -> list[Any]:
-    """world → body root → every joint (parent-relative), plus world → head/wrist frames."""
+def body_transforms(stamp: int, names: OutputNames, T_world_root: np.ndarray,
+                    local_quats: np.ndarray, offsets: np.ndarray, T_world_cpf: np.ndarray,
+                    Ts_world_joint: np.ndarray, joint_tf: bool = True) -> list[Any]:
+    """world → body_<id> (REP-103 axes), every URDF link below it, and the teleop frames.
+
+    The links come from `urdf.link_transforms` (the JointState angles on the URDF's rest
+    `offsets (51, 3)`), i.e. what robot_state_publisher computes from the latched URDF; with
+    `joint_tf` False they are left to it. The teleop frames (children of the world frame):
+    the head is the CPF pose, the wrists the SMPL-H wrist joints (`Ts_world_joint (51, 7)`).
+    """
     bid = names.body_id
-    Ts = np.concatenate([np.asarray(T_world_root)[None], np.asarray(Ts_world_joint)], axis=0)
-    parents = _parents()
-    T_parent_joint = se3_compose(se3_inverse(Ts[parents]), Ts[1:])
-    out = [transform_stamped(stamp, names.world_frame, names.root_frame, T_world_root),
-           transform_stamped(stamp, names.root_frame, f"{JOINT_NAMES[0]}_{bid}",
-                             np.array([1.0, 0, 0, 0, 0, 0, 0]))]
-    for j in range(1, 52):
-        out.append(transform_stamped(stamp, f"{JOINT_NAMES[parents[j - 1]]}_{bid}",
-                                     f"{JOINT_NAMES[j]}_{bid}", T_parent_joint[j - 1]))
-    out.append(transform_stamped(stamp, names.world_frame, names.head_frame, T_world_cpf))
-    out.append(transform_stamped(stamp, names.world_frame, names.left_wrist_frame,
-                                 Ts_world_joint[LEFT_WRIST]))
-    out.append(transform_stamped(stamp, names.world_frame, names.right_wrist_frame,
+    T_world_body = se3_compose(np.asarray(T_world_root, dtype=np.float64), urdf.T_ROOT_BODY)
+    out = [transform_stamped(stamp, names.world_frame, names.root_frame, T_world_body)]
+    if joint_tf:
+        out += [transform_stamped(stamp, parent, child, T)
+                for parent, child, T in urdf.link_transforms(bid, local_quats, offsets)]
+    w = names.world_frame
+    out.append(transform_stamped(stamp, w, names.head_frame, T_world_cpf))
+    out.append(transform_stamped(stamp, w, names.left_wrist_frame, Ts_world_joint[LEFT_WRIST]))
+    out.append(transform_stamped(stamp, w, names.right_wrist_frame,
                                  Ts_world_joint[RIGHT_WRIST]))
     return out
 
@@ -341,54 +374,78 @@ def diagnostics(stamp: int, name: str, hardware_id: str, level: int, message: st
     return T[DIAGNOSTIC_ARRAY](header=header(stamp, ""), status=[status])
 
 
-def body_urdf(names: OutputNames, T_world_root: np.ndarray, Ts_world_joint: np.ndarray,
-              ) -> tuple[str, float]:
-    """URDF text and the standing-height proxy (m) at one frame's shape."""
-    offsets = urdf.rest_offsets(T_world_root, Ts_world_joint)
+def body_urdf(names: OutputNames, offsets: np.ndarray) -> tuple[str, float]:
+    """URDF text and the standing-height proxy (m) of rest offsets (51, 3)."""
     return urdf.make_urdf(names.body_id, offsets), urdf.height_proxy(offsets)
+
+
+def shape_offsets(frame: Any) -> np.ndarray:
+    """Rest offsets (51, 3) of a `FrameEstimate`'s skeleton: what its URDF is built from."""
+    return urdf.rest_offsets(frame.T_world_root, frame.Ts_world_joint)
 
 
 def shape_outputs(frame: Any, names: OutputNames = OutputNames()) -> dict[str, Any]:
     """The latched outputs (`SHAPE_KEYS`) at one `FrameEstimate`'s shape: URDF, β, height."""
-    text, height = body_urdf(names, frame.T_world_root, frame.Ts_world_joint)
+    text, height = body_urdf(names, shape_offsets(frame))
     return {"urdf": string(text), "betas": float64_array(frame.betas, "betas"),
             "height": float64(height)}
 
 
-def frame_outputs(frame: Any, names: OutputNames = OutputNames(), *, tf: bool = True,
+def ids_list(stamp: int, ids: Sequence[str]) -> Any:
+    """hri_msgs/IdsList (the REP-155 `/humans/bodies/tracked` message)."""
+    return T[IDS_LIST](header=header(stamp, ""), ids=list(ids))
+
+
+def teleop_poses(stamp: int, frame_id: str, poses: Sequence[np.ndarray]) -> Any:
+    """geometry_msgs/PoseArray of wxyz_xyz poses (head, left wrist, right wrist)."""
+    return T[POSE_ARRAY](header=header(stamp, frame_id), poses=[_pose(p) for p in poses])
+
+
+def frame_outputs(frame: Any, names: OutputNames = OutputNames(), *,
+                  offsets: np.ndarray | None = None, tf: bool = True, joint_tf: bool = True,
                   markers: bool = True) -> dict[str, Any]:
     """Key → message for one `FrameEstimate`, in publishing order, stamped with its input stamp.
 
-    `tf`/`markers` False leave those out (the node's `publish_tf`/`publish_markers`), so
-    nothing is built that is not sent.
+    `offsets (51, 3)`: the rest skeleton of the URDF in effect (the latched one), which the
+    joint transforms on /tf use so that they equal what robot_state_publisher computes from
+    that URDF and the JointState; None = this frame's own. `tf`/`markers` False leave those
+    out (the node's `publish_tf`/`publish_markers`), `joint_tf` False keeps only world →
+    body_<id> and the teleop frames on /tf (`publish_joint_tf`), so nothing is built that is
+    not sent.
     """
     s = int(frame.timestamp_ns)
     w = names.world_frame
+    teleop = [frame.T_world_cpf, frame.Ts_world_joint[LEFT_WRIST],
+              frame.Ts_world_joint[RIGHT_WRIST]]
     out = {
         "joint_states": joint_state(s, frame.local_quats, names.body_id),
         "root_pose": pose_stamped(s, w, frame.T_world_root),
         "head_pose": pose_stamped(s, w, frame.T_world_cpf),
-        "teleop_head": pose_stamped(s, w, frame.T_world_cpf),
-        "teleop_left_wrist": pose_stamped(s, w, frame.Ts_world_joint[LEFT_WRIST]),
-        "teleop_right_wrist": pose_stamped(s, w, frame.Ts_world_joint[RIGHT_WRIST]),
+        **{f"teleop_{part}": pose_stamped(s, w, T_w) for part, T_w in zip(TELEOP_PARTS, teleop)},
+        "teleop_poses": teleop_poses(s, w, teleop),
     }
     if tf:
-        out["tf"] = tf_message(joint_transforms(s, names, frame.T_world_root,
-                                                frame.Ts_world_joint, frame.T_world_cpf))
+        out["tf"] = tf_message(body_transforms(
+            s, names, frame.T_world_root, frame.local_quats,
+            shape_offsets(frame) if offsets is None else offsets, frame.T_world_cpf,
+            frame.Ts_world_joint, joint_tf=joint_tf))
     out["foot_contacts"] = foot_contacts(s, frame.contacts, names.body_id)
     if markers:
         out["markers"] = skeleton_markers(s, names, frame.joints_world)
+    out["tracked"] = ids_list(s, [names.body_id])
     return out
 
 
-def frame_messages(frame: Any, names: OutputNames = OutputNames(),
-                   shape: bool = False) -> list[tuple[str, Any]]:
+def frame_messages(frame: Any, names: OutputNames = OutputNames(), shape: bool = False,
+                   offsets: np.ndarray | None = None) -> list[tuple[str, Any]]:
     """(topic, message) pairs for one `FrameEstimate`: what the node publishes for it.
 
     `shape` puts the latched URDF, β and height first (the node sends them on the first frame
-    and whenever β moves by more than its `urdf_beta_tolerance`: see `ShapeLatch`).
+    and whenever β moves by more than its `urdf_beta_tolerance`: see `ShapeLatch`); `offsets`
+    as in `frame_outputs`.
     """
-    out = {**(shape_outputs(frame, names) if shape else {}), **frame_outputs(frame, names)}
+    out = {**(shape_outputs(frame, names) if shape else {}),
+           **frame_outputs(frame, names, offsets=offsets)}
     return [(names.topic(key), msg) for key, msg in out.items()]
 
 

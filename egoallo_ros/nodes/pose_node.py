@@ -251,6 +251,14 @@ class PoseNode(Node):
         T = pose_to_wxyz_xyz(p, (r.x, r.y, r.z, r.w))
         return stamp_to_ns(msg.header.stamp), msg.header.frame_id.lstrip("/"), T
 
+    def waiting_message(self) -> str:
+        """What the node says once when poses arrive before T_device_cpf: what, and the way out."""
+        return (f"poses arrive on {self.input_topic} but no static transform {self.device_frame}"
+                f" -> {self.cpf_frame} has come on /tf_static yet: dropping them until it does "
+                "(a bag from `egoallo aria-to-bag` carries it). Without such a transform, start "
+                "with -p cpf_source:=identity (the input already is the CPF) or "
+                "-p cpf_source:=parameter with device_to_cpf_xyz / device_to_cpf_xyzw")
+
     def _drop(self, reason: str) -> None:
         self.drop_counts[reason] += 1
         self.get_logger().warn(f"dropping input pose: {reason}", throttle_duration_sec=2.0)
@@ -269,7 +277,10 @@ class PoseNode(Node):
         if frame and frame != self.world_frame:
             return self._drop("wrong_frame")
         if self._T_device_cpf is None:
-            return self._drop("waiting_for_tf_static")
+            if not self.drop_counts["waiting_for_tf_static"]:  # once; then only counted
+                self.get_logger().warn(self.waiting_message())
+            self.drop_counts["waiting_for_tf_static"] += 1
+            return None
         T = T.copy()
         T[:4] /= norm
         last = self._gate.last_stamp

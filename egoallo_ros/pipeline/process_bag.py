@@ -90,8 +90,12 @@ def process_bag(inp: Path | str, out: Path | str, config: StreamConfig = StreamC
                                       progress=progress)
     outputs: list[tuple[int, int, str, Any]] = []
     latch = rc.ShapeLatch()
+    offsets = None
     for k, fr in enumerate(frames):
-        for j, (topic, msg) in enumerate(rc.frame_messages(fr, names, shape=latch(fr.betas))):
+        shape = latch(fr.betas)
+        if shape:  # the joint transforms follow the URDF in effect, as the node's do
+            offsets = rc.shape_offsets(fr)
+        for j, (topic, msg) in enumerate(rc.frame_messages(fr, names, shape, offsets)):
             outputs.append((int(fr.timestamp_ns), k * 100 + j, topic, msg))
     for w, run in enumerate(windows):
         outputs.append((run.stamp_ns, 10**9 + w, "/diagnostics", rc.diagnostics(

@@ -1,0 +1,3 @@
+# A list of the IDs of the currently tracked faces, bodies, voices or persons (ROS4HRI).
+std_msgs/Header header
+string[] ids
