@@ -1,8 +1,15 @@
 """Launch the egoallo_ros nodes as three processes (real ROS 2 installs; PyPI has no launch).
 
-`ros2 launch egoallo_ros egoallo.launch.py [params_file:=...] [body_id:=...] [world_frame:=...]
-[one_process:=true]`
+`ros2 launch egoallo_ros egoallo.launch.py [params_file:=...] [namespace:=...] [body_id:=...]
+[world_frame:=...] [use_sim_time:=true] [one_process:=true]`
 With one_process:=true it starts `egoallo_bringup` instead (all nodes, one executor).
+
+The arguments reach the nodes as `/**` parameters (launch_ros writes them so, and the bringup
+gets them as plain `-p name:=value`), so they apply under any namespace: a node-name prefix
+(`egoallo_estimator:body_id:=...`) would not match `/<namespace>/egoallo_estimator` and would be
+ignored. config/egoallo.yaml uses `/**/<node>` keys for the same reason. The REP-155 topics
+(`/humans/bodies/...`), `/tf` and `/diagnostics` stay absolute; everything else (the CPF
+stream, hand observations, teleop topics) moves into the namespace.
 """
 
 # isort: skip_file  (isort takes the repo's launch/ folder for the launch package)
@@ -14,39 +21,50 @@ from launch.actions import DeclareLaunchArgument
 from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description() -> LaunchDescription:
-    """Three nodes sharing one params file; the body id and the world frame as arguments."""
+    """Three nodes sharing one params file; namespace, body id, world frame and sim time."""
     default_params = os.path.join(get_package_share_directory("egoallo_ros"), "config",
                                   "egoallo.yaml")
     params = LaunchConfiguration("params_file")
+    namespace = LaunchConfiguration("namespace")
     body_id = LaunchConfiguration("body_id")
     world_frame = LaunchConfiguration("world_frame")
+    use_sim_time = LaunchConfiguration("use_sim_time")
     one = LaunchConfiguration("one_process")
-    overrides = {"body_id": body_id, "world_frame": world_frame}
+    sim_time = {"use_sim_time": ParameterValue(use_sim_time, value_type=bool)}
+    frames = {"world_frame": world_frame, **sim_time}
     nodes = [
         Node(package="egoallo_ros", executable="pose_node", name="egoallo_pose",
-             parameters=[params, {"world_frame": world_frame}], output="screen",
+             namespace=namespace, parameters=[params, frames], output="screen",
              condition=UnlessCondition(one)),
         Node(package="egoallo_ros", executable="estimator_node", name="egoallo_estimator",
-             parameters=[params, overrides], output="screen", condition=UnlessCondition(one)),
+             namespace=namespace, parameters=[params, {"body_id": body_id, **frames}],
+             output="screen", condition=UnlessCondition(one)),
         Node(package="egoallo_ros", executable="image_node", name="egoallo_image",
-             parameters=[params], output="screen", condition=UnlessCondition(one)),
+             namespace=namespace, parameters=[params, sim_time], output="screen",
+             condition=UnlessCondition(one)),
         Node(package="egoallo_ros", executable="egoallo_bringup",  # no name: it would rename all
+             namespace=namespace,
              arguments=["--ros-args", "--params-file", params,
-                        "-p", ["egoallo_estimator:body_id:=", body_id],
-                        "-p", ["egoallo_estimator:world_frame:=", world_frame],
-                        "-p", ["egoallo_pose:world_frame:=", world_frame]],
+                        "-p", ["body_id:=", body_id],
+                        "-p", ["world_frame:=", world_frame],
+                        "-p", ["use_sim_time:=", use_sim_time]],
              output="screen", condition=IfCondition(one)),
     ]
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="Node parameters (config/egoallo.yaml)."),
+        DeclareLaunchArgument("namespace", default_value="",
+                              description="Namespace of the nodes (e.g. one per wearer)."),
         DeclareLaunchArgument("body_id", default_value="wearer",
                               description="REP-155 body id."),
         DeclareLaunchArgument("world_frame", default_value="world",
                               description="Fixed frame of the poses and every output."),
+        DeclareLaunchArgument("use_sim_time", default_value="false",
+                              description="Follow /clock (a replayed bag) instead of wall time."),
         DeclareLaunchArgument("one_process", default_value="false",
                               description="Run egoallo_bringup instead of three processes."),
         *nodes,

@@ -425,7 +425,8 @@ def test_process_bag(aria_bag: tuple[Path, AriaBagReport], tmp_path: Path,
                                atol=1e-6)
     tf = [m for _, m, _ in _messages(out, "/tf") if len(m.transforms) > 1]
     children = {t.child_frame_id for t in tf[0].transforms}
-    assert {"body_wearer", "pelvis_wearer", "head_wearer", "head", "left_wrist"} <= children
+    assert {"body_wearer", "pelvis_wearer", "head_wearer", "teleop_head_wearer",
+            "teleop_left_wrist_wearer"} <= children
 
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState

@@ -179,9 +179,11 @@ def test_frames_and_joint_names(runs: list[Run]) -> None:
     tf = next(m for m in run.messages("/tf") if len(m.transforms) > 1)
     edges = {t.child_frame_id: t.header.frame_id for t in tf.transforms}
     assert edges["body_wearer"] == "world" and edges["pelvis_wearer"] == "body_wearer"
-    assert edges["left_knee_wearer"] == "left_hip_wearer"
-    assert {edges[k] for k in ("head", "left_wrist", "right_wrist")} == {"world"}
-    assert len(edges) == 52 + 1 + 3
+    assert edges["left_knee_wearer_rx_link"] == "left_hip_wearer"
+    assert edges["left_knee_wearer"] == "left_knee_wearer_ry_link"
+    assert {edges[f"teleop_{k}_wearer"] for k in ("head", "left_wrist", "right_wrist")} == {
+        "world"}
+    assert len(edges) == 155 + 3  # every URDF link (the root's parent is world), the teleop
 
 
 # --- geometry -------------------------------------------------------------------------------

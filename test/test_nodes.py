@@ -350,14 +350,17 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     assert [stamp_to_ns(m.transforms[0].header.stamp) for m in body_tfs] == js_stamps
     tf0 = {t.child_frame_id: t for t in body_tfs[-1].transforms}
     assert tf0["body_wearer"].header.frame_id == "world"
-    assert {f"{n}_wearer" for n in JOINT_NAMES} | {"head", "left_wrist", "right_wrist"} <= set(
-        tf0)
-    assert tf0["left_knee_wearer"].header.frame_id == "left_hip_wearer"
+    assert set(urdf.link_names("wearer")) | {
+        f"teleop_{k}_wearer" for k in ("head", "left_wrist", "right_wrist")} == set(tf0)
+    assert tf0["left_knee_wearer_rx_link"].header.frame_id == "left_hip_wearer"
     ang = np.asarray(joints[-1].position).reshape(51, 3)
-    for j in (4, 16, 20, 30):  # knee, shoulder, wrist, a finger
-        r = tf0[f"{JOINT_NAMES[j]}_wearer"].transform.rotation
-        R_tf = quat_to_matrix(torch.as_tensor(xyzw_to_wxyz(np.array([r.x, r.y, r.z, r.w])))
-                              ).numpy()
+    for j in (4, 16, 20, 30):  # knee, shoulder, wrist, a finger: rx · ry · rz = the rotation
+        name = f"{JOINT_NAMES[j]}_wearer"
+        R_tf = np.eye(3)
+        for link in (f"{name}_rx_link", f"{name}_ry_link", name):
+            r = tf0[link].transform.rotation
+            R_tf = R_tf @ quat_to_matrix(torch.as_tensor(xyzw_to_wxyz(
+                np.array([r.x, r.y, r.z, r.w])))).numpy()
         assert np.allclose(urdf.matrix_from_xyz_angles(ang[j - 1]), R_tf, atol=1e-5)
 
     # Latched URDF (a late subscriber gets it) with exactly the JointState names.
@@ -743,7 +746,9 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
     (PoseNode, {"rate_hz": 30}, r"'rate_hz' rejected.*expected float"),
     (PoseNode, {"device_to_cpf_xyzw": [0.0, 0.0, 0.0, 2.0]}, r"finite unit quaternion"),
     (PoseNode, {"world_frame": "/world"}, r"'world_frame'.*TF frame id"),
-    (EstimatorNode, {"teleop_left_wrist_frame": "head"}, r"teleop_\*_frame.*distinct"),
+    (EstimatorNode, {"teleop_left_wrist_frame": "teleop_head_wearer"},
+     r"teleop_\*_frame.*distinct"),
+    (EstimatorNode, {"teleop_head_frame": "head_wearer"}, r"teleop_\*_frame.*links of the"),
     (EstimatorNode, {"teleop_head_frame": ""}, r"'teleop_head_frame'.*non-empty"),
     (EstimatorNode, {"body_id": "we-arer"}, r"'body_id'.*letters, digits and underscores"),
     (EstimatorNode, {"hop": 200}, r"'hop' = 200 must not exceed window"),

@@ -35,7 +35,10 @@ def _urdf_fk(urdf: str, angles: dict[str, float], root: str) -> dict[str, np.nda
             T = np.eye(4)
             if origin is not None:
                 T[:3, 3] = [float(v) for v in origin.get("xyz").split()]
-                assert origin.get("rpy", "0 0 0").split() == ["0", "0", "0"]
+                roll, pitch, yaw = (float(v) for v in origin.get("rpy", "0 0 0").split())
+                T[:3, :3] = (_axis_angle_matrix(np.array([0.0, 0, 1]), yaw)
+                             @ _axis_angle_matrix(np.array([0.0, 1, 0]), pitch)
+                             @ _axis_angle_matrix(np.array([1.0, 0, 0]), roll))
             if j.get("type") == "revolute":
                 axis = np.array([float(v) for v in j.find("axis").get("xyz").split()])
                 limit = j.find("limit")
@@ -64,8 +67,13 @@ def test_urdf_fk_equals_body_model(seed: int) -> None:
                 if j.get("type") == "revolute"}
     assert revolute == set(names) and len(names) == 153
     expected = se3_to_matrix(posed.Ts_world_joint).double().numpy()
+    # body_wearer has REP-103 axes: SMPL's up (+y) is its +z, SMPL's forward (+z) its +x.
+    T_body_pelvis = fk["pelvis_wearer"]
+    np.testing.assert_allclose(T_body_pelvis[:3, :3] @ [0, 1, 0], [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(T_body_pelvis[:3, :3] @ [0, 0, 1], [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(T_body_pelvis[:3, 3], 0, atol=1e-9)
     for j in range(1, 52):
-        got = fk[link_name(j, "wearer")]
+        got = np.linalg.inv(T_body_pelvis) @ fk[link_name(j, "wearer")]
         np.testing.assert_allclose(got[:3, 3], expected[j - 1, :3, 3], atol=1e-5,
                                    err_msg=JOINT_NAMES[j])
         np.testing.assert_allclose(got[:3, :3], expected[j - 1, :3, :3], atol=1e-5,

@@ -117,8 +117,6 @@ VERIFY_CODE = (
 )
 
 
-
-
 @dataclass(frozen=True)
 class MsgPackage:
     """One generated message package: its sources and the import check that proves it works."""

@@ -55,6 +55,13 @@ def root_frame(body_id: str) -> str:
     return f"body_{body_id}"
 
 
+def link_names(body_id: str) -> list[str]:
+    """Every link of `make_urdf`'s URDF: the root, the 52 joint links, the 102 intermediates."""
+    joints = [link_name(j, body_id) for j in range(1, 52)]
+    return [root_frame(body_id), link_name(0, body_id), *joints,
+            *(f"{name}_{a}_link" for name in joints for a in AXES[:2])]
+
+
 def dof_names(body_id: str) -> list[str]:
     """The 153 revolute joint names, in JointState order (joint 1..51, then rx, ry, rz)."""
     return [f"{JOINT_NAMES[j]}_{body_id}_{a}" for j in range(1, 52) for a in AXES]

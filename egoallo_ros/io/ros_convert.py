@@ -19,13 +19,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 import json
 from pathlib import Path
+import re
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from egoallo_ros.body import urdf
-from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.body.joints import FOOT_JOINTS, LEFT_WRIST, RIGHT_WRIST
 from egoallo_ros.geometry.numpy_se3 import se3_compose
 from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
 
@@ -215,12 +216,19 @@ SHAPE_KEYS = ("urdf", "betas", "height")
 TELEOP_PARTS = ("head", "left_wrist", "right_wrist")
 
 
+def teleop_frame(part: str, body_id: str) -> str:
+    """Default TF frame of teleop `part` (a `TELEOP_PARTS` entry) of body `body_id`."""
+    return f"teleop_{part}_{body_id}"
+
+
 @dataclass(frozen=True)
 class OutputNames:
     """Topics and frames of the estimator outputs (defaults: REP-155 + the teleop frames).
 
-    An empty teleop frame name means the default `<part>_<body_id>` (`head_wearer`, …), so
-    the frames of two bodies, or of a body and a robot, never collide.
+    An empty teleop frame name means the default `teleop_<part>_<body_id>`
+    (`teleop_head_wearer`, …): with the body id, two bodies' frames never collide, and with the
+    prefix they are not the URDF's own `<joint>_<id>` links (`head_wearer` is the SMPL-H head
+    joint, `left_wrist_wearer` the wrist joint, which has a parent in the body's tree).
     """
 
     body_id: str = "wearer"
@@ -233,7 +241,7 @@ class OutputNames:
         """Fill the default teleop frame names."""
         for part in TELEOP_PARTS:
             if not getattr(self, f"{part}_frame"):
-                object.__setattr__(self, f"{part}_frame", f"{part}_{self.body_id}")
+                object.__setattr__(self, f"{part}_frame", teleop_frame(part, self.body_id))
 
     @property
     def prefix(self) -> str:
@@ -261,6 +269,14 @@ class OutputNames:
     def latched(self) -> set[str]:
         """Output topics published transient-local (last value for late subscribers)."""
         return {self.topic(k) for k in SHAPE_KEYS}
+
+
+def body_ids(topics: Iterable[str]) -> list[str]:
+    """The body ids (sorted) whose `joint_states` output topic is among `topics`."""
+    marker = "BODYID"
+    template = re.escape(OutputNames(body_id=marker).topic("joint_states"))
+    pattern = re.compile("^" + template.replace(marker, "([A-Za-z][A-Za-z0-9_]*)") + "$")
+    return sorted(m.group(1) for t in topics if (m := pattern.match(t)))
 
 
 #: The default output table (what `process-bag` writes).

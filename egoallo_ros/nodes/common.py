@@ -10,14 +10,22 @@ from __future__ import annotations
 import math
 import re
 import sys
+import threading
 from typing import Any, Callable, Iterable, Sequence
+import weakref
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from egoallo_ros.io.ros_convert import split_ns, stamp_ns
@@ -66,18 +74,20 @@ def declare(node: Node, name: str, default: Any, description: str, *,
             float_range: tuple[float, float] | None = None,
             int_range: tuple[int, int] | None = None,
             choices: Sequence[str] | None = None,
-            additional_constraints: str = "") -> Any:
-    """Declare a read-only parameter with a descriptor, and return its (checked) value.
+            additional_constraints: str = "", live: bool = False) -> Any:
+    """Declare a parameter with a descriptor, and return its (checked) value.
 
-    The descriptor's range makes rclpy itself refuse out-of-range overrides; `choices` and
-    `additional_constraints` are checked here, so that every bad value fails at construction
-    with a message that names the parameter and what it accepts.
+    Read-only unless `live` (then `LiveParameters` checks and applies changes). The
+    descriptor's range makes rclpy itself refuse out-of-range values, at start-up and later;
+    `choices` and finiteness are checked here (and, for live ones, again on every change by
+    `check_value`), so every bad value fails with a message that names the parameter and what
+    it accepts.
     """
     constraints = additional_constraints
     if choices is not None:
         constraints = (f"one of {', '.join(choices)}. " + constraints).strip()
     descriptor = ParameterDescriptor(name=name, description=description,
-                                     additional_constraints=constraints, read_only=True)
+                                     additional_constraints=constraints, read_only=not live)
     if float_range is not None:
         descriptor.floating_point_range = [FloatingPointRange(
             from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
@@ -91,6 +101,20 @@ def declare(node: Node, name: str, default: Any, description: str, *,
             f"{node.get_name()}: parameter '{name}' rejected: {exc} "
             f"(expected {type(default).__name__}"
             f"{'; ' + constraints if constraints else ''})") from exc
+    if choices is not None:
+        _choices.setdefault(node, {})[name] = tuple(choices)
+    check_value(node, name, value)
+    return value
+
+
+#: `declare`'s choices per node and parameter, for `check_value` on later changes.
+_choices: "weakref.WeakKeyDictionary[Node, dict[str, tuple[str, ...]]]" = (
+    weakref.WeakKeyDictionary())
+
+
+def check_value(node: Node, name: str, value: Any) -> None:
+    """`declare`'s own checks of one value (its choices, finite floats), for every change."""
+    choices = _choices.get(node, {}).get(name)
     if choices is not None and value not in choices:
         raise ParameterValueError(
             f"{node.get_name()}: parameter '{name}' must be one of {list(choices)}, "
@@ -98,7 +122,71 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     if isinstance(value, float) and not math.isfinite(value):
         raise ParameterValueError(
             f"{node.get_name()}: parameter '{name}' must be finite, got {value!r}")
-    return value
+
+
+class LiveParameters:
+    """Changes of a node's live parameters, checked as at start-up, then applied.
+
+    Why here: every node validates its parameters once at construction; the few that are safe
+    to change while it runs (declared with `live=True`) must pass the same checks on every
+    `ros2 param set`, or a typo would reach a running node. The others are read-only and rclpy
+    rejects them ("Trying to set a read-only parameter"). `check(values)` gets every live
+    value, the changed ones new, and raises `ParameterValueError` (its message becomes the
+    rejection reason); `apply(changed)` runs once the values are set. Parameters the node
+    writes itself (`set_internal`) are refused to everyone else.
+    """
+
+    def __init__(self, node: Node, names: Sequence[str],
+                 check: Callable[[dict[str, Any]], None],
+                 apply: Callable[[dict[str, Any]], None]) -> None:
+        """Register the callbacks on `node` for the live parameters `names`."""
+        self._node, self._names, self._check, self._apply = node, tuple(names), check, apply
+        self._owned: set[str] = set()
+        self._internal = threading.local()
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._on_post_set)
+
+    def _is_internal(self) -> bool:
+        return bool(getattr(self._internal, "active", False))
+
+    def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        if self._is_internal():
+            return SetParametersResult(successful=True)
+        changed = {p.name: p.value for p in params}
+        owned = sorted(set(changed) & self._owned)
+        if owned:
+            return SetParametersResult(successful=False, reason=(
+                f"{self._node.get_name()}: {', '.join(owned)} is written by the node itself "
+                "(read-only)"))
+        live = {n: v for n, v in changed.items() if n in self._names}
+        values = {n: self._node.get_parameter(n).value for n in self._names} | live
+        try:
+            for name, value in live.items():
+                check_value(self._node, name, value)
+            self._check(values)
+        except ParameterValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _on_post_set(self, params: list[Parameter]) -> None:
+        live = {p.name: p.value for p in params if p.name in self._names}
+        if live and not self._is_internal():
+            self._apply(live)
+
+    def set_internal(self, name: str, value: Any, description: str) -> None:
+        """Declare or set a parameter the node writes itself (refused to everyone else)."""
+        self._owned.add(name)
+        self._internal.active = True
+        try:
+            if not self._node.has_parameter(name):
+                declare(self._node, name, value, description, live=True)
+                return
+            result = self._node.set_parameters([Parameter(name, value=value)])[0]
+        finally:
+            self._internal.active = False
+        if not result.successful:
+            raise ParameterValueError(f"{self._node.get_name()}: cannot set {name}: "
+                                      f"{result.reason}")
 
 
 def declare_plausibility(node: Node, subject: str, resync_default: int

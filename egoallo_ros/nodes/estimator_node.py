@@ -9,9 +9,16 @@ calls happen on the worker, so the estimator needs no locking of its own.
 
 Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
 revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
-every joint), root/head/teleop poses, markers, foot contacts; β and height are latched. The
-messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes into bags),
-published as their CDR bytes, so a live run and a processed bag carry the same messages.
+every URDF link, or with `publish_joint_tf: false` only world → body_<id> and the teleop
+frames, leaving the joints to robot_state_publisher), root/head/teleop poses, markers, foot
+contacts, `/humans/bodies/tracked`; URDF, β and height are latched (and the URDF is also the
+`human_description_<id>` parameter). The publishers are made from `ros_convert.OUTPUT_KEYS`
+and the messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes
+into bags), published as their CDR bytes, so a live run and a processed bag carry the same
+messages.
+
+`LIVE_PARAMETERS` can be changed while the node runs (`ros2 param set`); each new value passes
+the start-up checks and takes effect at the worker's next poll; the others are read-only.
 
 With `use_hands`, the image node's hand observations (`egoallo/hands/{left,right}`, see
 `hand_msgs`) join each window's guidance (`hand_guidance_mode`); the CPF → camera extrinsic
@@ -34,21 +41,24 @@ and on /diagnostics, never silently taken for `rate_hz`.
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import replace
+import importlib
 import threading
 import time
 from typing import Any, Callable
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, String
+from rclpy.qos import QoSProfile
+from std_msgs.msg import Float64
+from tf2_msgs.msg import TFMessage
 import torch
-from visualization_msgs.msg import MarkerArray
 
+from egoallo_ros.body import urdf
 from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.tf_tree import StaticTfTree
@@ -63,7 +73,7 @@ from egoallo_ros.nodes.common import (
     diagnostic_array,
     diagnostic_status,
     LATCHED_QOS,
-    ns_to_stamp,
+    LiveParameters,
     reject,
     spin_alone,
     stamp_to_ns,
@@ -73,15 +83,6 @@ from egoallo_ros.nodes.common import (
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
 from egoallo_ros.pipeline.stream import ContinuityGate, float32_safe
 
-try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
-    from tf2_msgs.msg import TFMessage
-except ImportError:  # pragma: no cover - only without tf2_msgs
-    TFMessage = None
-try:  # ROS4HRI; optional
-    from hri_msgs.msg import IdsList
-except ImportError:
-    IdsList = None
-
 #: Relative tolerance of the CPF stamp step around one period (the pose node's grid is exact).
 STEP_TOLERANCE = 0.1
 #: Steady off-period steps in a row that make a rate mismatch.
@@ -89,6 +90,30 @@ _MISMATCH_RUN = 3
 
 #: Why `ContinuityGate` drops a pose (each a counter on /diagnostics).
 GATE_REASONS = ("stamp_backwards", "duplicate_stamp", "stamp_step", "implausible_speed")
+
+#: Parameters that take effect while the node runs; every other one is read-only.
+LIVE_PARAMETERS = ("publish_tf", "publish_joint_tf", "publish_markers", "guidance",
+                   "hand_guidance_mode", *(f"teleop_{part}_frame" for part in rc.TELEOP_PARTS))
+
+
+def output_qos(key: str) -> QoSProfile:
+    """QoS of output `key`: latched shape, the TF broadcaster's, default or per-frame burst."""
+    if key in rc.SHAPE_KEYS:
+        return LATCHED_QOS
+    if key == "tf":
+        return TF_QOS
+    return DEFAULT_QOS if key in ("diagnostics", "tracked") else BURST_QOS
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy class of a message type name ("pkg/msg/Name")."""
+    pkg, _, name = msgtype.split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except ImportError as exc:
+        raise ImportError(f"output type {msgtype} is not importable ({exc}); on a venv "
+                          f"install run tools/gen_{pkg}.py") from exc
+
 
 #: Builds the estimator from the node's settings (tests pass their own).
 EstimatorFactory = Callable[[Any], Any]
@@ -160,12 +185,10 @@ class EstimatorNode(Node):
         self._off_run = 0
         #: Set while the CPF stream's steady step is not one period (a rate_hz mismatch).
         self.rate_error = ""
-        self._names = rc.OutputNames(
-            body_id=bid, world_frame=self.world_frame,
-            head_frame=self.teleop_frames["head"],
-            left_wrist_frame=self.teleop_frames["left_wrist"],
-            right_wrist_frame=self.teleop_frames["right_wrist"])
+        self._names = self._output_names(self.teleop_frames)
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
+        #: Rest offsets (51, 3) of the latched URDF: the joint transforms on /tf use them.
+        self._offsets: np.ndarray | None = None
         self.counts = {"received": 0, "frames_published": 0, "windows": 0, "resets": 0,
                        "dropped_queue_full": 0, "dropped_invalid": 0,
                        **{f"dropped_{why}": 0 for why in GATE_REASONS},
@@ -186,30 +209,19 @@ class EstimatorNode(Node):
 
         self._io_group = MutuallyExclusiveCallbackGroup()
         self._worker_group = MutuallyExclusiveCallbackGroup()
-        ns = f"/humans/bodies/{bid}"
-        self.joint_pub = self.create_publisher(JointState, f"{ns}/joint_states", BURST_QOS)
-        self.tf_pub = (self.create_publisher(TFMessage, "/tf", TF_QOS)
-                       if TFMessage is not None and self.publish_tf else None)
-        self.root_pub = self.create_publisher(PoseStamped, f"{ns}/root_pose", BURST_QOS)
-        self.head_pub = self.create_publisher(PoseStamped, f"{ns}/head_pose", BURST_QOS)
-        self.teleop_pubs = {
-            key: self.create_publisher(PoseStamped, f"teleop/{key}_pose", BURST_QOS)
-            for key in ("head", "left_wrist", "right_wrist")}
-        self.urdf_pub = self.create_publisher(String, f"{ns}/urdf", LATCHED_QOS)
-        self.marker_pub = self.create_publisher(MarkerArray, f"{ns}/markers", BURST_QOS)
-        self.betas_pub = self.create_publisher(Float64MultiArray, f"{ns}/betas", LATCHED_QOS)
-        self.height_pub = self.create_publisher(Float64, f"{ns}/height", LATCHED_QOS)
-        self.contacts_pub = self.create_publisher(JointState, f"{ns}/foot_contacts", BURST_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
-        self.tracked_pub = (self.create_publisher(IdsList, "/humans/bodies/tracked", DEFAULT_QOS)
-                            if IdsList is not None else None)
-        #: `ros_convert.OUTPUT_KEYS` key → publisher (teleop topics stay namespace-relative).
-        self._out_pubs: dict[str, Any] = {
-            "joint_states": self.joint_pub, "tf": self.tf_pub, "root_pose": self.root_pub,
-            "head_pose": self.head_pub, "urdf": self.urdf_pub,
-            **{f"teleop_{k}": pub for k, pub in self.teleop_pubs.items()},
-            "markers": self.marker_pub, "betas": self.betas_pub, "height": self.height_pub,
-            "foot_contacts": self.contacts_pub}
+        #: `ros_convert.OUTPUT_KEYS` key → publisher: every output, made from the one table.
+        self.output_pubs: dict[str, Any] = {
+            key: self.create_publisher(message_class(msgtype), self._names.node_topic(key),
+                                       output_qos(key))
+            for key, (_, msgtype) in rc.OUTPUT_KEYS.items()}
+        # Named handles the demo recorder (cli/demo.py) waits on; the same publishers.
+        self.joint_pub, self.tf_pub, self.root_pub, self.head_pub, self.urdf_pub = (
+            self.output_pubs[k] for k in ("joint_states", "tf", "root_pose", "head_pose", "urdf"))
+        self.marker_pub, self.betas_pub, self.height_pub, self.contacts_pub = (
+            self.output_pubs[k] for k in ("markers", "betas", "height", "foot_contacts"))
+        self.teleop_pubs = {part: self.output_pubs[f"teleop_{part}"]
+                            for part in rc.TELEOP_PARTS}
+        self.diag_pub = self.output_pubs["diagnostics"]
         self.create_subscription(PoseStamped, self.cpf_pose_topic, self._on_cpf_pose,
                                  CPF_STREAM_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
@@ -225,8 +237,10 @@ class EstimatorNode(Node):
         self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
+        self._live = LiveParameters(self, LIVE_PARAMETERS, self._check_live, self._queue_live)
         self.get_logger().info(
-            f"body '{bid}': {self.cpf_pose_topic} -> {ns}/* (window {self.window}, hop "
+            f"body '{bid}': {self.cpf_pose_topic} -> {self._names.prefix}/* (window "
+            f"{self.window}, hop "
             f"{self.hop}, {self.steps} steps, checkpoint {self.checkpoint or 'default'})")
 
     def _declare_parameters(self) -> None:
@@ -271,7 +285,8 @@ class EstimatorNode(Node):
         self.seed: int = declare(self, "seed", 0, "Sampler seed.", int_range=(0, 2**31 - 1))
         self.guidance: str = declare(
             self, "guidance", "off",
-            "Body-only LM guidance: off, post (each window's result) or inner (every step).")
+            "Body-only LM guidance: off, post (each window's result) or inner (every step).",
+            choices=("off", "post", "inner"), live=True)
         self.use_hands: bool = declare(
             self, "use_hands", False,
             "Guide with the image node's hand observations (needs guidance post or inner, "
@@ -282,7 +297,8 @@ class EstimatorNode(Node):
         self.hand_guidance_mode: str = declare(
             self, "hand_guidance_mode", "hamer_wrist",
             "Guidance of windows with hands: hamer_wrist (hand pose + wrist) or "
-            "hamer_reproj2 (+ keypoint reprojection).")
+            "hamer_reproj2 (+ keypoint reprojection).", choices=("hamer_wrist", "hamer_reproj2"),
+            live=True)
         self.cpf_frame: str = check_frame_id(self, "cpf_frame", declare(
             self, "cpf_frame", "aria_cpf", "CPF frame in /tf_static (for the camera extrinsic)."))
         self.checkpoint: str = declare(
@@ -292,15 +308,19 @@ class EstimatorNode(Node):
         self.body_model: str = declare(self, "body_model", "",
                                        "Body model npz; empty = shipped default.")
         self.teleop_frames: dict[str, str] = {
-            key: check_frame_id(self, f"teleop_{key}_frame", declare(
-                self, f"teleop_{key}_frame", key,
-                f"TF child frame (of world_frame) for the teleop {key} pose."))
-            for key in ("head", "left_wrist", "right_wrist")}
-        self.publish_tf: bool = declare(self, "publish_tf", True,
-                                        "Publish world -> body_<id> -> joints on /tf (turn "
-                                        "off when robot_state_publisher does the joints).")
+            part: declare(self, f"teleop_{part}_frame", rc.teleop_frame(part, self.body_id),
+                          f"TF child frame (of world_frame) for the teleop {part} pose.",
+                          live=True)
+            for part in rc.TELEOP_PARTS}
+        self.publish_tf: bool = declare(
+            self, "publish_tf", True, "Publish TF at all (see publish_joint_tf).", live=True)
+        self.publish_joint_tf: bool = declare(
+            self, "publish_joint_tf", True,
+            "Publish every URDF link below body_<id> on /tf; false leaves them to "
+            "robot_state_publisher (on the URDF topic and joint_states), while world -> "
+            "body_<id> and the teleop frames are still published.", live=True)
         self.publish_markers: bool = declare(self, "publish_markers", True,
-                                             "Publish the skeleton MarkerArray.")
+                                             "Publish the skeleton MarkerArray.", live=True)
         self.urdf_beta_tolerance: float = declare(
             self, "urdf_beta_tolerance", 0.05,
             "Republish the URDF when any beta moves by more than this.",
@@ -326,16 +346,7 @@ class EstimatorNode(Node):
         for name in ("cpf_pose_topic", "floor_topic", "hands_topic"):
             if not getattr(self, name):
                 reject(self, name, "", "must not be empty")
-        if self.guidance not in ("off", "post", "inner"):
-            reject(self, "guidance", self.guidance, "must be off, post or inner")
-        if self.use_hands and self.guidance == "off":
-            reject(self, "use_hands", True, "needs guidance post or inner")
-        if self.use_hands and TFMessage is None:
-            reject(self, "use_hands", True, "needs tf2_msgs for /tf_static (run "
-                   "tools/gen_tf2_msgs.py)")
-        if self.hand_guidance_mode not in ("hamer_wrist", "hamer_reproj2"):
-            reject(self, "hand_guidance_mode", self.hand_guidance_mode,
-                   "must be hamer_wrist or hamer_reproj2")
+        self._check_live({name: self.get_parameter(name).value for name in LIVE_PARAMETERS})
         if self.backend not in ("eager", "onnx"):
             reject(self, "backend", self.backend, "must be eager or onnx")
         if self.checkpoint.startswith("random:"):
@@ -344,15 +355,53 @@ class EstimatorNode(Node):
             if self.checkpoint.split(":", 1)[1] not in NAMED_CONFIGS:
                 reject(self, "checkpoint", self.checkpoint,
                        f"names no config; use random:{{{','.join(NAMED_CONFIGS)}}}")
-        frames = list(self.teleop_frames.values())
+
+    def _check_live(self, values: dict[str, Any]) -> None:
+        """Check the live parameters, at start-up and on every change.
+
+        `values`: all of them, the changed ones new; raises `ParameterValueError`.
+        """
+        if self.use_hands and values["guidance"] == "off":
+            reject(self, "guidance", "off", "must be post or inner while use_hands is true")
+        frames = [values[f"teleop_{part}_frame"] for part in rc.TELEOP_PARTS]
+        for part, frame in zip(rc.TELEOP_PARTS, frames):
+            check_frame_id(self, f"teleop_{part}_frame", frame)
         if len(set(frames)) != len(frames):
             reject(self, "teleop_*_frame", frames, "must be distinct")
         if self.world_frame in frames:
             reject(self, "teleop_*_frame", frames,
                    f"must differ from world_frame ({self.world_frame!r})")
-        if TFMessage is None and self.publish_tf:
-            self.get_logger().warn("tf2_msgs is not importable: /tf is not published "
-                                   "(run tools/gen_tf2_msgs.py)")
+        taken = set(urdf.link_names(self.body_id)) & set(frames)
+        if taken:
+            reject(self, "teleop_*_frame", frames,
+                   f"must not be links of the body's URDF ({sorted(taken)}: those already have "
+                   "a parent in the TF tree)")
+
+    def _queue_live(self, values: dict[str, Any]) -> None:
+        """Hand accepted live values to the worker (which applies them between windows)."""
+        with self._lock:
+            self._queue.append(("params", values))
+
+    def _apply_live(self, values: dict[str, Any]) -> None:
+        """Apply live parameter values (on the worker, so never inside a window)."""
+        for name in ("publish_tf", "publish_joint_tf", "publish_markers"):
+            if name in values:
+                setattr(self, name, values[name])
+        teleop = {part: values.get(f"teleop_{part}_frame", frame)
+                  for part, frame in self.teleop_frames.items()}
+        if teleop != self.teleop_frames:
+            self.teleop_frames = teleop
+            self._names = self._output_names(teleop)
+        if "guidance" in values or "hand_guidance_mode" in values:
+            self.guidance = values.get("guidance", self.guidance)
+            self.hand_guidance_mode = values.get("hand_guidance_mode", self.hand_guidance_mode)
+            self.estimator.config = replace(self.estimator.config, guidance=self.guidance,
+                                            hand_mode=self.hand_guidance_mode)
+        self.get_logger().info(f"parameters set: {values}")
+
+    def _output_names(self, teleop_frames: dict[str, str]) -> rc.OutputNames:
+        return rc.OutputNames(body_id=self.body_id, world_frame=self.world_frame,
+                              **{f"{part}_frame": f for part, f in teleop_frames.items()})
 
     # -- inputs (io group): queue only ------------------------------------------------------
     def _on_cpf_pose(self, msg: PoseStamped) -> None:
@@ -433,6 +482,9 @@ class EstimatorNode(Node):
                 continue
             if kind == "hand":
                 self._add_hand(*item)
+                continue
+            if kind == "params":
+                self._apply_live(item)
                 continue
             self._offer(*item)
         if idle and self.idle_flush_s > 0:
@@ -547,7 +599,7 @@ class EstimatorNode(Node):
     # -- outputs -----------------------------------------------------------------------------
     def _send(self, key: str, msg: Any) -> None:
         """Publish a `ros_convert` (rosbags) message as CDR bytes on the output `key`."""
-        self._out_pubs[key].publish(rc.to_cdr(msg))
+        self.output_pubs[key].publish(rc.to_cdr(msg))
 
     def _publish_frames(self, frames: list[Any]) -> None:
         """Publish every output for each frame (one window's); latched ones when they change."""
@@ -558,10 +610,14 @@ class EstimatorNode(Node):
             self._hand_frames = window.hand_frames
         self.window_first_stamps.append(frames[0].timestamp_ns)
         if self._shape_latch(frames[-1].betas):
-            for key, msg in rc.shape_outputs(frames[-1], self._names).items():
+            self._offsets = rc.shape_offsets(frames[-1])
+            shape = rc.shape_outputs(frames[-1], self._names)
+            for key, msg in shape.items():
                 self._send(key, msg)
+            self._set_description(shape["urdf"].data)
         for f in frames:
-            outputs = rc.frame_outputs(f, self._names, tf=self.tf_pub is not None,
+            outputs = rc.frame_outputs(f, self._names, offsets=self._offsets,
+                                       tf=self.publish_tf, joint_tf=self.publish_joint_tf,
                                        markers=self.publish_markers)
             for key, msg in outputs.items():
                 self._send(key, msg)
@@ -573,10 +629,11 @@ class EstimatorNode(Node):
         self._stamp_latency_s = (self.get_clock().now().nanoseconds - newest) * 1e-9
         for s in [s for s in self._recv_wall if s <= newest]:
             del self._recv_wall[s]
-        if self.tracked_pub is not None:
-            ids = IdsList(ids=[self.body_id])
-            ids.header.stamp = ns_to_stamp(newest)
-            self.tracked_pub.publish(ids)
+
+    def _set_description(self, urdf_text: str) -> None:
+        """`human_description_<id>`: the URDF as a parameter too (ROS4HRI's convention)."""
+        self._live.set_internal(f"human_description_{self.body_id}", urdf_text,
+                                "URDF of the body (as on the latched urdf topic).")
 
     def publish_diagnostics(self, reset_reason: str = "") -> None:
         """Latency, buffer fill, drops, time per window on /diagnostics."""

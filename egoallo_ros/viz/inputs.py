@@ -9,11 +9,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-import re
 
 import numpy as np
 
-from egoallo_ros.body.joints import FOOT_JOINTS, JOINT_NAMES
+from egoallo_ros.body.joints import FOOT_JOINTS
 
 #: Optional npz keys the renderer draws when present (not written by `egoallo estimate` today):
 #: world wrist observations (T, 2, 3), NaN where a side was not observed (0 = left, 1 = right).
@@ -155,21 +154,19 @@ def _joints_from_model(root: np.ndarray, quats: np.ndarray, betas: np.ndarray) -
 
 # --- bags ------------------------------------------------------------------------------------
 
-#: Every estimator output has joint states; markers are optional (`publish_markers`).
-_JOINT_STATES = re.compile(r"^/humans/bodies/([^/]+)/joint_states$")
-
-
 def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
     """
     Read the estimator outputs of a `process-bag` bag (or a recording of the live node).
 
     Frames are the stamps of `/humans/bodies/<id>/markers` (joint positions) or, in a bag
     without markers (`publish_markers: false`), of the frames whose joints forward kinematics
-    gives from `root_pose`, the parent → joint transforms on `/tf` (whose rotations are the
-    local joint rotations) and the latched `betas`, which are also the mesh inputs. The head
-    comes from `head_pose`; foot contacts from `foot_contacts`; the floor, points and RGB
-    images from the copied-through Aria topics.
+    gives from `root_pose`, `joint_states` (the URDF's x-y-z angles of each local rotation)
+    and the latched `betas`, which are also the mesh inputs. The head comes from `head_pose`;
+    foot contacts from `foot_contacts`; the floor, points and RGB images from the
+    copied-through Aria topics. Topic names come from `ros_convert.OutputNames`.
     """
+    from egoallo_ros.body.urdf import matrix_from_xyz_angles
+    from egoallo_ros.geometry.numpy_se3 import matrix_to_quat
     from egoallo_ros.io import ros_convert as rc
     from egoallo_ros.io.bags import (
         deserialize,
@@ -183,17 +180,18 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
     path = Path(path)
     with open_bag(path) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        ids = sorted(m.group(1) for t in topics if (m := _JOINT_STATES.match(t)))
+        ids = rc.body_ids(topics)
         if body_id is None:
             if not ids:
-                raise ValueError(f"{path}: no /humans/bodies/<id>/joint_states topic: not an "
-                                 "estimator output bag (run `egoallo process-bag` on it first)")
+                template = rc.OutputNames(body_id="<id>").topic("joint_states")
+                raise ValueError(f"{path}: no {template} topic: not an estimator output bag "
+                                 "(run `egoallo process-bag` on it first)")
             body_id = ids[0]
-        p = f"/humans/bodies/{body_id}"
-        wanted = [f"{p}/markers", f"{p}/head_pose", f"{p}/root_pose", f"{p}/foot_contacts",
-                  f"{p}/betas", "/tf", FLOOR_HEIGHT, POINTS, RGB_IMAGE]
-        suffix = f"_{body_id}"
-        joint_of = {f"{name}{suffix}": j for j, name in enumerate(JOINT_NAMES) if j > 0}
+        names = rc.OutputNames(body_id=body_id)
+        p = names.prefix
+        key_of = {names.topic(k): k for k in ("markers", "head_pose", "root_pose",
+                                              "foot_contacts", "betas", "joint_states")}
+        wanted = [*key_of, FLOOR_HEIGHT, POINTS, RGB_IMAGE]
         joints: dict[int, np.ndarray] = {}
         heads: dict[int, np.ndarray] = {}
         roots: dict[int, np.ndarray] = {}
@@ -206,7 +204,8 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
         for conn, log_ns, raw in iter_messages(reader, [t for t in wanted if t in topics]):
             msg = deserialize(raw, conn.msgtype, path)
             topic = conn.topic
-            if topic == f"{p}/markers":
+            key = key_of.get(topic)
+            if key == "markers":
                 pts = {}
                 for m in msg.markers:
                     if m.type == m.SPHERE_LIST and m.action == m.ADD:
@@ -215,26 +214,21 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
                 if body is not None and hands is not None and len(body) + len(hands) == 52:
                     joints[rc.stamp_ns(msg.markers[-1].header.stamp)] = np.concatenate(
                         [body, hands])
-            elif topic == f"{p}/head_pose":
+            elif key == "head_pose":
                 heads[rc.stamp_ns(msg.header.stamp)] = rc.pose_from_msg(msg.pose)
-            elif topic == f"{p}/root_pose":
+            elif key == "root_pose":
                 roots[rc.stamp_ns(msg.header.stamp)] = rc.pose_from_msg(msg.pose)
-            elif topic == f"{p}/foot_contacts":
+            elif key == "foot_contacts":
                 c = np.zeros(21)
                 c[list(FOOT_JOINTS)] = np.asarray(msg.position, dtype=np.float64)[:4]
                 feet[rc.stamp_ns(msg.header.stamp)] = c
-            elif topic == f"{p}/betas":
+            elif key == "betas":
                 betas.append((int(log_ns), np.asarray(msg.data, np.float64)))  # latched
-            elif topic == "/tf":
-                q = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (51, 1))
-                stamp, found = None, 0
-                for t in msg.transforms:
-                    j = joint_of.get(t.child_frame_id)
-                    if j is not None:
-                        q[j - 1] = rc.transform_from_msg(t.transform)[:4]
-                        stamp, found = rc.stamp_ns(t.header.stamp), found + 1
-                if found == 51:
-                    locals_[stamp] = q
+            elif key == "joint_states":
+                angles = np.asarray(msg.position, dtype=np.float64)
+                if angles.size == 51 * 3:
+                    locals_[rc.stamp_ns(msg.header.stamp)] = matrix_to_quat(
+                        matrix_from_xyz_angles(angles.reshape(51, 3)))
             elif topic == FLOOR_HEIGHT:
                 floor = float(msg.data)
             elif topic == POINTS:
@@ -248,7 +242,7 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
     stamps = np.array(sorted(have), dtype=np.int64)
     if stamps.size == 0:
         raise ValueError(f"{path}: no frame has {p}/head_pose with {p}/markers, or with "
-                         f"{p}/root_pose, its joints on /tf and {p}/betas")
+                         f"{p}/root_pose, {p}/joint_states and {p}/betas")
     cpf = np.stack([heads[s] for s in stamps])
     contacts = (np.stack([feet.get(s, np.zeros(21)) for s in stamps]) if feet else None)
     root = quats = beta_arr = None
