@@ -48,10 +48,13 @@
     cpf_frame: aria_cpf               # /tf_static frame for the CPF → camera extrinsic
     checkpoint: ""                    # "" = shipped default checkpoint
     body_model: ""                    # "" = shipped default body model
-    teleop_head_frame: head
-    teleop_left_wrist_frame: left_wrist
-    teleop_right_wrist_frame: right_wrist
-    publish_tf: true
+    # Live parameters (`ros2 param set` while running): guidance, hand_guidance_mode,
+    # publish_tf, publish_joint_tf, publish_markers and the teleop frames, whose default is
+    # teleop_<head|left_wrist|right_wrist>_<body_id> (set them here to override).
+    #   teleop_head_frame: teleop_head_wearer
+    publish_tf: true                  # false: no /tf at all
+    publish_joint_tf: true            # false: only world -> body_<id> and the teleop frames
+                                      # (robot_state_publisher does the joints)
     publish_markers: true
     urdf_beta_tolerance: 0.05
     max_queue: 4096
@@ -67,7 +70,7 @@
     image_transport: compressed       # compressed | raw
     image_topic: /aria/camera_rgb/image/compressed
     camera_info_topic: /aria/camera_rgb/camera_info
-    min_score: 0.5
+    min_score: 0.5                    # live
     max_pixels: 16000000              # larger images are dropped before decoding
     worker_period_s: 0.005
     diagnostics_period_s: 1.0

@@ -755,7 +755,7 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
     (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
     (EstimatorNode, {"use_hands": True}, r"'use_hands'.*needs guidance post or inner"),
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
-     r"'hand_guidance_mode'.*hamer_wrist or hamer_reproj2"),
+     r"'hand_guidance_mode'.*hamer_wrist.*hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
     (ImageNode, {"camera_info_topic": ""}, r"'camera_info_topic' = '' must not be empty"),
 ])
@@ -779,8 +779,79 @@ def test_params_file_loads_and_parameters_are_read_only(ros_context: Any) -> Non
     assert img.image_topic == "/aria/camera_rgb/image/compressed"
     result = pose.set_parameters([Parameter("rate_hz", value=10.0)])[0]
     assert not result.successful and "read-only" in result.reason
+    assert img.set_parameters([Parameter("min_score", value=0.8)])[0].successful  # live
+    assert img.min_score == 0.8
+    assert not img.set_parameters([Parameter("min_score", value=1.5)])[0].successful
     for node in (pose, est, img):
         node.destroy_node()
+
+
+def test_live_parameters_over_the_parameter_service(graph: Graph, body_npz: Path) -> None:
+    """SetParameters over DDS: live ones are checked as at start-up and take effect.
+
+    The rest are refused; `publish_joint_tf: false` leaves only world → body and the teleop
+    frames on /tf.
+    """
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pose, est = make_pipeline(graph, body_npz)
+    tfs = graph.collect(TFMessage, "/tf")
+    markers = graph.collect(MarkerArray, "/humans/bodies/wearer/markers")
+    client = AsyncParameterClient(graph.probe, est.get_fully_qualified_name())
+    assert client.wait_for_services(timeout_sec=10.0)
+
+    def set_one(name: str, value: Any) -> Any:
+        future = client.set_parameters([Parameter(name, value=value)])
+        wait_for(future.done, 10, f"setting {name}")
+        return future.result().results[0]
+
+    for name, value, why in (("window", 64, "read-only"),
+                             ("guidance", "bogus", "must be one of"),
+                             ("teleop_head_frame", "head_wearer", "links of the"),
+                             ("teleop_left_wrist_frame", "teleop_right_wrist_wearer",
+                              "distinct")):
+        result = set_one(name, value)
+        assert not result.successful and why in result.reason, (name, result.reason)
+    for name, value in (("publish_joint_tf", False), ("publish_markers", False),
+                        ("teleop_head_frame", "vr_head"), ("guidance", "post")):
+        result = set_one(name, value)
+        assert result.successful, (name, result.reason)
+    assert est.get_parameter("window").value == 128
+    play(input_publisher(graph), [BASE_NS + i * 1_000_000 for i in range(1200)])
+    wait_for(lambda: len(tfs) >= 16, 60, "the first window's TF")
+    assert {t.child_frame_id for t in tfs[-1].transforms} == {
+        "body_wearer", "vr_head", "teleop_left_wrist_wearer", "teleop_right_wrist_wearer"}
+    assert markers == [] and est.estimator.config.guidance == "post"
+
+    # human_description_<id> holds the latched URDF; only the node writes it.
+    future = client.get_parameters(["human_description_wearer"])
+    wait_for(future.done, 10, "human_description_wearer")
+    text = future.result().values[0].string_value
+    assert ET.fromstring(text).get("name") == "body_wearer"
+    result = set_one("human_description_wearer", "<robot/>")
+    assert not result.successful and "written by the node" in result.reason
+
+
+def test_bringup_per_node_overrides_hold_under_a_namespace(ros_context: Any) -> None:
+    """`-p egoallo_estimator:body_id:=...` with `-r __ns:=...`: rcl alone would drop it."""
+    from egoallo_ros.nodes.bringup import node_overrides
+
+    args = ["egoallo_bringup", "--ros-args", "-r", "__ns:=/alice",
+            "-p", "egoallo_estimator:body_id:=alice", "-p", "egoallo_estimator:hop:=8",
+            "-p", "egoallo_pose:rate_hz:=30.0", "-p", "world_frame:=map"]
+    context = rclpy.Context()
+    rclpy.init(args=args, context=context)
+    try:
+        overrides = node_overrides(args)
+        est = EstimatorNode(context=context, estimator_factory=lambda n: None,
+                            parameter_overrides=overrides["egoallo_estimator"])
+        assert est.get_fully_qualified_name() == "/alice/egoallo_estimator"
+        assert (est.body_id, est.hop, est.world_frame) == ("alice", 8, "map")
+        assert [p.name for p in overrides["egoallo_pose"]] == ["rate_hz"]
+        assert overrides["egoallo_pose"][0].value == 30.0
+        est.destroy_node()
+    finally:
+        context.try_shutdown()
 
 
 # -- image node -------------------------------------------------------------------------------

@@ -10,13 +10,18 @@ single-threaded one none. SIGINT and SIGTERM end both spins (rclpy's signal hand
 context down); every node is then destroyed and the process exits 0.
 
 Parameters go to each node as usual: `--ros-args --params-file config/egoallo.yaml` (the
-file's `/**:` keys reach every node) or `-p egoallo_estimator:body_id:=alice`.
+file's `/**/<node>:` keys reach that node under any namespace), `-p name:=value` (every node
+that declares it) or `-p egoallo_estimator:body_id:=alice` (that node). rcl matches the node
+prefix of a `-p` rule against the fully qualified name without the namespace, so under
+`-r __ns:=/ns` it would silently miss; the bringup hands such per-node rules to its nodes
+itself (`node_overrides`), so they hold in any namespace.
 """
 
 from __future__ import annotations
 
 import sys
 import threading
+from typing import Sequence
 
 import rclpy
 from rclpy.executors import (
@@ -25,11 +30,40 @@ from rclpy.executors import (
     SingleThreadedExecutor,
 )
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+import yaml
 
 from egoallo_ros.nodes.common import reject, shutdown_quietly, startup_error
 from egoallo_ros.nodes.estimator_node import EstimatorNode
 from egoallo_ros.nodes.image_node import ImageNode
 from egoallo_ros.nodes.pose_node import PoseNode
+
+
+#: The bringup's nodes, by name (the prefix of a per-node `-p node:name:=value`).
+NODES = {"egoallo_pose": PoseNode, "egoallo_estimator": EstimatorNode,
+         "egoallo_image": ImageNode}
+
+
+def node_overrides(args: Sequence[str]) -> dict[str, list[Parameter]]:
+    """Per-node `-p <node>:<name>:=<yaml>` rules after `--ros-args`, as rclpy Parameters.
+
+    Values are YAML, as rcl reads them (`30.0` a double, `true` a bool, `[1.0, 2.0]` a list).
+    """
+    out: dict[str, list[Parameter]] = {name: [] for name in NODES}
+    ros = False
+    it = iter(args)
+    for arg in it:
+        if arg == "--ros-args":
+            ros = True
+        elif arg == "--":
+            ros = False
+        elif ros and arg in ("-p", "--param"):
+            rule = next(it, "")
+            node, _, rest = rule.partition(":")
+            name, sep, value = rest.partition(":=")
+            if node in out and sep:
+                out[node].append(Parameter(name, value=yaml.safe_load(value)))
+    return out
 
 
 def main(args: list[str] | None = None) -> int:
@@ -39,6 +73,7 @@ def main(args: list[str] | None = None) -> int:
     node's and the estimator's rate_hz differing) is one line on stderr, no traceback.
     """
     rclpy.init(args=args)
+    overrides = node_overrides(sys.argv if args is None else args)
     nodes: list[Node] = []
     pose_executor = SingleThreadedExecutor()
     executor = MultiThreadedExecutor(num_threads=3)
@@ -46,11 +81,11 @@ def main(args: list[str] | None = None) -> int:
                                    name="egoallo_pose_executor")
     try:
         try:
-            pose = PoseNode()
+            pose = PoseNode(parameter_overrides=overrides["egoallo_pose"])
             nodes.append(pose)
-            est = EstimatorNode()
+            est = EstimatorNode(parameter_overrides=overrides["egoallo_estimator"])
             nodes.append(est)
-            nodes.append(ImageNode())
+            nodes.append(ImageNode(parameter_overrides=overrides["egoallo_image"]))
             if pose.rate_hz != est.rate_hz:
                 reject(est, "rate_hz", est.rate_hz,
                        f"differs from {pose.get_name()}'s rate_hz = {pose.rate_hz}: the "

@@ -362,7 +362,7 @@ class EstimatorNode(Node):
         `values`: all of them, the changed ones new; raises `ParameterValueError`.
         """
         if self.use_hands and values["guidance"] == "off":
-            reject(self, "guidance", "off", "must be post or inner while use_hands is true")
+            reject(self, "use_hands", True, "needs guidance post or inner (guidance is 'off')")
         frames = [values[f"teleop_{part}_frame"] for part in rc.TELEOP_PARTS]
         for part, frame in zip(rc.TELEOP_PARTS, frames):
             check_frame_id(self, f"teleop_{part}_frame", frame)

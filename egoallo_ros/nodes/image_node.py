@@ -46,6 +46,7 @@ from egoallo_ros.nodes.common import (
     DEFAULT_QOS,
     diagnostic_array,
     diagnostic_status,
+    LiveParameters,
     reject,
     spin_alone,
 )
@@ -127,8 +128,8 @@ class ImageNode(Node):
             self, "camera_info_topic", "/aria/camera_rgb/camera_info",
             "Pinhole CameraInfo of the (rectified) image.")
         self.min_score: float = declare(self, "min_score", 0.5,
-                                        "Hands scoring lower are not published.",
-                                        float_range=(0.0, 1.0))
+                                        "Hands scoring lower are not published (live).",
+                                        float_range=(0.0, 1.0), live=True)
         self.max_pixels: int = declare(
             self, "max_pixels", 16_000_000,
             "Images with more pixels are dropped before decoding (a bound on memory).",
@@ -168,6 +169,11 @@ class ImageNode(Node):
         self.create_timer(self.worker_period_s, self._work, callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
+        # min_score is the one live parameter (its range is the whole check; the next image
+        # uses the new value).
+        self._live = LiveParameters(self, ("min_score",), lambda values: None,
+                                    lambda values: setattr(self, "min_score",
+                                                           values["min_score"]))
 
     def _on_info(self, msg: CameraInfo) -> None:
         K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
