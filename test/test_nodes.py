@@ -832,6 +832,21 @@ def test_live_parameters_over_the_parameter_service(graph: Graph, body_npz: Path
     assert not result.successful and "written by the node" in result.reason
 
 
+def test_pose_node_says_once_what_it_waits_for(graph: Graph,
+                                               capfd: pytest.CaptureFixture[str]) -> None:
+    """No /tf_static yet: poses are counted drops, and one log line names the way out."""
+    pose = graph.add(PoseNode(context=graph.context, parameter_overrides=[
+        Parameter("input_reliability", value="reliable")]), single=True)
+    pub = input_publisher(graph)
+    play(pub, [BASE_NS + i * 1_000_000 for i in range(200)])
+    wait_for(lambda: pose.drop_counts["waiting_for_tf_static"] == 200, 20, "200 waiting drops")
+    assert pose.published == 0
+    err = capfd.readouterr().err
+    assert err.count("has come on /tf_static yet") == 1, err[-2000:]
+    assert "aria_device -> aria_cpf" in err and "cpf_source:=identity" in err
+    assert "cpf_source:=parameter" in err and "dropping input pose" not in err
+
+
 def test_bringup_per_node_overrides_hold_under_a_namespace(ros_context: Any) -> None:
     """`-p egoallo_estimator:body_id:=...` with `-r __ns:=...`: rcl alone would drop it."""
     from egoallo_ros.nodes.bringup import node_overrides

@@ -98,7 +98,7 @@ def process_bag(inp: Path | str, out: Path | str, config: StreamConfig = StreamC
         for j, (topic, msg) in enumerate(rc.frame_messages(fr, names, shape, offsets)):
             outputs.append((int(fr.timestamp_ns), k * 100 + j, topic, msg))
     for w, run in enumerate(windows):
-        outputs.append((run.stamp_ns, 10**9 + w, "/diagnostics", rc.diagnostics(
+        outputs.append((run.stamp_ns, 10**9 + w, names.topic("diagnostics"), rc.diagnostics(
             run.stamp_ns, "egoallo_estimator: windows", names.body_id, 0, "ok",
             [("window_index", w + 1), ("seconds_per_window", run.wall_s),
              ("buffer_fill", run.buffer_fill), ("steps", config.steps), ("seed", config.seed),
