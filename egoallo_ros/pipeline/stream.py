@@ -549,9 +549,12 @@ class StreamingEstimator:
                                 Ts[1 + first_new:1 + end])
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
-        packed = state.pack().numpy()
-        for k, s in enumerate(stamps[:end]):
-            self._emitted[s] = packed[:, k]
+        # What is pinned is what was published: the new frames with the held β.
+        betas = state.betas.clone()
+        betas[:, first_new:] = held
+        packed = replace(state, betas=betas).pack().numpy()
+        for k in range(first_new, end):
+            self._emitted[stamps[k]] = packed[:, k]
         # Keep only what a future window can still pin.
         live = set(stamps)
         self._emitted = {s: v for s, v in self._emitted.items() if s in live}
