@@ -16,31 +16,22 @@ from typing import Iterator
 
 import pytest
 
+from egoallo_ros.nodes import dds_env
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FASTDDS_PROFILE = REPO_ROOT / "config" / "fastdds_loopback.xml"
 SHARED_DIR = REPO_ROOT.parent / "shared"
 
 
-def run_domain_id(pid: int | None = None) -> int:
-    """Return the ROS domain for this test run: 1..101, derived from the pid (why: per run)."""
+def run_domain_id() -> int:
+    """Return the ROS domain for this test run: 1..101 from the pid (why: per run)."""
     override = os.environ.get("EGOALLO_TEST_DOMAIN_ID")
-    if override:
-        return int(override)
-    return (os.getpid() if pid is None else pid) % 101 + 1
+    return int(override) if override else dds_env.domain_id(os.getpid())
 
 
 def force_loopback_ros_env() -> dict[str, str]:
-    """Set the loopback-only DDS environment in ``os.environ``; return what was set."""
-    env = {
-        "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
-        "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
-        "FASTDDS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "ROS_STATIC_PEERS": "",
-        "ROS_DOMAIN_ID": str(run_domain_id()),
-    }
-    os.environ.update(env)
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)  # deprecated in Jazzy, conflicts with the range
+    """Force `dds_env`'s loopback-only DDS environment in ``os.environ``; return it."""
+    env = dds_env.apply(os.environ, os.getpid(), force=True, keep_domain=False)
+    env["ROS_DOMAIN_ID"] = os.environ["ROS_DOMAIN_ID"] = str(run_domain_id())
     # PyPI wheels in a venv: ament_index must find the venv's share/ (a colcon install has its
     # own AMENT_PREFIX_PATH, left as it is).
     if sys.prefix != sys.base_prefix and (Path(sys.prefix) / "share" / "rclpy").is_dir():
@@ -52,8 +43,10 @@ def force_loopback_ros_env() -> dict[str, str]:
 
 def pytest_configure(config: pytest.Config) -> None:
     """Force the DDS environment before test modules import rclpy."""
-    if not FASTDDS_PROFILE.is_file():
-        raise pytest.UsageError(f"missing Fast DDS loopback profile {FASTDDS_PROFILE}")
+    try:
+        dds_env.profile_path()
+    except FileNotFoundError as exc:
+        raise pytest.UsageError(str(exc)) from None
     if "rclpy" in sys.modules:
         # Only a problem if rclpy was also initialised already; rcl reads the env at init.
         import rclpy

@@ -9,11 +9,9 @@
 #   LD_LIBRARY_PATH              the wheels' shared libs (venv/lib, site-packages/ros_*.libs);
 #   _ROS_WHEELS_BOOTSTRAP_COMPLETE  with LD_LIBRARY_PATH set, stops the wheels' .pth hook from
 #                                re-exec'ing every Python process to set it
-#   RMW_IMPLEMENTATION           the only RMW on PyPI
-#   FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE  loopback-only profile
-#   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, ROS_STATIC_PEERS=""  no discovery off the host
-#   ROS_DOMAIN_ID                per run (1..101, from the shell's pid) unless already set, so
-#                                concurrent runs on one host do not see each other
+#   RMW_*, FASTDDS_*, ROS_AUTOMATIC_DISCOVERY_RANGE, ROS_STATIC_PEERS, ROS_DOMAIN_ID
+#                                the loopback-only DDS set, from egoallo_ros/nodes/dds_env.py
+#                                (the domain per run, from the shell's pid, unless already set)
 # PYTHONPATH is not needed: the wheels install into the venv's site-packages.
 
 if [ -n "${BASH_SOURCE:-}" ]; then
@@ -47,13 +45,12 @@ export LD_LIBRARY_PATH
 export _ROS_WHEELS_BOOTSTRAP_COMPLETE=1
 unset _egoallo_ld _egoallo_d
 
-export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
-export FASTRTPS_DEFAULT_PROFILES_FILE="$EGOALLO_ROOT/config/fastdds_loopback.xml"
-export FASTDDS_DEFAULT_PROFILES_FILE="$FASTRTPS_DEFAULT_PROFILES_FILE"
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_STATIC_PEERS=""
-unset ROS_LOCALHOST_ONLY  # deprecated in Jazzy; conflicts with the discovery range
-if [ -z "${ROS_DOMAIN_ID:-}" ]; then
-    ROS_DOMAIN_ID=$(( $$ % 101 + 1 ))
+# The DDS variables come from egoallo_ros/nodes/dds_env.py, their one declaration (run by path:
+# nothing needs to be installed yet). A ROS_DOMAIN_ID already set is kept.
+if _egoallo_dds="$("$VIRTUAL_ENV/bin/python" "$EGOALLO_ROOT/egoallo_ros/nodes/dds_env.py" --pid $$)"; then
+    eval "$_egoallo_dds"
+    unset _egoallo_dds
+else
+    echo "tools/ros_env.sh: the loopback-only DDS environment is NOT set" >&2
+    return 1
 fi
-export ROS_DOMAIN_ID
