@@ -80,6 +80,7 @@ def _frames_bag(path: Path) -> tuple[Iterator[tuple[int, np.ndarray]], PinholeCa
     import cv2
 
     from egoallo_ros.io import bags
+    from egoallo_ros.io.ros_convert import stamp_ns
     from egoallo_ros.io.tf_tree import StaticTfTree
 
     cam = None
@@ -102,8 +103,7 @@ def _frames_bag(path: Path) -> tuple[Iterator[tuple[int, np.ndarray]], PinholeCa
                 bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
                 if bgr is None:
                     raise ValueError(f"{path}: cannot decode an image on {bags.RGB_IMAGE}")
-                stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-                yield stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                yield stamp_ns(msg.header.stamp), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     return gen(), cam, T_cc
 

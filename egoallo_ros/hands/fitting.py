@@ -35,6 +35,7 @@ from egoallo_ros.geometry import (
     so3_matrix_exp,
 )
 from egoallo_ros.guidance.lie import so3_jr
+from egoallo_ros.io.camera import RECTIFIED_FOCAL
 
 SIDES = ("left", "right")
 NUM_KEYPOINTS = 21
@@ -256,7 +257,7 @@ class FitConfig:
     sigma_rel_m: float = 0.005
     sigma_abs_m: float = 0.03
     sigma_px: float = 3.0
-    focal_px: float = 450.0
+    focal_px: float = RECTIFIED_FOCAL
     sigma_limit_rad: float = 0.03
     prior_scale: float = 1.0
     iterations_3d: int = 15

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Foot joints in 52-joint indexing (ankles, then toes) and their contact heights (m).
-FOOT_JOINTS_52 = (7, 8, 10, 11)
+from egoallo_ros.body.joints import FOOT_JOINTS_52
+
+#: Contact heights (m) of `FOOT_JOINTS_52` (ankles, then toes).
 FOOT_HEIGHTS = (0.08, 0.08, 0.04, 0.04)
 HEAD_52 = 15
 #: The 22 scored points (pelvis + 21 body joints, SMPL-H order) by body part.
