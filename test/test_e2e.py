@@ -1,10 +1,10 @@
 """End to end: the demo bag → player → pose node → estimator → recorder, over loopback DDS.
 
-The real nodes run in-process (`egoallo_ros.cli.demo.run_replay`, what `make demo` runs) with
-the conftest's loopback-only DDS environment; the recorder takes the raw CDR off DDS and writes
-it with rosbags, and every assertion reads that bag back. The replay runs twice with one seed
-and the two recordings must hold the same messages. The denoiser is the shipped motion prior
-(`demo.demo_checkpoint()`).
+The real nodes run in-process (`egoallo_ros.nodes.replay.run_replay`, what `make demo` runs)
+with the conftest's loopback-only DDS environment; the recorder takes the raw CDR off DDS and
+writes it with rosbags as it arrives, and every assertion reads that bag back. The replay runs
+twice with one seed and the two recordings must hold the same messages. The denoiser is the
+shipped motion prior (`demo.demo_checkpoint()`).
 """
 
 from __future__ import annotations
@@ -25,6 +25,10 @@ from egoallo_ros.body.joints import FOOT_JOINTS_52  # noqa: E402
 from egoallo_ros.cli import demo  # noqa: E402
 from egoallo_ros.io import bags  # noqa: E402
 from egoallo_ros.io import ros_convert as rc  # noqa: E402
+from egoallo_ros.io.demo_data import DEMO_BAG  # noqa: E402
+from egoallo_ros.nodes import replay  # noqa: E402
+from egoallo_ros.nodes.recorder import header_stamp  # noqa: E402
+from egoallo_ros.pipeline.estimate import Estimate  # noqa: E402
 
 P = "/humans/bodies/wearer"
 PER_FRAME = [f"{P}/joint_states", f"{P}/root_pose", f"{P}/head_pose", f"{P}/foot_contacts",
@@ -38,17 +42,20 @@ RATE = 2.0  # playback speed: stamps, not arrival times, drive every node
 class Run:
     """One replay and what it wrote; the bag is read once, messages decoded on demand."""
 
-    result: demo.ReplayResult
+    result: replay.ReplayResult
     bag: Path
     npz: dict[str, np.ndarray]
     _raw: dict[str, list[tuple[str, bytes]]] = dataclasses.field(default_factory=dict)
+    #: Log times per topic, in bag order.
+    log_times: dict[str, list[int]] = dataclasses.field(default_factory=dict)
     _decoded: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Read every message of the recorded bag (the rosbags reader checks the file)."""
         with bags.open_bag(self.bag) as reader:
-            for c, _, raw in bags.iter_messages(reader):
+            for c, t, raw in bags.iter_messages(reader):
                 self._raw.setdefault(c.topic, []).append((c.msgtype, bytes(raw)))
+                self.log_times.setdefault(c.topic, []).append(t)
 
     def messages(self, topic: str) -> list[Any]:
         """The rosbags messages of `topic`, in bag order."""
@@ -68,7 +75,7 @@ class Run:
 
     def stamps(self, topic: str) -> list[int]:
         """Header stamps of `topic` (a MarkerArray's first marker, a TFMessage's first TF)."""
-        return [demo.header_stamp(m) for m in self.messages(topic)]
+        return [header_stamp(m) for m in self.messages(topic)]
 
 
 @pytest.fixture(scope="module")
@@ -87,20 +94,19 @@ def runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Iterator[
     try:
         out = []
         for k in range(2):
-            result = demo.run_replay(demo.DEMO_BAG, checkpoint=checkpoint, steps=2, seed=5,
-                                     hop=HOP, rate=RATE, timeout_s=120.0)
             path = tmp_path_factory.mktemp(f"e2e{k}") / "estimate.mcap"
-            result.recorder.write(path, (result.bag.start_ns, result.bag.end_ns))
-            out.append(Run(result, path, demo.estimate_npz(result.frames)))
+            result = replay.run_replay(DEMO_BAG, record=path, checkpoint=checkpoint, steps=2,
+                                       seed=5, hop=HOP, rate=RATE, timeout_s=120.0)
+            out.append(Run(result, path, Estimate.from_frames(result.frames).to_npz_dict()))
         yield out
     finally:
         torch.set_num_threads(threads)
 
 
-def grid(bag: demo.BagInfo) -> tuple[list[int], np.ndarray]:
+def grid(bag: replay.BagInfo) -> tuple[list[int], np.ndarray]:
     """The pose node's 30 Hz grid over the bag's device poses, and those poses (stamp, T)."""
     dev = [(rc.stamp_ns(m.header.stamp), rc.pose_from_msg(m.pose))
-           for m in _bag_messages(demo.DEMO_BAG, bags.DEVICE_POSE)]
+           for m in _bag_messages(DEMO_BAG, bags.DEVICE_POSE)]
     t0, t1 = dev[0][0], dev[-1][0]
     stamps = [t0 + round(k * 1e9 / 30.0) for k in range(int((t1 - t0) * 30e-9) + 2)]
     return [s for s in stamps if s <= t1], np.array([s for s, _ in dev])
@@ -141,7 +147,7 @@ def test_counts_and_30hz_stamps(runs: list[Run]) -> None:
     assert all(summary[f"{P}/{t}"][2] for t in ("urdf", "betas", "height"))
     assert summary["/diagnostics"][1] >= 2
 
-    assert run.stamps(demo.CPF_TOPIC) == cpf_grid
+    assert run.stamps(replay.CPF_TOPIC) == cpf_grid
     js = run.stamps(f"{P}/joint_states")
     assert js == cpf_grid[1:1 + frames]
     for topic in PER_FRAME:
@@ -153,6 +159,31 @@ def test_counts_and_30hz_stamps(runs: list[Run]) -> None:
                             "right_hand_quats", "contacts", "betas", "frame_nums",
                             "timestamps_ns"}
     assert run.npz["body_quats"].shape == (1, frames, 21, 4)
+
+
+def test_latched_shape_is_logged_at_its_window(runs: list[Run]) -> None:
+    """URDF, β and height are logged at the first frame of the window that made them.
+
+    So a replay (Foxglove, by log time) has the body's shape before its first pose, and each
+    later shape from the frame it applies to, not when the recorder happened to receive it.
+    """
+    run = runs[0]
+    js = run.log_times[f"{P}/joint_states"]
+    assert js == run.stamps(f"{P}/joint_states")  # stamped outputs: log time = header stamp
+    # The windows as the estimator made them: first frame's stamp → last frame's β.
+    first: dict[int, int] = {}
+    last_betas: dict[int, np.ndarray] = {}
+    for f in run.result.frames:
+        first.setdefault(f.window_index, f.timestamp_ns)
+        last_betas[f.window_index] = f.betas
+    betas_at = {first[w]: last_betas[w] for w in first}
+    assert sorted(betas_at) == sorted(run.result.window_stamps)
+    times = {k: run.log_times[f"{P}/{k}"] for k in rc.SHAPE_KEYS}
+    assert times["urdf"] == times["betas"] == times["height"]
+    assert times["urdf"][0] == js[0]  # the first shape precedes (equals) the first pose
+    assert set(times["urdf"]) <= set(betas_at)
+    for t, msg in zip(times["betas"], run.messages(f"{P}/betas")):
+        np.testing.assert_allclose(msg.data, betas_at[t], atol=1e-6, err_msg=str(t))
 
 
 def test_frames_and_joint_names(runs: list[Run]) -> None:
@@ -169,7 +200,7 @@ def test_frames_and_joint_names(runs: list[Run]) -> None:
     assert contacts.header.frame_id == "body_wearer"
     assert list(contacts.name) == ["left_ankle_wearer", "right_ankle_wearer",
                                    "left_foot_wearer", "right_foot_wearer"]
-    for topic in (demo.CPF_TOPIC, f"{P}/root_pose", f"{P}/head_pose", "/teleop/head_pose"):
+    for topic in (replay.CPF_TOPIC, f"{P}/root_pose", f"{P}/head_pose", "/teleop/head_pose"):
         assert {m.header.frame_id for m in run.messages(topic)} == {"world"}, topic
     markers, *_ = run.messages(f"{P}/markers")
     assert {m.header.frame_id for m in markers.markers} == {"world"}
@@ -193,11 +224,11 @@ def test_cpf_is_the_input_pose(runs: list[Run]) -> None:
 
     run = runs[0]
     cpf_in = [(rc.stamp_ns(m.header.stamp), rc.pose_from_msg(m.pose))
-              for m in _bag_messages(demo.DEMO_BAG, bags.CPF_POSE)]
+              for m in _bag_messages(DEMO_BAG, bags.CPF_POSE)]
     t_in = np.array([s for s, _ in cpf_in])
     T_in = np.stack([T for _, T in cpf_in])
     cpf_out = {rc.stamp_ns(m.header.stamp): rc.pose_from_msg(m.pose)
-               for m in run.messages(demo.CPF_TOPIC)}
+               for m in run.messages(replay.CPF_TOPIC)}
     first = min(cpf_out)
     assert first == t_in[0]
     np.testing.assert_allclose(cpf_out[first], T_in[0], atol=1e-9)
@@ -259,7 +290,7 @@ def test_truncated_or_corrupt_bags_give_clear_errors(tmp_path: Path, ros_context
 
     from egoallo_ros.nodes.bag_player import BagPlayer
 
-    data = demo.DEMO_BAG.read_bytes()
+    data = DEMO_BAG.read_bytes()
     truncated = tmp_path / "truncated.mcap"
     truncated.write_bytes(data[: len(data) // 2])
     garbage = tmp_path / "garbage.mcap"
@@ -271,9 +302,9 @@ def test_truncated_or_corrupt_bags_give_clear_errors(tmp_path: Path, ros_context
         w.write_raw(conn, 10**9, b"\x00\x01\x00\x00\x07")
     for bad in (truncated, garbage, bad_payload):
         with pytest.raises(ValueError, match=rf"{bad.name}.*(truncated or corrupt|corrupt bag)"):
-            demo.run_replay(bad, checkpoint="random:tiny", timeout_s=5.0)
+            replay.run_replay(bad, checkpoint="random:tiny", timeout_s=5.0)
     with pytest.raises(FileNotFoundError):
-        demo.run_replay(tmp_path / "missing.mcap", checkpoint="random:tiny")
+        replay.run_replay(tmp_path / "missing.mcap", checkpoint="random:tiny")
     for bad in (truncated, garbage):
         player = None
         with pytest.raises(ValueError, match=rf"{bad.name}.*truncated or corrupt"):
@@ -304,12 +335,11 @@ def hands_runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Ite
     try:
         out = []
         for hands in (True, False):
-            result = demo.run_replay(demo.DEMO_BAG, checkpoint=checkpoint, steps=2, seed=5,
-                                     hop=HANDS_HOP, rate=1.0, timeout_s=180.0,
-                                     guidance="post", hands=hands)
             path = tmp_path_factory.mktemp("e2e_hands") / "estimate.mcap"
-            result.recorder.write(path, (result.bag.start_ns, result.bag.end_ns))
-            out.append(Run(result, path, demo.estimate_npz(result.frames)))
+            result = replay.run_replay(DEMO_BAG, record=path, checkpoint=checkpoint, steps=2,
+                                       seed=5, hop=HANDS_HOP, rate=1.0, timeout_s=180.0,
+                                       guidance="post", hands=hands)
+            out.append(Run(result, path, Estimate.from_frames(result.frames).to_npz_dict()))
         yield out
     finally:
         torch.set_num_threads(threads)

@@ -10,9 +10,8 @@ import torch
 
 from egoallo_ros.cli.main import main
 from egoallo_ros.geometry import se3_apply, se3_compose, se3_inverse
+from egoallo_ros.io.demo_data import DEMO_BAG
 
-REPO = Path(__file__).resolve().parents[1]
-DEMO_BAG = REPO / "data" / "demo" / "aria_sample.mcap"
 LEFT_WRIST_52 = 20
 
 

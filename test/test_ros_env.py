@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 
@@ -20,6 +22,8 @@ from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
+
+from egoallo_ros.nodes import dds_env  # noqa: E402
 
 TFMessage = tf2_msgs_msg.TFMessage
 TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
@@ -36,6 +40,20 @@ def test_env_is_loopback_only() -> None:
     text = profile.read_text()
     assert "<useBuiltinTransports>false</useBuiltinTransports>" in text
     assert "127.0.0.1" in text
+
+
+def test_shell_env_is_the_one_declaration() -> None:
+    """tools/ros_env.sh sets dds_env's variables, keeps a chosen domain, drops the deprecated."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "VIRTUAL_ENV": sys.prefix, "ROS_DOMAIN_ID": "42",
+           "ROS_LOCALHOST_ONLY": "1", "RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
+    out = subprocess.run(["bash", "-c", ". tools/ros_env.sh && env -0"], cwd=root, env=env,
+                         capture_output=True, text=True, check=True, timeout=120).stdout
+    got = dict(item.split("=", 1) for item in out.split("\0") if "=" in item)
+    want = {**dds_env.loopback_env(pid=0), "ROS_DOMAIN_ID": "42"}
+    assert {k: got.get(k) for k in want} == want
+    assert "ROS_LOCALHOST_ONLY" not in got
+    assert Path(want["FASTDDS_DEFAULT_PROFILES_FILE"]) == root / "config" / dds_env.PROFILE_NAME
 
 
 def test_ament_index_finds_packages() -> None:

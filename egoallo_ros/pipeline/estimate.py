@@ -9,18 +9,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence, TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from egoallo_ros.body.model import BodyModel, PosedBody, T_world_root_from_cpf
 from egoallo_ros.diffusion.sampler import GuidanceFn, sample, SamplerConfig
-from egoallo_ros.geometry import matrix_to_quat, project_to_so3
+from egoallo_ros.geometry import matrix_to_quat, project_to_so3, quat_to_matrix
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.checkpoint import load_denoiser
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
+
+if TYPE_CHECKING:  # stream.py builds on this module
+    from egoallo_ros.pipeline.stream import FrameEstimate
 
 #: The shipped default checkpoint (trained on Bandai mocap: CC BY-NC 4.0, see NOTICE).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "motion_prior"
@@ -45,6 +49,28 @@ class Estimate:
     Ts_world_root: np.ndarray
     joints_world: np.ndarray
     state: DenoiseState
+
+    @classmethod
+    def from_frames(cls, frames: Sequence[FrameEstimate]) -> Estimate:
+        """One sample (S = 1) of streamed frames, e.g. what the estimator node published.
+
+        Raises ValueError for no frames (a stream shorter than one hop).
+        """
+        if not frames:
+            raise ValueError("no frames were estimated (is the bag shorter than one hop?)")
+
+        def stack(name: str) -> np.ndarray:
+            return np.stack([getattr(f, name) for f in frames])
+
+        R = quat_to_matrix(torch.as_tensor(stack("local_quats"))[None]).float()  # (1, T, 51, 3, 3)
+        state = DenoiseState(betas=torch.as_tensor(stack("betas"))[None].float(),
+                             body_rotmats=R[:, :, :21],
+                             contacts=torch.as_tensor(stack("contacts"))[None].float(),
+                             hand_rotmats=R[:, :, 21:])
+        return cls(timestamps_ns=np.array([f.timestamp_ns for f in frames], dtype=np.int64),
+                   Ts_world_cpf=stack("T_world_cpf").astype(np.float32),
+                   Ts_world_root=stack("T_world_root")[None].astype(np.float32),
+                   joints_world=stack("joints_world")[None].astype(np.float32), state=state)
 
     def to_npz_dict(self) -> dict[str, np.ndarray]:
         """The official output keys (§11), plus `joints_world`."""

@@ -1,0 +1,313 @@
+"""The demo's replay driver: a bag → pose node → estimator (→ image node) → recorder, over DDS.
+
+Why in one process: launch and ros2cli are not on PyPI (ros_facts.md), and with the nodes in
+this process the replay knows exactly when the graph has drained. The nodes still talk only over
+DDS topics (loopback only), as under `egoallo_bringup`::
+
+    bag player --/aria/device_pose, /tf_static--> pose node --egoallo/cpf_pose--> estimator
+         |                                            |                               |
+         +--------------------------------------------+---- every topic ----> recorder (rosbags)
+
+Why two playback phases: the pose node needs `T_device_cpf` (from `/tf_static`) and the
+estimator the floor height before the first pose, or the first poses are dropped or sampled
+above the wrong floor, and a second run would differ. So the latched topics are played first,
+the streams only once both nodes report (on `/diagnostics`) that they hold them; every hop is
+reliable. Two runs with one seed then give the same messages. The estimator emits whole hops
+while poses arrive and the rest once the stream has been idle for its `idle_flush_s`, so every
+CPF pose after the first gets a frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+import threading
+import time
+from typing import Any, Callable
+
+import numpy as np
+import rclpy
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from egoallo_ros.io import bags
+from egoallo_ros.io import ros_convert as rc
+from egoallo_ros.io.demo_data import DEMO_BAG
+from egoallo_ros.nodes.bag_player import BagPlayer
+from egoallo_ros.nodes.estimator_node import default_estimator_factory, EstimatorNode
+from egoallo_ros.nodes.image_node import ImageNode
+from egoallo_ros.nodes.pose_node import PoseNode
+from egoallo_ros.nodes.recorder import Recorder
+
+#: The pose node's output as the recorder names it.
+CPF_TOPIC = "/egoallo/cpf_pose"
+
+
+# --- the bag ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BagInfo:
+    """What the replay needs to know about its input bag (every message checked decodable)."""
+
+    topics: dict[str, tuple[str, int, bool]]  # topic → (type, count, latched)
+    start_ns: int
+    end_ns: int
+    floor_z: float
+    pose_topic: str  # what the pose node subscribes to
+    cpf_source: str  # the pose node's cpf_source
+
+
+def check_bag(path: Path | str) -> BagInfo:
+    """Read the whole bag once: a truncated or corrupt bag is a ValueError naming it, before DDS.
+
+    Why up front: the player publishes raw bytes; a payload it cannot read would otherwise only
+    show up as a deserialization failure inside a subscriber, far from the bag.
+    """
+    path = Path(path)
+    summary = bags.bag_summary(path)
+    floor: float | None = None
+    first = last = None
+    with bags.open_bag(path) as reader:
+        for conn, stamp, raw in bags.iter_messages(reader):
+            msg = bags.deserialize(raw, conn.msgtype, path)
+            first = stamp if first is None else first
+            last = stamp
+            if conn.topic == bags.FLOOR_HEIGHT:
+                floor = float(msg.data)
+    if first is None or last is None:
+        raise ValueError(f"{path}: the bag holds no messages")
+    if floor is None:
+        raise ValueError(f"{path}: no {bags.FLOOR_HEIGHT} message (the estimator needs the floor)")
+    if bags.DEVICE_POSE in summary and bags.TF_STATIC in summary:
+        pose_topic, cpf_source = bags.DEVICE_POSE, "tf_static"
+    elif bags.CPF_POSE in summary:
+        pose_topic, cpf_source = bags.CPF_POSE, "identity"
+    else:
+        raise ValueError(f"{path}: needs {bags.DEVICE_POSE} + {bags.TF_STATIC} or {bags.CPF_POSE}"
+                         f" (has {sorted(summary)})")
+    return BagInfo(summary, int(first), int(last), floor, pose_topic, cpf_source)
+
+
+# --- the replay ---------------------------------------------------------------------------------
+
+
+@dataclass
+class ReplayResult:
+    """What one replay produced: the recorder (every message), the frames, the node counts."""
+
+    recorder: Recorder
+    frames: list[Any]
+    bag: BagInfo
+    checkpoint: str
+    cpf_published: int
+    pose_drops: dict[str, int]
+    estimator_counts: dict[str, int]
+    seconds: float
+    output_topics: dict[str, str] = field(default_factory=dict)
+    #: The image node's counts (received, processed, left, right, ...); empty without hands.
+    image_counts: dict[str, int] = field(default_factory=dict)
+    #: Stamp of each window's first frame, in publishing order (the estimator node's).
+    window_stamps: list[int] = field(default_factory=list)
+    #: Messages written per topic into the `record` bag (empty without one).
+    recorded: dict[str, int] = field(default_factory=dict)
+
+
+class _CapturingEstimator:
+    """The node's StreamingEstimator, keeping every frame it hands to the node to publish."""
+
+    def __init__(self, inner: Any, sink: list[Any]) -> None:
+        self._inner = inner
+        self._sink = sink
+
+    def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray) -> list[Any]:
+        frames = self._inner.feed(timestamp_ns, T_world_cpf)
+        self._sink.extend(frames)
+        return frames
+
+    def flush(self) -> list[Any]:
+        frames = self._inner.flush()
+        self._sink.extend(frames)
+        return frames
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+def _wait(pred: Callable[[], bool], timeout_s: float, what: Callable[[], str]) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"demo replay: timed out after {timeout_s:.0f} s waiting for "
+                               f"{what()}")
+        time.sleep(0.02)
+
+
+def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
+               checkpoint: str = "", steps: int = 10, seed: int = 0, window: int = 128,
+               hop: int = 16, rate: float = 1.0, body_model: str = "",
+               timeout_s: float = 600.0, guidance: str = "off", hands: bool = False,
+               log: Callable[[str], None] = lambda s: None) -> ReplayResult:
+    """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
+
+    `record`: the MCAP bag the recorder logs into as messages arrive (`nodes/recorder.py`;
+    closed when the replay ends, its counts in `ReplayResult.recorded`), or None.
+    `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
+    (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
+    (`use_hands`; guidance "off" then means "post"). The DDS environment must already be
+    loopback-only (`nodes/dds_env.py`: tools/ros_env.sh, the test conftest, `egoallo demo`).
+    Raises ValueError for an unreadable bag, TimeoutError if the graph stalls.
+    """
+    t_start = time.perf_counter()
+
+    def log_t(text: str) -> None:
+        log(f"[{time.perf_counter() - t_start:5.1f} s] {text}")
+
+    info = check_bag(bag)
+    names = rc.OutputNames()
+    outputs = names.topics()
+    topics = {t: (m, latched) for t, (m, _, latched) in info.topics.items()}
+    topics[CPF_TOPIC] = (rc.POSE_STAMPED, False)
+    for topic, msgtype in outputs.items():
+        if topic in topics and topics[topic][0] != msgtype:
+            raise ValueError(f"{bag}: input topic {topic} is {topics[topic][0]}, but the "
+                             f"estimator publishes {msgtype} there")
+        topics.setdefault(topic, (msgtype, topic in names.latched()))
+    if hands:
+        for side in ("left", "right"):
+            topics[f"/egoallo/hands/{side}"] = ("geometry_msgs/msg/PoseArray", False)
+    latched_in = sorted(t for t, (_, _, latched) in info.topics.items() if latched)
+    streams_in = sorted(t for t, (_, _, latched) in info.topics.items() if not latched)
+    frames: list[Any] = []
+
+    def factory(settings: Any) -> Any:
+        return _CapturingEstimator(default_estimator_factory(settings), frames)
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executors = [SingleThreadedExecutor(context=context), SingleThreadedExecutor(context=context),
+                 MultiThreadedExecutor(num_threads=2, context=context)]
+    if hands:  # the detector gets threads of its own, so it never holds up the estimator
+        executors.append(MultiThreadedExecutor(num_threads=2, context=context))
+    nodes: list[Any] = []
+    threads: list[threading.Thread] = []
+    recorded: dict[str, int] = {}
+    opened: list[Recorder] = []  # closed after the executors stop
+    try:
+        recorder = Recorder(topics, (info.start_ns, info.end_ns), record,
+                            shape_topics=frozenset(names.topic(k) for k in rc.SHAPE_KEYS),
+                            joint_topic=names.topic("joint_states"), context=context)
+        opened.append(recorder)
+        nodes.append(recorder)
+        pose = PoseNode(context=context, parameter_overrides=[
+            Parameter("input_topic", value=info.pose_topic),
+            Parameter("cpf_source", value=info.cpf_source),
+            Parameter("input_reliability", value="reliable"),
+            Parameter("diagnostics_period_s", value=0.2)])
+        nodes.append(pose)
+        est = EstimatorNode(context=context, estimator_factory=factory, parameter_overrides=[
+            Parameter("checkpoint", value=checkpoint), Parameter("body_model", value=body_model),
+            Parameter("steps", value=steps), Parameter("seed", value=seed),
+            Parameter("window", value=window), Parameter("hop", value=hop),
+            Parameter("diagnostics_period_s", value=0.2),
+            Parameter("guidance", value="post" if hands and guidance == "off" else guidance),
+            Parameter("use_hands", value=hands)])
+        nodes.append(est)
+        image = None
+        if hands:
+            image = ImageNode(context=context)
+            if image.detector is None:
+                raise ValueError(f"hands requested, but {image.detector_note}")
+            nodes.append(image)
+        players = [BagPlayer(context=context, node_name=f"egoallo_demo_{kind}_player",
+                             parameter_overrides=[
+                                 Parameter("bag", value=str(bag)),
+                                 Parameter("topics", Parameter.Type.STRING_ARRAY, sel),
+                                 Parameter("rate", value=float(rate)),
+                                 Parameter("wait_timeout_s", value=30.0)])
+                   for kind, sel in (("latched", latched_in), ("stream", streams_in))]
+        nodes.extend(players)
+        executors[0].add_node(pose)
+        executors[1].add_node(recorder)
+        for node in players:
+            executors[1].add_node(node)
+        executors[2].add_node(est)
+        if image is not None:
+            executors[3].add_node(image)
+        threads = [threading.Thread(target=ex.spin, daemon=True) for ex in executors]
+        for thread in threads:
+            thread.start()
+
+        # Every hop matched before anything is sent (reliable + volatile: nothing is resent).
+        out_pubs = [p for p in (est.joint_pub, est.tf_pub, est.root_pub, est.head_pub,
+                                est.urdf_pub, est.marker_pub, est.betas_pub, est.height_pub,
+                                est.contacts_pub, *est.teleop_pubs.values()) if p is not None]
+
+        def matched() -> bool:
+            # With hands: the estimator and the recorder take them, the image node the frames.
+            if image is not None and (
+                    any(p.get_subscription_count() < 2 for p in image.hand_pubs.values())
+                    or players[1].count_subscribers(image.image_topic) < 2):
+                return False
+            return (pose.cpf_pub.get_subscription_count() >= 2
+                    and all(p.get_subscription_count() >= 1 for p in out_pubs)
+                    and players[1].count_subscribers(info.pose_topic) >= 2)
+
+        _wait(matched, 30.0, lambda: "the nodes to match")
+        log_t(f"replaying {bag}: latched {latched_in}")
+        players[0].play()
+        _wait(lambda: _graph_ready(recorder, info), 30.0,
+              lambda: "the pose node's T_device_cpf and the estimator's floor height")
+        log_t(f"replaying {bag}: {streams_in} at {rate}x")
+        played = players[1].play()
+        log_t(f"played {played} messages; draining")
+        n_poses = players[1].published[info.pose_topic]
+        per_frame = [names.topic(k) for k in ("joint_states", "root_pose", "head_pose",
+                                              "foot_contacts", "markers")]
+
+        def drained() -> bool:
+            n = pose.published
+            if pose.received < n_poses or est.counts["received"] < n:
+                return False
+            published = est.counts["frames_published"]
+            if est.counts["resets"] == 0 and published < n - 1:
+                return False
+            return all(recorder.count(t) >= published for t in per_frame)
+
+        _wait(drained, timeout_s, lambda: (
+            f"the graph to drain (pose node: {pose.received}/{n_poses} received, "
+            f"{pose.published} published; estimator: {est.counts}; recorder: "
+            f"{ {t: recorder.count(t) for t in per_frame} })"))
+        time.sleep(0.3)  # diagnostics and latched updates in flight
+        log_t(f"played {played} messages; {len(frames)} frames estimated")
+        result = ReplayResult(recorder=recorder, frames=frames, bag=info, checkpoint=checkpoint,
+                              cpf_published=pose.published, pose_drops=dict(pose.drop_counts),
+                              estimator_counts=dict(est.counts),
+                              seconds=time.perf_counter() - t_start, output_topics=outputs,
+                              image_counts={} if image is None else dict(image.counts),
+                              window_stamps=list(est.window_first_stamps))
+    finally:
+        for ex in executors:
+            ex.shutdown(timeout_sec=5.0)
+        for node in reversed(nodes):
+            node.destroy_node()
+        context.try_shutdown()
+        for thread in threads:
+            thread.join(timeout=5.0)
+        for rec in opened:
+            recorded = rec.close()
+    result.recorded = recorded
+    return result
+
+
+def _graph_ready(recorder: Recorder, info: BagInfo) -> bool:
+    """The pose node holds T_device_cpf and the estimator the floor (their /diagnostics)."""
+    pose_ok = est_ok = info.cpf_source != "tf_static"
+    for msg in recorder.messages("/diagnostics"):
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name.endswith("pose input") and not status.message.startswith("waiting"):
+                pose_ok = True
+            if status.name.endswith(": estimator") and values.get("floor_z", "unset") != "unset":
+                est_ok = True
+    return pose_ok and est_ok
