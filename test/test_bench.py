@@ -13,11 +13,10 @@ import torch
 from egoallo_ros.bench import REQUIRED_KEYS, simulate_stream
 from egoallo_ros.diffusion.fast import FastSamplerConfig, restart_ts, sample_fast
 from egoallo_ros.diffusion.sampler import sample, SamplerConfig
+from egoallo_ros.io.demo_data import DEMO_BAG, DEMO_CPF
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
-
-DEMO_BAG = Path(__file__).resolve().parents[1] / "data" / "demo" / "aria_sample.mcap"
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +33,6 @@ def _poses(n: int) -> torch.Tensor:
     return torch.cat((q, p), dim=-1)
 
 
-@pytest.mark.skipif(not DEMO_BAG.exists(), reason="demo bag missing")
 def test_bench_quick_writes_the_keys(tmp_path: Path) -> None:
     from egoallo_ros.cli.bench import register
 
@@ -56,6 +54,37 @@ def test_bench_quick_writes_the_keys(tmp_path: Path) -> None:
     assert report["machine"]["cpu_count"] == __import__("os").cpu_count()
     assert report["streaming"]["fast"]["frames_emitted"] > 0
     assert plot.stat().st_size > 0
+
+
+@pytest.mark.skipif(not DEMO_BAG.exists(), reason="demo bag missing")
+def test_packaged_demo_poses_are_the_demo_bags() -> None:
+    """The bench's shipped CPF poses (package data) are the demo bag's, stamp for stamp."""
+    from egoallo_ros.io.bags import read_cpf_trajectory
+
+    shipped, bag = CpfTrajectory.load(DEMO_CPF), read_cpf_trajectory(DEMO_BAG)
+    np.testing.assert_array_equal(shipped.timestamps_ns, bag.timestamps_ns)
+    np.testing.assert_array_equal(shipped.T_world_cpf, bag.T_world_cpf)
+    assert shipped.floor_z == bag.floor_z
+
+
+def test_gpu_streaming_script_runs_on_cpu(tmp_path: Path) -> None:
+    """bench/gpu_streaming.py runs end to end on the CPU (tiny random model, 50 poses)."""
+    import runpy
+
+    traj = CpfTrajectory.load(DEMO_CPF)
+    short = CpfTrajectory(traj.timestamps_ns[:50], traj.T_world_cpf[:50], traj.floor_z)
+    poses = short.save(tmp_path / "short.npz")
+    out = tmp_path / "gpu.json"
+    script = Path(__file__).resolve().parents[1] / "bench" / "gpu_streaming.py"
+    main = runpy.run_path(str(script), run_name="gpu_streaming")["main"]
+    assert main(["--device", "cpu", "--config", "tiny", "--bag", str(poses), "--repeats", "1",
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["forward_ms"]) == {"cpu_fp32", "cpu_bf16"}
+    assert 0 < report["bf16_vs_fp32_max_abs_diff"] < 1.0
+    for name in ("bf16_cold10", "bf16_warm4", "fp32_cold10"):
+        assert report["streaming"][name]["frames_emitted"] == 49, name
+    assert 0 < report["latency_p50_s"] <= report["latency_p95_s"]
 
 
 def test_restart_schedule() -> None:
