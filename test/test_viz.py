@@ -23,11 +23,14 @@ from egoallo_ros.body.model import BodyModel
 from egoallo_ros.viz import inputs as vin
 from egoallo_ros.viz import plots
 from egoallo_ros.viz import render as vr
+from egoallo_ros.viz.frame import FrameRenderer
+from egoallo_ros.viz.options import RenderOptions
+from egoallo_ros.viz.skinning import MeshPoser
 
 REPO = Path(__file__).resolve().parents[1]
 T_FRAMES = 6
 SIZE = (160, 120)
-OPTS = vr.RenderOptions(width=SIZE[0], height=SIZE[1])
+OPTS = RenderOptions(width=SIZE[0], height=SIZE[1])
 
 
 def _synthetic(S: int = 2, T: int = T_FRAMES) -> dict[str, np.ndarray]:
@@ -80,8 +83,8 @@ def pred(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, np.n
 
 
 @pytest.fixture(scope="module")
-def poser() -> vr.MeshPoser:
-    return vr.MeshPoser(OPTS.face_cell_m)
+def poser() -> MeshPoser:
+    return MeshPoser(OPTS.face_cell_m)
 
 
 def _not_blank(img: np.ndarray) -> None:
@@ -103,7 +106,7 @@ def test_load_npz_picks_the_sample(pred: tuple[Path, dict]) -> None:
         vin.load_input(path, sample=5)
 
 
-def test_decimated_mesh_is_valid(poser: vr.MeshPoser) -> None:
+def test_decimated_mesh_is_valid(poser: MeshPoser) -> None:
     mesh, model = poser.mesh, poser.model
     assert 1000 < len(mesh.faces) < model.faces.shape[0] / 2
     assert mesh.faces.min() >= 0 and mesh.faces.max() < len(mesh.keep)
@@ -129,10 +132,10 @@ def test_png_contact_sheet(pred: tuple[Path, dict], tmp_path: Path) -> None:
 
 
 def test_mesh_and_skeleton_frames_differ(pred: tuple[Path, dict],
-                                         poser: vr.MeshPoser) -> None:
+                                         poser: MeshPoser) -> None:
     inp = vin.load_input(pred[0])
-    mesh = vr.FrameRenderer(inp, OPTS, poser).frame(2)
-    skel = vr.FrameRenderer(inp, replace(OPTS, mode="skeleton")).frame(2)
+    mesh = FrameRenderer(inp, OPTS, poser).frame(2)
+    skel = FrameRenderer(inp, replace(OPTS, mode="skeleton")).frame(2)
     for img in (mesh, skel):
         assert img.shape == (SIZE[1], SIZE[0], 3) and img.dtype == np.uint8
         _not_blank(img)

@@ -54,7 +54,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _render(args: argparse.Namespace) -> int:
     import torch
 
-    from egoallo_ros.viz.render import render, RenderOptions
+    from egoallo_ros.viz.options import RenderOptions
+    from egoallo_ros.viz.render import render
 
     torch.set_num_threads(1)
     if args.tiles < 1 or args.cols < 1:
