@@ -1,8 +1,8 @@
 """The loopback-only DDS environment, declared once for the shell, the tests and the demo.
 
-Why one module: `tools/ros_env.sh` (via this file's `--shell` output), `test/conftest.py` and
-`egoallo demo` must agree on every variable, or a test run and a demo run could differ in what
-leaves the host. rcl reads these at `rclpy.init`, so they are set before that. This module
+Why one module: `tools/ros_env.sh` (it evals the `export` lines this file prints),
+`test/conftest.py` and `egoallo demo` must agree on every variable, or a test run and a demo
+run could differ in what leaves the host. rcl reads these at `rclpy.init`, so they are set before that. This module
 imports nothing from rclpy or the package (the shell runs it by path, before anything is set).
 
     RMW_IMPLEMENTATION                the only RMW on PyPI

@@ -87,9 +87,8 @@ class Recorder(Node):
                                          else DurabilityPolicy.VOLATILE))
             # rclpy passes (message, message info) to a callback whose signature takes exactly
             # two arguments (a lambda with a default would bind one and get only the message).
-            self.create_subscription(
-                message_class(msgtype), topic, partial(self._on, topic),  # type: ignore[arg-type]
-                qos, raw=True)  # (rclpy's annotation lists only the one-argument callback)
+            self.create_subscription(message_class(msgtype), topic, partial(self._on, topic),
+                                     qos, raw=True)
 
     def _on(self, topic: str, raw: bytes, info: dict[str, int]) -> None:
         raw = bytes(raw)

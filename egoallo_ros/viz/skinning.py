@@ -26,7 +26,9 @@ class MeshPoser:
         """World vertices (n, V', 3) of the decimated mesh at `frames`."""
         import torch
 
-        assert inp.has_mesh, "mesh inputs missing"
+        betas, root, quats = inp.betas, inp.Ts_world_root, inp.local_quats
+        if betas is None or root is None or quats is None:
+            raise ValueError(f"{inp.source}: no root/rotations/betas to pose a mesh")
         idx = np.asarray(frames, dtype=np.int64)
         keep = torch.as_tensor(self.mesh.keep)
         out = []
@@ -37,7 +39,7 @@ class MeshPoser:
                 def t(a: np.ndarray) -> torch.Tensor:
                     return torch.as_tensor(np.asarray(a)[sel], dtype=torch.float32)
 
-                shaped = self.model.with_shape(t(inp.betas))
-                posed = shaped.with_pose(t(inp.Ts_world_root), t(inp.local_quats))
+                shaped = self.model.with_shape(t(betas))
+                posed = shaped.with_pose(t(root), t(quats))
                 out.append(posed.skin()[:, keep].double().numpy())
         return np.concatenate(out) if out else np.zeros((0, len(self.mesh.keep), 3))

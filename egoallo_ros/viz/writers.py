@@ -32,7 +32,7 @@ def write_mp4(images: Iterator[np.ndarray], path: Path, fps: float) -> int:
         for im in images:
             if writer is None:
                 h, w = im.shape[:2]
-                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
                 if not writer.isOpened():
                     raise ValueError(f"{path}: OpenCV cannot open an mp4v writer here")
             writer.write(np.ascontiguousarray(im[..., ::-1]))
