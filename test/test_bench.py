@@ -53,6 +53,8 @@ def test_bench_quick_writes_the_keys(tmp_path: Path) -> None:
     assert "eager" in report["forward_ms"] and report["forward_ms"]["eager"] > 0
     assert report["machine"]["cpu_count"] == __import__("os").cpu_count()
     assert report["streaming"]["fast"]["frames_emitted"] > 0
+    assert set(report["memory"]) == {"stream_fast_peak_rss_mb", "python_heap_peak_mb_one_window",
+                                     "offline_peak_rss_mb", "process_max_rss_mb"}
     assert plot.stat().st_size > 0
 
 

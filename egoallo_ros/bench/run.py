@@ -104,7 +104,7 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
                               "window": stream.window,
                               "fast": asdict(stream.fast) if stream.warm_start else None}
         report["streaming"][variant.name] = result
-        memory[f"stream_{variant.name}peak_rss_mb"] = peak_rss_mb() if can_reset else None
+        memory[f"stream_{variant.name}_peak_rss_mb"] = peak_rss_mb() if can_reset else None
         log(f"stream {variant.name}: RTF {result['rtf']:.2f}, latency p50 "
             f"{result['latency_p50_s']:.2f} s p95 {result['latency_p95_s']:.2f} s "
             f"({time.perf_counter() - t_start:.0f} s)")
@@ -131,7 +131,7 @@ def run_bench(settings: BenchSettings, log: Callable[[str], None] = print) -> di
     can_reset = reset_peak_rss()
     report["offline"] = bench_offline(backends, body_model, traj, settings.offline_lengths,
                                       settings.offline_steps)
-    memory["offlinepeak_rss_mb"] = peak_rss_mb() if can_reset else None
+    memory["offline_peak_rss_mb"] = peak_rss_mb() if can_reset else None
     memory["process_max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     report["memory"] = memory
     log(f"offline done ({time.perf_counter() - t_start:.0f} s)")
