@@ -2,8 +2,9 @@
 
 Why one module: `tools/ros_env.sh` (it evals the `export` lines this file prints),
 `test/conftest.py` and `egoallo demo` must agree on every variable, or a test run and a demo
-run could differ in what leaves the host. rcl reads these at `rclpy.init`, so they are set before that. This module
-imports nothing from rclpy or the package (the shell runs it by path, before anything is set).
+run could differ in what leaves the host. rcl reads these at `rclpy.init`, so they are set
+before that. This module imports nothing from rclpy or the package (the shell runs it by path,
+before anything is set).
 
     RMW_IMPLEMENTATION                the only RMW on PyPI
     FASTRTPS/FASTDDS_DEFAULT_PROFILES_FILE  UDPv4 on 127.0.0.1 plus shared memory only
