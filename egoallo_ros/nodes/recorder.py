@@ -9,8 +9,9 @@ estimates, however late the estimator computed it. The latched shape outputs (UR
 carry no header: each is logged at the stamp of the first joint state its publisher sent after
 it, which is the first frame of the window that made it (the estimator sends a window's shape
 before its frames), found from DDS's source timestamps, so cross-topic delivery order does not
-matter. Anything else without a usable stamp (no header, or wall-clock `/diagnostics`) gets the
-latest stamp seen before it.
+matter. Anything else without a usable stamp (no header, or wall-clock `/diagnostics`) gets
+the latest stamp seen before it. The callbacks only queue what arrives, so taking messages off
+DDS is never held up; one writer thread logs them in arrival order.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from bisect import bisect_left
 from collections import Counter
 from functools import partial
 from pathlib import Path
+import queue
 import threading
 from typing import Any
 
@@ -74,11 +76,16 @@ class Recorder(Node):
         self._counts: Counter[str] = Counter()
         self._writer: bags.BagWriter | None = None
         self._conns: dict[str, Any] = {}
+        #: (topic, raw, source time) as received, for the writer thread; None stops it.
+        self._inbox: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+        self._logger: threading.Thread | None = None
         if path is not None:
             self._writer = bags.BagWriter(path, storage="mcap", overwrite=True).__enter__()
             for topic, msgtype in self.types.items():
                 self._conns[topic] = self._writer.add_topic(topic, msgtype,
                                                             latched=topic in self.latched)
+            self._logger = threading.Thread(target=self._log_inbox, daemon=True)
+            self._logger.start()
         for topic, (msgtype, latched) in topics.items():
             qos = QoSProfile(depth=10 if latched else 10000,
                              history=HistoryPolicy.KEEP_LAST,
@@ -92,11 +99,17 @@ class Recorder(Node):
 
     def _on(self, topic: str, raw: bytes, info: dict[str, int]) -> None:
         raw = bytes(raw)
-        sent = int(info["source_timestamp"])
-        stamp = header_stamp(bags.deserialize(raw, self.types[topic], topic))
         with self._lock:
             self._records.append((topic, raw))
             self._counts[topic] += 1
+        if self._logger is not None:
+            self._inbox.put((topic, raw, int(info["source_timestamp"])))
+
+    def _log_inbox(self) -> None:
+        """The writer thread: log each received message, in arrival order, until None."""
+        while (item := self._inbox.get()) is not None:
+            topic, raw, sent = item
+            stamp = header_stamp(bags.deserialize(raw, self.types[topic], topic))
             if topic in self._shape_topics:
                 self._pending.append((sent, topic, raw))
             elif (stamp is not None and self._span[0] <= stamp <= self._span[1]
@@ -146,12 +159,14 @@ class Recorder(Node):
 
         Returns the per-topic counts written (empty without a bag).
         """
-        with self._lock:
-            if self._writer is None:
-                return {}
-            for _, topic, raw in self._pending:
-                self._log(topic, self._latest, raw)
-            self._pending = []
-            writer, self._writer = self._writer, None
+        if self._logger is None or self._writer is None:
+            return {}
+        self._inbox.put(None)
+        self._logger.join()
+        self._logger = None
+        for _, topic, raw in self._pending:
+            self._log(topic, self._latest, raw)
+        self._pending = []
+        writer, self._writer = self._writer, None
         writer.__exit__(None, None, None)
         return dict(writer.counts)
