@@ -78,14 +78,14 @@ class Recorder(Node):
         self._conns: dict[str, Any] = {}
         #: (topic, raw, source time) as received, for the writer thread; None stops it.
         self._inbox: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
-        self._logger: threading.Thread | None = None
+        self._log_thread: threading.Thread | None = None
         if path is not None:
             self._writer = bags.BagWriter(path, storage="mcap", overwrite=True).__enter__()
             for topic, msgtype in self.types.items():
                 self._conns[topic] = self._writer.add_topic(topic, msgtype,
                                                             latched=topic in self.latched)
-            self._logger = threading.Thread(target=self._log_inbox, daemon=True)
-            self._logger.start()
+            self._log_thread = threading.Thread(target=self._log_inbox, daemon=True)
+            self._log_thread.start()
         for topic, (msgtype, latched) in topics.items():
             qos = QoSProfile(depth=10 if latched else 10000,
                              history=HistoryPolicy.KEEP_LAST,
@@ -102,7 +102,7 @@ class Recorder(Node):
         with self._lock:
             self._records.append((topic, raw))
             self._counts[topic] += 1
-        if self._logger is not None:
+        if self._log_thread is not None:
             self._inbox.put((topic, raw, int(info["source_timestamp"])))
 
     def _log_inbox(self) -> None:
@@ -159,11 +159,11 @@ class Recorder(Node):
 
         Returns the per-topic counts written (empty without a bag).
         """
-        if self._logger is None or self._writer is None:
+        if self._log_thread is None or self._writer is None:
             return {}
         self._inbox.put(None)
-        self._logger.join()
-        self._logger = None
+        self._log_thread.join()
+        self._log_thread = None
         for _, topic, raw in self._pending:
             self._log(topic, self._latest, raw)
         self._pending = []
