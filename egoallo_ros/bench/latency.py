@@ -1,6 +1,6 @@
 """Latency as a teleoperation consumer feels it, for the old streaming defaults and `LOW_LATENCY`.
 
-Why its own module: `bench.py`'s streaming figures describe throughput (RTF) and the hop-wide
+Why its own module: `bench.streaming`'s figures describe throughput (RTF) and the hop-wide
 wait; a consumer also cares whether frames come one by one or in bursts, how evenly they come
 and whether the streamed bodies are as good as offline ones. Measured in process, side by side
 in one run (so the ratios hold on a loaded machine):
