@@ -230,14 +230,6 @@ class EstimatorNode(Node):
             key: self.create_publisher(message_class(msgtype), self._names.node_topic(key),
                                        output_qos(key))
             for key, (_, msgtype) in rc.OUTPUT_KEYS.items()}
-        # Named handles the demo recorder (cli/demo.py) waits on; the same publishers.
-        self.joint_pub, self.tf_pub, self.root_pub, self.head_pub, self.urdf_pub = (
-            self.output_pubs[k] for k in ("joint_states", "tf", "root_pose", "head_pose", "urdf"))
-        self.marker_pub, self.betas_pub, self.height_pub, self.contacts_pub = (
-            self.output_pubs[k] for k in ("markers", "betas", "height", "foot_contacts"))
-        self.teleop_pubs = {part: self.output_pubs[f"teleop_{part}"]
-                            for part in rc.TELEOP_PARTS}
-        self.diag_pub = self.output_pubs["diagnostics"]
         self.create_subscription(PoseStamped, self.cpf_pose_topic, self._on_cpf_pose,
                                  CPF_STREAM_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
@@ -709,7 +701,7 @@ class EstimatorNode(Node):
              ("shape_changes", self.estimator.shape.changes),
              ("hands_waiting_extrinsic", len(self._hands_waiting)),
              ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
-        self.diag_pub.publish(diagnostic_array(self, status))
+        self.output_pubs["diagnostics"].publish(diagnostic_array(self, status))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -240,9 +240,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
             thread.start()
 
         # Every hop matched before anything is sent (reliable + volatile: nothing is resent).
-        out_pubs = [p for p in (est.joint_pub, est.tf_pub, est.root_pub, est.head_pub,
-                                est.urdf_pub, est.marker_pub, est.betas_pub, est.height_pub,
-                                est.contacts_pub, *est.teleop_pubs.values()) if p is not None]
+        out_pubs = list(est.output_pubs.values())
 
         def matched() -> bool:
             # With hands: the estimator and the recorder take them, the image node the frames.
