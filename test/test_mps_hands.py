@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from egoallo_ros.cli.main import main
 from egoallo_ros.geometry.numpy_se3 import se3_compose, se3_inverse
@@ -94,11 +95,10 @@ def test_aria_to_bag_writes_mps_wrists(tmp_path: Path, aria_dir: Path) -> None:
     assert (got.confidence[:, 1] > 0.7).sum() >= 3  # the walk's confident right wrist
 
 
-def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path) -> None:
-    """The bag path: aria-to-bag (with the VRS: CPF, /tf_static), then estimate BAG."""
-    from egoallo_ros.io import bags
-
-    # The sample's last 3 s (where the confident rows are), as an MPS folder of its own.
+@pytest.fixture(scope="module")
+def tail_bag(tmp_path_factory: pytest.TempPathFactory, aria_dir: Path) -> Path:
+    """aria-to-bag (with the VRS: CPF, /tf_static) of the sample's last 3 s (the confident rows)."""
+    tmp_path = tmp_path_factory.mktemp("mps_tail")
     mps = aria_dir / "mps_sample"
     (tmp_path / "mps" / "trajectory").mkdir(parents=True)
     (tmp_path / "mps" / "hand_tracking").symlink_to(mps / "hand_tracking")
@@ -114,6 +114,27 @@ def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path) ->
     assert main(["aria-to-bag", "--mps", str(tmp_path / "mps"), "--vrs",
                  str(aria_dir / "aea" / "recording.vrs"), "--out", str(bag),
                  "--no-progress"]) == 0
+    return bag
+
+
+def _bag_observed(aria_dir: Path, bag: Path) -> dict[int, np.ndarray]:
+    """Output stamp → world right wrist of each confident MPS row, via the bag's own CPF."""
+    from egoallo_ros.io import bags
+
+    T_device_cpf = bags.read_T_device_cpf(bag)
+    assert T_device_cpf is not None
+    traj = load_trajectory(bag)
+    observed = _observed(aria_dir, traj, T_device_cpf)
+    assert len(observed) >= 3
+    return {int(traj.timestamps_ns[k + 1]): w for k, w in observed}
+
+
+def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path,
+                                              tail_bag: Path) -> None:
+    """The bag path: aria-to-bag (with the VRS: CPF, /tf_static), then estimate BAG."""
+    from egoallo_ros.io import bags
+
+    bag = tail_bag
     T_device_cpf = bags.read_T_device_cpf(bag)
     assert T_device_cpf is not None
     traj = load_trajectory(bag)
@@ -124,3 +145,55 @@ def test_mps_wrists_from_a_bag_guide_estimate(tmp_path: Path, aria_dir: Path) ->
     joints = np.load(tmp_path / "mps.npz")["joints_world"][0]
     err = np.array([np.linalg.norm(joints[k, RIGHT_WRIST_52] - w) for k, w in observed])
     assert err.max() < 0.08, err
+
+
+def _right_wrists(bag: Path) -> dict[int, np.ndarray]:
+    """Stamp → position of every /teleop/right_wrist_pose the estimator wrote into `bag`."""
+    from egoallo_ros.io import bags
+    from egoallo_ros.io import ros_convert as rc
+
+    out = {}
+    with bags.open_bag(bag) as reader:
+        for conn, _, raw in bags.iter_messages(reader, [rc.OutputNames().topic(
+                "teleop_right_wrist")]):
+            msg = bags.deserialize(raw, conn.msgtype, bag)
+            p = msg.pose.position
+            out[rc.stamp_ns(msg.header.stamp)] = np.array([p.x, p.y, p.z])
+    return out
+
+
+def _errors(wrists: dict[int, np.ndarray], observed: dict[int, np.ndarray]) -> np.ndarray:
+    return np.array([np.linalg.norm(wrists[s] - w) for s, w in observed.items()])
+
+
+def test_process_bag_streams_mps_wrists(tmp_path: Path, aria_dir: Path, tail_bag: Path
+                                        ) -> None:
+    """process-bag --hand-source mps: the streamed right wrist goes to the confident MPS rows.
+
+    The same bag, seed and windows with hand_source images (the bag has no image detections,
+    so: no hand observations) is the comparison; a window whose frames have a confident row
+    says so in its /diagnostics (`wrist_frames`).
+    """
+    from egoallo_ros.io import bags
+    from egoallo_ros.pipeline.process_bag import process_bag
+    from egoallo_ros.pipeline.stream import StreamConfig
+
+    observed = _bag_observed(aria_dir, tail_bag)
+    config = StreamConfig(steps=3, warm_steps=2, hop=32, guidance="post")
+    runs = {}
+    for source in ("images", "mps"):
+        out = tmp_path / f"{source}.mcap"
+        report = process_bag(tail_bag, out, config, hand_source=source, progress=False)
+        assert report.frames == len(load_trajectory(tail_bag)) - 1
+        runs[source] = _right_wrists(out)
+    plain, guided = _errors(runs["images"], observed), _errors(runs["mps"], observed)
+    assert guided.max() < 0.08, guided
+    assert guided.mean() < 0.5 * plain.mean(), (guided, plain)
+    with bags.open_bag(tmp_path / "mps.mcap") as reader:
+        wrist_frames = [
+            int(kv.value) for conn, _, raw in bags.iter_messages(reader, ["/diagnostics"])
+            for st in bags.deserialize(raw, conn.msgtype).status for kv in st.values
+            if kv.key == "wrist_frames"]
+    assert len(wrist_frames) == report.windows and sum(wrist_frames) >= len(observed)
+    with pytest.raises(ValueError, match="acts through the guidance"):
+        process_bag(tail_bag, tmp_path / "x.mcap", StreamConfig(), hand_source="mps")

@@ -51,6 +51,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampler seed")
     p.add_argument("--window", type=int, default=128, help="frames per sampled window")
     p.add_argument("--hop", type=int, default=16, help="new frames between windows")
+    p.add_argument("--guidance", choices=("off", "post", "inner"), default="off",
+                   help="LM guidance of each window's result (post) or every step (inner)")
+    p.add_argument("--hand-source", choices=("images", "mps", "both"), default="images",
+                   help="mps or both: the bag's Aria MPS wrists (/aria/mps/wrist_and_palm, "
+                        "from aria-to-bag) guide the body (needs --guidance post|inner)")
     p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: shipped)")
     p.add_argument("--body-model", default=None, help="SMPL-H-layout npz (default: shipped)")
     p.add_argument("--body-id", default="wearer", help="REP-155 body id")
@@ -97,8 +102,9 @@ def _process_bag(args: argparse.Namespace) -> int:
     from egoallo_ros.pipeline.process_bag import process_bag
     from egoallo_ros.pipeline.stream import StreamConfig
 
-    config = StreamConfig(window=args.window, hop=args.hop, steps=args.steps, seed=args.seed)
-    report = process_bag(args.input, args.out, config,
+    config = StreamConfig(window=args.window, hop=args.hop, steps=args.steps, seed=args.seed,
+                          guidance=args.guidance)
+    report = process_bag(args.input, args.out, config, hand_source=args.hand_source,
                          denoiser=load_default_denoiser(args.checkpoint),
                          body_model=BodyModel.load(args.body_model),
                          names=OutputNames(body_id=args.body_id),

@@ -214,6 +214,7 @@ def _estimate(args: argparse.Namespace) -> int:
     guidance = None
     if args.guidance != "off":
         from egoallo_ros.guidance.optimizer import make_guidance
+        from egoallo_ros.guidance.params import hand_mode
 
         hands = None
         if args.hands:
@@ -229,10 +230,7 @@ def _estimate(args: argparse.Namespace) -> int:
                                 frame_stamps_ns=image_stamps)
             hands = to_guidance(frames, T_camera_cpf)
         aria = _mps_wrists(args, trajectory) if args.mps_hands else None
-        mode = args.guidance_mode or (
-            "aria_hamer" if aria is not None and hands is not None else
-            "aria_wrist_only" if aria is not None else
-            "hamer_wrist" if hands is not None else "no_hands")
+        mode = args.guidance_mode or hand_mode(hands is not None, aria is not None)
         guidance = make_guidance(body_model, trajectory, mode=mode, hands=hands, aria=aria)
     result = estimate(trajectory, denoiser, body_model, args.samples,
                       SamplerConfig(steps=args.steps), args.seed, guidance=guidance,

@@ -14,6 +14,19 @@ MODE_ALIASES: dict[str, str] = {
 }
 MODES: tuple[str, ...] = ("no_hands", "aria_wrist_only", "aria_hamer", "hamer_wrist",
                           "hamer_reproj2")
+
+
+def hand_mode(images: bool, wrists: bool, image_mode: str = "hamer_wrist") -> str:
+    """The guidance mode for the hand observations a sequence or window has (§6.1).
+
+    Aria MPS wrists alone: aria_wrist_only; with image hands too: aria_hamer (the images'
+    hand pose, the MPS wrists); image hands alone: `image_mode`; none: no_hands.
+    """
+    if wrists:
+        return "aria_hamer" if images else "aria_wrist_only"
+    return image_mode if images else "no_hands"
+
+
 #: The post phase's skating term, (skate_weight, skate_vertical_scale) by name: the reference's
 #: (30 on all axes), and this project's default, which weighs horizontal sliding more and keeps
 #: the reference's weight (30) on vertical motion. On the val walks it brings foot skate from

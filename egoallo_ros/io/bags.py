@@ -307,14 +307,15 @@ def read_wrist_palm(bag: Path | str) -> WristPalmSamples | None:
     rows = []
     with open_bag(bag) as reader:
         for conn, _, raw in iter_messages(reader, [MPS_WRIST_PALM]):
-            msg = deserialize(raw, conn.msgtype, bag)
-            rows.append(np.asarray(msg.data, dtype=np.float64))
+            try:
+                rows.append(rc.wrist_palm_from_array(deserialize(raw, conn.msgtype, bag).data))
+            except ValueError:
+                continue
     if not rows:
         return None
-    a = np.stack([r for r in rows if r.shape == (rc.WRIST_PALM_SIZE,)])
-    sides = a[:, 1:].reshape(-1, 2, 10)
-    return WristPalmSamples(a[:, 0].astype(np.int64), sides[..., 0], sides[..., 1:4],
-                            sides[..., 4:7], sides[..., 7:10])
+    stamps, confidence, wrist, palm, normal = zip(*rows)
+    return WristPalmSamples(np.array(stamps, dtype=np.int64), np.stack(confidence),
+                            np.stack(wrist), np.stack(palm), np.stack(normal))
 
 
 def read_T_device_cpf(bag: Path | str) -> np.ndarray | None:

@@ -131,6 +131,22 @@ def wrist_palm_array(stamp: int, confidence: np.ndarray, wrist: np.ndarray, palm
     return float64_array(np.concatenate([[float(stamp)], sides.ravel()]), WRIST_PALM_LABEL)
 
 
+def wrist_palm_from_array(values: Any
+                          ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The inverse of `wrist_palm_array`: stamp, confidence (2,), wrist, palm, normal (2, 3).
+
+    Raises ValueError on a message of another size or a stamp that is not a non-negative
+    whole number (the values themselves are checked by whoever uses them).
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.shape != (WRIST_PALM_SIZE,):
+        raise ValueError(f"an MPS wrist/palm message has {WRIST_PALM_SIZE} values, got {v.size}")
+    if not (np.isfinite(v[0]) and v[0] >= 0 and v[0] == np.round(v[0])):
+        raise ValueError(f"MPS wrist/palm stamp {v[0]!r} is not a whole number of ns")
+    sides = v[1:].reshape(2, 10)
+    return int(v[0]), sides[:, 0], sides[:, 1:4], sides[:, 4:7], sides[:, 7:10]
+
+
 def clock(stamp: int) -> Any:
     """rosgraph_msgs/Clock."""
     return T[CLOCK](clock=time_msg(stamp))

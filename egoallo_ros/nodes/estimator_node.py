@@ -29,7 +29,10 @@ With `use_hands`, the image node's hand observations (`egoallo/hands/{left,right
 `hand_msgs`) join each window's guidance (`hand_guidance_mode`); the CPF → camera extrinsic
 comes from `/tf_static` (`cpf_frame` and the observations' frame must be connected there, as
 `aria-to-bag` writes them: both children of `aria_device`). Observations are queued like poses,
-so a window uses every one that arrived before it ran.
+so a window uses every one that arrived before it ran. `hand_source` says which observations:
+the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_wrist_topic`
+(`mps`: std_msgs/Float64MultiArray rows as `aria-to-bag` writes them, device frame, with the
+`aria_device` → `cpf_frame` extrinsic from `/tf_static`), or `both`.
 
 Frames are emitted a hop at a time; when no pose has arrived for `idle_flush_s` (a bag or
 stream ended), the frames short of a hop are emitted too, so every pose after the first gets
@@ -63,6 +66,7 @@ from visualization_msgs.msg import MarkerArray
 
 from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
+from egoallo_ros.io.bags import DEVICE_FRAME, MPS_WRIST_PALM
 from egoallo_ros.io.tf_tree import StaticTfTree
 from egoallo_ros.nodes.common import (
     BURST_QOS,
@@ -83,7 +87,7 @@ from egoallo_ros.nodes.common import (
     TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
-from egoallo_ros.pipeline.stream import ContinuityGate, float32_safe
+from egoallo_ros.pipeline.stream import ContinuityGate, float32_safe, HAND_SOURCES
 
 try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
     from tf2_msgs.msg import TFMessage
@@ -185,9 +189,12 @@ class EstimatorNode(Node):
                        **{f"dropped_{why}": 0 for why in GATE_REASONS},
                        "floor_dropped_invalid": 0, "window_errors": 0, "idle_flushes": 0,
                        "windows_skipped": 0, "gaps_bridged": 0}
-        if self.use_hands:
+        if self.use_hands and self.hand_source != "mps":
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
                             "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
+        if self._use_wrists:
+            self.counts |= {"wrists_received": 0, "wrists_used": 0, "wrists_dropped_invalid": 0,
+                            "wrists_dropped_queue_full": 0}
         self._tf_static = StaticTfTree()
         #: Hands whose camera has no extrinsic yet (oldest dropped, counted, beyond 256).
         self._hands_waiting: deque[tuple[str, Any]] = deque(maxlen=256)
@@ -230,12 +237,16 @@ class EstimatorNode(Node):
                                  CPF_STREAM_QOS, callback_group=self._io_group)
         self.create_subscription(Float64, self.floor_topic, self._on_floor, LATCHED_QOS,
                                  callback_group=self._io_group)
-        if self.use_hands:
+        if self.use_hands and self.hand_source != "mps":
             for side in ("left", "right"):
                 self.create_subscription(
                     PoseArray, f"{self.hands_topic}/{side}",
                     lambda msg, side=side: self._on_hand(msg, side), BURST_QOS,
                     callback_group=self._io_group)
+        if self._use_wrists:
+            self.create_subscription(Float64MultiArray, self.mps_wrist_topic, self._on_wrist,
+                                     BURST_QOS, callback_group=self._io_group)
+        if self.use_hands:
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static,
                                      TF_STATIC_QOS, callback_group=self._io_group)
         self._wake = self.create_guard_condition(self._work, callback_group=self._worker_group)
@@ -293,8 +304,16 @@ class EstimatorNode(Node):
             "Body-only LM guidance: off, post (each window's result) or inner (every step).")
         self.use_hands: bool = declare(
             self, "use_hands", False,
-            "Guide with the image node's hand observations (needs guidance post or inner, "
-            "and /tf_static connecting cpf_frame to the observations' camera frame).")
+            "Guide with hand observations (hand_source; needs guidance post or inner, and "
+            "/tf_static connecting cpf_frame to the camera frame or aria_device).")
+        self.hand_source: str = declare(
+            self, "hand_source", "images",
+            "Hand observations of use_hands: the image node's, the Aria MPS wrists on "
+            "mps_wrist_topic, or both.", choices=HAND_SOURCES)
+        self._use_wrists = self.use_hands and self.hand_source != "images"
+        self.mps_wrist_topic: str = declare(
+            self, "mps_wrist_topic", MPS_WRIST_PALM,
+            "Aria MPS wrist/palm rows (std_msgs/Float64MultiArray, as aria-to-bag writes them).")
         self.hands_topic: str = declare(
             self, "hands_topic", "egoallo/hands",
             "Prefix of the hand observation topics (<prefix>/left, <prefix>/right).")
@@ -353,7 +372,7 @@ class EstimatorNode(Node):
             self, "CPF poses and floor heights", resync_default=3)
         if self.hop > self.window:
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
-        for name in ("cpf_pose_topic", "floor_topic", "hands_topic"):
+        for name in ("cpf_pose_topic", "floor_topic", "hands_topic", "mps_wrist_topic"):
             if not getattr(self, name):
                 reject(self, name, "", "must not be empty")
         if self.guidance not in ("off", "post", "inner"):
@@ -410,13 +429,13 @@ class EstimatorNode(Node):
         if len(self._queue) < self.max_queue:
             return
         for i, (kind, _) in enumerate(self._queue):
-            if kind in ("pose", "hand"):
+            if kind in ("pose", "hand", "wrist"):
                 del self._queue[i]
                 if kind == "pose":
                     self.counts["dropped_queue_full"] += 1
                     self._bridge = True
                 else:
-                    self.counts["hands_dropped_queue_full"] += 1
+                    self.counts[f"{kind}s_dropped_queue_full"] += 1
                 return
 
     def _on_hand(self, msg: PoseArray, side: str) -> None:
@@ -430,6 +449,20 @@ class EstimatorNode(Node):
                 return
             self._make_room()
             self._queue.append(("hand", item))
+        self._wake.trigger()
+
+    def _on_wrist(self, msg: Float64MultiArray) -> None:
+        with self._lock:
+            self.counts["wrists_received"] += 1
+            try:
+                row = rc.wrist_palm_from_array(msg.data)
+            except ValueError as exc:
+                self.counts["wrists_dropped_invalid"] += 1
+                self.get_logger().warn(f"dropping an MPS wrist row: {exc}",
+                                       throttle_duration_sec=5.0)
+                return
+            self._make_room()
+            self._queue.append(("wrist", row))
         self._wake.trigger()
 
     def _on_tf_static(self, msg: Any) -> None:
@@ -475,6 +508,9 @@ class EstimatorNode(Node):
                 continue
             if kind == "hand":
                 self._add_hand(*item)
+                continue
+            if kind == "wrist":
+                self._add_wrist(item)
                 continue
             self._offer(*item, behind=behind, bridge=bridge)
         if idle and self.idle_flush_s > 0:
@@ -552,6 +588,9 @@ class EstimatorNode(Node):
         for error in self._tf_static.add_transforms(transforms):
             self.get_logger().warn(f"ignoring a /tf_static transform: {error}")
         self._camera_frame = None  # look the extrinsic up again
+        T_device_cpf = self._tf_static.lookup(DEVICE_FRAME, self.cpf_frame)
+        if self._use_wrists and T_device_cpf is not None:
+            self.estimator.set_T_device_cpf(T_device_cpf)
         waiting = list(self._hands_waiting)
         self._hands_waiting.clear()
         for frame, hand in waiting:
@@ -578,6 +617,16 @@ class EstimatorNode(Node):
             self.get_logger().warn(f"dropping hand: {exc}", throttle_duration_sec=5.0)
             return
         self.counts["hands_used"] += 1
+
+    def _add_wrist(self, row: tuple[Any, ...]) -> None:
+        """Hand one MPS row to the estimator (it needs the extrinsic only when a window runs)."""
+        try:
+            self.estimator.push_wrist(*row)
+        except ValueError as exc:
+            self.counts["wrists_dropped_invalid"] += 1
+            self.get_logger().warn(f"dropping an MPS wrist row: {exc}", throttle_duration_sec=5.0)
+            return
+        self.counts["wrists_used"] += 1
 
     def _flush(self) -> bool:
         """Emit the buffered frames no window has covered yet; False when there were none."""

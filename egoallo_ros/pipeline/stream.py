@@ -19,7 +19,10 @@ every window they fall in, matched to its frames as offline does (§8.2,
 `hands.observations.correspond`).
 They usually arrive later than the poses (detection is slower than the head stream), so the
 newest frames of a window often have none: the frames a window emits are guided by whatever
-had arrived when it ran.
+had arrived when it ran. Aria MPS wrists and palms (`push_wrist`, device frame, with
+`set_T_device_cpf`) join the same way, matched to the frames as offline does
+(`hands.observations.aria_wrists_along`); a window with them guides in aria_wrist_only mode, or
+aria_hamer when it has image hands too (`guidance.params.hand_mode`).
 """
 
 from __future__ import annotations
@@ -35,10 +38,16 @@ from egoallo_ros.body.model import BodyModel
 from egoallo_ros.body.urdf import height_proxy
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
-from egoallo_ros.guidance.observations import HandObservations
+from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.optimizer import make_guidance
-from egoallo_ros.guidance.params import MODE_ALIASES
-from egoallo_ros.hands.observations import correspond, TimedHand, to_guidance
+from egoallo_ros.guidance.params import hand_mode, MODE_ALIASES
+from egoallo_ros.hands.observations import (
+    aria_wrists_along,
+    correspond,
+    TimedHand,
+    to_guidance,
+)
+from egoallo_ros.io.aria import WristPalmSamples
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
@@ -48,6 +57,9 @@ from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 HAND_MODES = ("hamer_wrist", "hamer_reproj2")
 #: Detections further than this from every frame of a window are ignored.
 _HAND_MAX_DT_NS = 50_000_000
+#: Where the estimator node and process-bag take hand observations from (with hand guidance
+#: on): the image node's detections (`push_hand`), the Aria MPS wrists (`push_wrist`), or both.
+HAND_SOURCES = ("images", "mps", "both")
 #: Largest magnitude a value may have to cross into float32 (the sampler's dtype) unharmed.
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 #: The speed check never asks for less than this distance (tracking noise over 1 ms steps).
@@ -302,6 +314,8 @@ class WindowRun:
     frames: int
     #: Frames of the window that had a hand observation (either side).
     hand_frames: int
+    #: Frames of the window that had a confident MPS wrist (either side).
+    wrist_frames: int = 0
 
 
 class StreamingEstimator:
@@ -327,6 +341,10 @@ class StreamingEstimator:
         self._hands: deque[TimedHand] = deque(maxlen=4 * (config.window + 1))
         self._T_camera_cpf: np.ndarray | None = None
         self._hand_frames = 0
+        #: MPS rows (stamp, (2, 10): confidence, wrist, palm, palm normal per side).
+        self._wrists: deque[tuple[int, np.ndarray]] = deque(maxlen=4 * (config.window + 1))
+        self._T_device_cpf: np.ndarray | None = None
+        self._wrist_frames = 0
         #: The stream's body shape; kept over `reset` (the same wearer).
         self.shape = ShapeHold(self._body_model, config.shape_tolerance_m, config.shape_horizon)
         #: The last window run (None before the first).
@@ -351,9 +369,9 @@ class StreamingEstimator:
     def reset(self) -> None:
         """Forget the buffer and what was emitted (e.g. after a tracking gap).
 
-        Hand observations stay: they are matched by stamp, and those that arrived ahead of
-        the poses after the gap are still needed. The held body shape stays too: a gap or a
-        clock step does not change the wearer.
+        Hand observations and MPS wrists stay: they are matched by stamp, and those that
+        arrived ahead of the poses after the gap are still needed. The held body shape stays
+        too: a gap or a clock step does not change the wearer.
         """
         self._stamps.clear()
         self._poses.clear()
@@ -392,6 +410,46 @@ class StreamingEstimator:
         if not self._hand_frames:
             return None
         return to_guidance(frames, self._T_camera_cpf)
+
+    def set_T_device_cpf(self, T_device_cpf: np.ndarray) -> None:
+        """The CPF → device extrinsic (7,) wxyz_xyz the MPS wrists need (they are device-frame)."""
+        T = np.asarray(T_device_cpf, dtype=np.float64).reshape(7)
+        if not float32_safe(T):
+            raise ValueError("T_device_cpf has NaN or Inf")
+        self._T_device_cpf = T
+
+    def push_wrist(self, stamp_ns: int, confidence: np.ndarray, wrist: np.ndarray,
+                   palm: np.ndarray, palm_normal: np.ndarray) -> None:
+        """Add one MPS wrist/palm row (device frame); used by the windows that cover its stamp.
+
+        confidence (2,) left, right (-1: not tracked); wrist, palm (2, 3) m; palm_normal (2, 3)
+        unit, NaN where unknown (v1 files: such a side never guides).
+        """
+        row = np.concatenate([np.asarray(confidence, dtype=np.float64).reshape(2, 1),
+                              np.asarray(wrist, dtype=np.float64).reshape(2, 3),
+                              np.asarray(palm, dtype=np.float64).reshape(2, 3),
+                              np.asarray(palm_normal, dtype=np.float64).reshape(2, 3)], axis=1)
+        normal = row[:, 7:]
+        if not float32_safe(row[:, :7]) or not float32_safe(normal[~np.isnan(normal)]):
+            raise ValueError("MPS wrist/palm row has Inf, or NaN outside the palm normals")
+        self._wrists.append((int(stamp_ns), row))
+
+    def _wrist_observations(self, window: CpfTrajectory) -> AriaWristObservations | None:
+        """The window's confident MPS wrists (T frames, world), or None when no frame has one."""
+        if self._T_device_cpf is None or not self._wrists:
+            return None
+        stamps = window.timestamps_ns
+        lo, hi = stamps[1] - _HAND_MAX_DT_NS, stamps[-1] + _HAND_MAX_DT_NS
+        rows = sorted((r for r in self._wrists if lo <= r[0] <= hi), key=lambda r: r[0])
+        if not rows:
+            return None
+        a = np.stack([r for _, r in rows])
+        samples = WristPalmSamples(np.array([t for t, _ in rows], dtype=np.int64), a[..., 0],
+                                   a[..., 1:4], a[..., 4:7], a[..., 7:10])
+        aria = aria_wrists_along(samples, stamps, window.T_world_cpf, self._T_device_cpf)
+        assert isinstance(aria, AriaWristObservations)
+        self._wrist_frames = int(aria.valid.any(dim=-1).sum())
+        return aria if self._wrist_frames else None
 
     @property
     def pending_frames(self) -> int:
@@ -443,7 +501,7 @@ class StreamingEstimator:
     def _run_window(self) -> list[FrameEstimate]:
         """Sample the buffer's window and return the frames not emitted before, in order."""
         wall, cpu = time.perf_counter(), time.process_time()
-        self._hand_frames = 0
+        self._hand_frames = self._wrist_frames = 0
         stamps = list(self._stamps)[1:]
         Ts = torch.as_tensor(np.stack(self._poses), dtype=torch.float32)
         prefix_rows = []
@@ -460,8 +518,10 @@ class StreamingEstimator:
             window = CpfTrajectory(np.array(self._stamps, dtype=np.int64),
                                    np.stack(self._poses), self._floor_z)
             hands = self._hand_observations(stamps)
-            guidance = make_guidance(self._body_model, window, hands=hands,
-                                     mode="no_hands" if hands is None else self.config.hand_mode)
+            aria = self._wrist_observations(window)
+            guidance = make_guidance(self._body_model, window, hands=hands, aria=aria,
+                                     mode=hand_mode(hands is not None, aria is not None,
+                                                    self.config.hand_mode))
         state = sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
                             self._generator, guidance=guidance,
                             guidance_inner=self.config.guidance == "inner",
@@ -500,5 +560,5 @@ class StreamingEstimator:
         ]
         self.last_window = WindowRun(stamps[-1], time.perf_counter() - wall,
                                      time.process_time() - cpu, len(self._poses), len(frames),
-                                     self._hand_frames)
+                                     self._hand_frames, self._wrist_frames)
         return frames
