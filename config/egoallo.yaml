@@ -42,7 +42,9 @@
     num_samples: 1
     seed: 0
     guidance: "off"                   # quoted: a bare off is a YAML boolean
-    use_hands: false                  # guide with egoallo/hands/* (needs guidance post|inner)
+    use_hands: false                  # guide with hand observations (needs guidance post|inner)
+    hand_source: images               # images (egoallo/hands/*), mps (MPS wrists) or both
+    mps_wrist_topic: /aria/mps/wrist_and_palm
     hands_topic: egoallo/hands
     hand_guidance_mode: hamer_wrist   # or hamer_reproj2 (+ keypoint reprojection)
     cpf_frame: aria_cpf               # /tf_static frame for the CPF → camera extrinsic

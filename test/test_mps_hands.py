@@ -97,7 +97,7 @@ def test_aria_to_bag_writes_mps_wrists(tmp_path: Path, aria_dir: Path) -> None:
 
 @pytest.fixture(scope="module")
 def tail_bag(tmp_path_factory: pytest.TempPathFactory, aria_dir: Path) -> Path:
-    """aria-to-bag (with the VRS: CPF, /tf_static) of the sample's last 3 s (the confident rows)."""
+    """aria-to-bag (with the VRS: CPF, /tf_static) of the sample's last 3 s: the confident rows."""
     tmp_path = tmp_path_factory.mktemp("mps_tail")
     mps = aria_dir / "mps_sample"
     (tmp_path / "mps" / "trajectory").mkdir(parents=True)
@@ -197,3 +197,77 @@ def test_process_bag_streams_mps_wrists(tmp_path: Path, aria_dir: Path, tail_bag
     assert len(wrist_frames) == report.windows and sum(wrist_frames) >= len(observed)
     with pytest.raises(ValueError, match="acts through the guidance"):
         process_bag(tail_bag, tmp_path / "x.mcap", StreamConfig(), hand_source="mps")
+
+
+def test_estimator_node_streams_mps_wrists_over_dds(aria_dir: Path, tail_bag: Path) -> None:
+    """The real graph over loopback DDS (player → pose node → estimator, hand_source mps).
+
+    The MPS rows reach the estimator node as the bag's std_msgs/Float64MultiArray messages,
+    every one decoded and used; the published right wrist goes to the confident rows, placed
+    in the world with the frames' own CPF poses (the pose node's 30 Hz grid, not the bag's).
+    """
+    pytest.importorskip("rclpy")
+    from egoallo_ros.cli import demo
+    from egoallo_ros.io import bags
+
+    result = demo.run_replay(tail_bag, steps=3, seed=0, hop=32, guidance="post",
+                             mps_hands=True, timeout_s=600.0)
+    counts = result.estimator_counts
+    rows = bags.read_wrist_palm(tail_bag)
+    assert rows is not None
+    assert counts["wrists_received"] == counts["wrists_used"] == len(rows.stamps_ns), counts
+    assert counts["wrists_dropped_invalid"] == counts["wrists_dropped_queue_full"] == 0, counts
+    assert "hands_received" not in counts  # hand_source mps: no image hand subscriptions
+    frames = sorted(result.frames, key=lambda f: f.timestamp_ns)
+    stamps = np.array([f.timestamp_ns for f in frames], dtype=np.int64)
+    Ts = np.stack([f.T_world_cpf for f in frames])
+    # Poses 1..N of this trajectory are the published frames (`_observed` indexes frames so).
+    traj = CpfTrajectory(np.concatenate([[stamps[0] - 1], stamps]), np.concatenate([Ts[:1], Ts]),
+                         0.0)
+    T_device_cpf = bags.read_T_device_cpf(tail_bag)
+    assert T_device_cpf is not None
+    observed = _observed(aria_dir, traj, T_device_cpf)
+    assert len(observed) >= 3
+    err = np.array([np.linalg.norm(frames[k].joints_world[RIGHT_WRIST_52] - w)
+                    for k, w in observed])
+    assert err.max() < 0.08, err
+
+
+def test_estimator_node_wrist_rows_are_decoded_queued_or_counted(ros_context: object) -> None:
+    """hand_source mps: a row of the bag layout is queued; a malformed one is a counted drop.
+
+    The node is not spinning, so the queue keeps what arrived; at `max_queue` the oldest row
+    goes (counted). `hand_source` takes only its choices.
+    """
+    rclpy_parameter = pytest.importorskip("rclpy.parameter")
+    from std_msgs.msg import Float64MultiArray
+
+    from egoallo_ros.io import ros_convert as rc
+    from egoallo_ros.nodes.common import ParameterValueError
+    from egoallo_ros.nodes.estimator_node import EstimatorNode
+
+    def node(**params: object) -> EstimatorNode:
+        return EstimatorNode(context=ros_context, estimator_factory=lambda n: None,
+                             parameter_overrides=[rclpy_parameter.Parameter(k, value=v)
+                                                  for k, v in params.items()])
+
+    with pytest.raises(ParameterValueError, match=r"'hand_source' must be one of"):
+        node(hand_source="camera")
+    est = node(guidance="post", use_hands=True, hand_source="mps", max_queue=2)
+    try:
+        good = rc.wrist_palm_array(5_000_000_000, np.array([0.9, -1.0]), np.ones((2, 3)),
+                                   np.ones((2, 3)), np.full((2, 3), np.nan)).data
+        for data in (good[:-1], np.concatenate([[0.5], good[1:]])):  # short, fractional stamp
+            est._on_wrist(Float64MultiArray(data=data.tolist()))
+        assert est.counts["wrists_dropped_invalid"] == 2 and not est._queue
+        for _ in range(3):
+            est._on_wrist(Float64MultiArray(data=good.tolist()))
+        assert [k for k, _ in est._queue] == ["wrist", "wrist"]
+        assert est.counts["wrists_received"] == 5
+        assert est.counts["wrists_dropped_queue_full"] == 1
+        stamp, confidence, wrist, _, normal = est._queue[0][1]
+        assert stamp == 5_000_000_000 and confidence.tolist() == [0.9, -1.0]
+        assert wrist.shape == (2, 3) and np.isnan(normal).all()
+        assert "hands_received" not in est.counts  # no image hand subscriptions
+    finally:
+        est.destroy_node()

@@ -276,13 +276,15 @@ def _wait(pred: Callable[[], bool], timeout_s: float, what: Callable[[], str]) -
 def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int = 10,
                seed: int = 0, window: int = 128, hop: int = 16, rate: float = 1.0,
                body_model: str = "", timeout_s: float = 600.0, guidance: str = "off",
-               hands: bool = False,
+               hands: bool = False, mps_hands: bool = False,
                log: Callable[[str], None] = lambda s: None) -> ReplayResult:
     """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
 
     `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
     (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
-    (`use_hands`; guidance "off" then means "post"). The DDS environment must already be
+    (`use_hands`; guidance "off" then means "post"). `mps_hands`: the estimator guides with the
+    bag's Aria MPS wrists too (`hand_source` mps, or both with `hands`; the bag must have the
+    topic, as aria-to-bag writes it). The DDS environment must already be
     loopback-only (tools/ros_env.sh, the test conftest or `ensure_loopback_env`). Raises
     ValueError for an unreadable bag, TimeoutError if the graph stalls.
     """
@@ -290,7 +292,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from egoallo_ros.io import ros_convert as rc
+    from egoallo_ros.io import bags, ros_convert as rc
     from egoallo_ros.nodes.bag_player import BagPlayer
     from egoallo_ros.nodes.estimator_node import default_estimator_factory, EstimatorNode
     from egoallo_ros.nodes.image_node import ImageNode
@@ -302,6 +304,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
         log(f"[{time.perf_counter() - t_start:5.1f} s] {text}")
 
     info = check_bag(bag)
+    if mps_hands and bags.MPS_WRIST_PALM not in info.topics:
+        raise ValueError(f"{bag}: no {bags.MPS_WRIST_PALM} topic for the MPS wrists")
     names = rc.OutputNames()
     outputs = names.topics()
     topics = {t: (m, latched) for t, (m, _, latched) in info.topics.items()}
@@ -344,8 +348,11 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
             Parameter("back_pressure", value=False),  # same windows in every run, any load
-            Parameter("guidance", value="post" if hands and guidance == "off" else guidance),
-            Parameter("use_hands", value=hands)])
+            Parameter("guidance", value="post" if (hands or mps_hands) and guidance == "off"
+                      else guidance),
+            Parameter("use_hands", value=hands or mps_hands),
+            Parameter("hand_source", value=("both" if hands else "mps") if mps_hands
+                      else "images")])
         nodes.append(est)
         image = None
         if hands:
@@ -382,6 +389,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, checkpoint: str = "", steps: int =
             if image is not None and (
                     any(p.get_subscription_count() < 2 for p in image.hand_pubs.values())
                     or players[1].count_subscribers(image.image_topic) < 2):
+                return False
+            if mps_hands and players[1].count_subscribers(bags.MPS_WRIST_PALM) < 2:
                 return False
             return (pose.cpf_pub.get_subscription_count() >= 2
                     and all(p.get_subscription_count() >= 1 for p in out_pubs)
