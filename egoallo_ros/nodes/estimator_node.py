@@ -590,7 +590,10 @@ class EstimatorNode(Node):
         self._camera_frame = None  # look the extrinsic up again
         T_device_cpf = self._tf_static.lookup(DEVICE_FRAME, self.cpf_frame)
         if self._use_wrists and T_device_cpf is not None:
-            self.estimator.set_T_device_cpf(T_device_cpf)
+            try:
+                self.estimator.set_T_device_cpf(T_device_cpf)
+            except ValueError as exc:  # finite in float64, not in float32
+                self.get_logger().warn(f"ignoring {DEVICE_FRAME} -> {self.cpf_frame}: {exc}")
         waiting = list(self._hands_waiting)
         self._hands_waiting.clear()
         for frame, hand in waiting:
