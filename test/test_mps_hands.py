@@ -207,11 +207,11 @@ def test_estimator_node_streams_mps_wrists_over_dds(aria_dir: Path, tail_bag: Pa
     in the world with the frames' own CPF poses (the pose node's 30 Hz grid, not the bag's).
     """
     pytest.importorskip("rclpy")
-    from egoallo_ros.cli import demo
     from egoallo_ros.io import bags
+    from egoallo_ros.nodes import replay
 
-    result = demo.run_replay(tail_bag, steps=3, seed=0, hop=32, guidance="post",
-                             mps_hands=True, timeout_s=600.0)
+    result = replay.run_replay(tail_bag, steps=3, seed=0, hop=32, guidance="post",
+                               mps_hands=True, timeout_s=600.0)
     counts = result.estimator_counts
     rows = bags.read_wrist_palm(tail_bag)
     assert rows is not None
