@@ -147,6 +147,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
                checkpoint: str = "", steps: int = 10, seed: int = 0, window: int = 128,
                hop: int = 16, rate: float = 1.0, body_model: str = "",
                timeout_s: float = 600.0, guidance: str = "off", hands: bool = False,
+               mps_hands: bool = False,
                log: Callable[[str], None] = lambda s: None) -> ReplayResult:
     """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
 
@@ -154,7 +155,9 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
     closed when the replay ends, its counts in `ReplayResult.recorded`), or None.
     `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
     (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
-    (`use_hands`; guidance "off" then means "post"). The DDS environment must already be
+    (`use_hands`; guidance "off" then means "post"). `mps_hands`: the estimator guides with the
+    bag's Aria MPS wrists too (`hand_source` mps, or both with `hands`; the bag must have the
+    topic, as aria-to-bag writes it). The DDS environment must already be
     loopback-only (`nodes/dds_env.py`: tools/ros_env.sh, the test conftest, `egoallo demo`).
     Raises ValueError for an unreadable bag, TimeoutError if the graph stalls.
     """
@@ -164,6 +167,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
         log(f"[{time.perf_counter() - t_start:5.1f} s] {text}")
 
     info = check_bag(bag)
+    if mps_hands and bags.MPS_WRIST_PALM not in info.topics:
+        raise ValueError(f"{bag}: no {bags.MPS_WRIST_PALM} topic for the MPS wrists")
     names = rc.OutputNames()
     outputs = names.topics()
     topics = {t: (m, latched) for t, (m, _, latched) in info.topics.items()}
@@ -211,8 +216,11 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
             Parameter("back_pressure", value=False),  # same windows in every run, any load
-            Parameter("guidance", value="post" if hands and guidance == "off" else guidance),
-            Parameter("use_hands", value=hands)])
+            Parameter("guidance", value="post" if (hands or mps_hands) and guidance == "off"
+                      else guidance),
+            Parameter("use_hands", value=hands or mps_hands),
+            Parameter("hand_source", value=("both" if hands else "mps") if mps_hands
+                      else "images")])
         nodes.append(est)
         image = None
         if hands:
@@ -247,6 +255,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
             if image is not None and (
                     any(p.get_subscription_count() < 2 for p in image.hand_pubs.values())
                     or players[1].count_subscribers(image.image_topic) < 2):
+                return False
+            if mps_hands and players[1].count_subscribers(bags.MPS_WRIST_PALM) < 2:
                 return False
             return (pose.cpf_pub.get_subscription_count() >= 2
                     and all(p.get_subscription_count() >= 1 for p in out_pubs)
