@@ -1,3 +1,17 @@
+# Copyright 2026 egoallo_ros developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """Streaming latency with the network on an accelerator (bf16 autocast), side by side with fp32.
 
 Measured on one device: the forward of one 128-frame window in fp32 and under bf16 autocast,
