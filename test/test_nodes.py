@@ -231,8 +231,10 @@ def make_pipeline(graph: Graph, body_npz: Path, pose_params: dict[str, Any] | No
                    **(pose_params or {})}
     pose = graph.add(PoseNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in pose_params.items()]), single=True)
+    # No back-pressure: these tests count windows and idle flushes, which deferred windows
+    # would make depend on the machine's load (back-pressure has its own test_live_load.py).
     params = {"checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
-              "diagnostics_period_s": 0.2, **estimator}
+              "diagnostics_period_s": 0.2, "back_pressure": False, **estimator}
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
     return pose, est
