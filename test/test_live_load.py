@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-import subprocess
-import threading
 import time
 from typing import Any
 
@@ -40,7 +38,6 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from test_nodes import (  # noqa: E402
-    _bringup_command,
     BASE_NS,
     body_npz,
     diag_values,
@@ -48,7 +45,7 @@ from test_nodes import (  # noqa: E402
     graph,
     PERIOD_NS,
     pose_msg,
-    REPO,
+    start_bringup,
     T_world_device,
     wait_for,
 )
@@ -73,16 +70,8 @@ def _cpu_s(pid: int) -> float:
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
 def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
     """No busy polling: with no input, the bringup's workers sleep (< 10 % of a core)."""
-    cmd, env = _bringup_command(body_npz)
-    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
+    proc, _, _ = start_bringup(body_npz)
     try:
-        wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
-                 60, "bringup to start")
-        assert proc.poll() is None, "".join(lines)
         time.sleep(1.0)  # discovery settles
         cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
         time.sleep(4.0)

@@ -961,16 +961,8 @@ def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     """`egoallo_bringup` (all nodes, one process) exits 0 without a traceback on SIGINT/SIGTERM."""
-    cmd, env = _bringup_command(body_npz)
-    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
+    proc, lines, reader = start_bringup(body_npz)
     try:
-        wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
-                 60, "bringup to start")
-        assert proc.poll() is None, "".join(lines)
         time.sleep(0.5)
         proc.send_signal(sig)
         rc = proc.wait(timeout=20)
@@ -982,6 +974,28 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     out = "".join(lines)
     assert rc == 0, out
     assert "Traceback" not in out, out
+
+
+def start_bringup(body_npz: Path) -> tuple[subprocess.Popen, list[str], threading.Thread]:
+    """Start `egoallo_bringup` and wait until all its nodes are up: (process, output, reader).
+
+    The reader thread collects the output lines; a bringup that does not come up is killed.
+    """
+    cmd, env = _bringup_command(body_npz)
+    proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
+                 60, "bringup to start")
+        assert proc.poll() is None, "".join(lines)
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    return proc, lines, reader
 
 
 def _bringup_command(body_npz: Path, *params: str) -> tuple[list[str], dict[str, str]]:
