@@ -20,49 +20,13 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from test_ros_conformance import urdf_fk
 import torch
 
 from egoallo_ros.body.joints import JOINT_NAMES
 from egoallo_ros.body.model import BodyModel
 from egoallo_ros.body.urdf import dof_names, link_name, urdf_for_shape, xyz_angles
-from egoallo_ros.geometry import quat_to_matrix, se3_to_matrix, so3_exp
-
-
-def _axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    return quat_to_matrix(so3_exp(torch.as_tensor(axis * angle))).numpy()
-
-
-def _urdf_fk(urdf: str, angles: dict[str, float], root: str) -> dict[str, np.ndarray]:
-    """World (root-frame) 4×4 poses of every link, walking the URDF's joint tree."""
-    tree = ET.fromstring(urdf)
-    joints = tree.findall("joint")
-    by_parent: dict[str, list[ET.Element]] = {}
-    for j in joints:
-        by_parent.setdefault(j.find("parent").get("link"), []).append(j)
-    poses = {root: np.eye(4)}
-    stack = [root]
-    while stack:
-        link = stack.pop()
-        for j in by_parent.get(link, []):
-            child = j.find("child").get("link")
-            origin = j.find("origin")
-            T = np.eye(4)
-            if origin is not None:
-                T[:3, 3] = [float(v) for v in origin.get("xyz").split()]
-                roll, pitch, yaw = (float(v) for v in origin.get("rpy", "0 0 0").split())
-                T[:3, :3] = (_axis_angle_matrix(np.array([0.0, 0, 1]), yaw)
-                             @ _axis_angle_matrix(np.array([0.0, 1, 0]), pitch)
-                             @ _axis_angle_matrix(np.array([1.0, 0, 0]), roll))
-            if j.get("type") == "revolute":
-                axis = np.array([float(v) for v in j.find("axis").get("xyz").split()])
-                limit = j.find("limit")
-                assert float(limit.get("lower")) < 0 < float(limit.get("upper"))
-                R = np.eye(4)
-                R[:3, :3] = _axis_angle_matrix(axis, angles[j.get("name")])
-                T = T @ R
-            poses[child] = poses[link] @ T
-            stack.append(child)
-    return poses
+from egoallo_ros.geometry import se3_to_matrix, so3_exp
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -76,10 +40,13 @@ def test_urdf_fk_equals_body_model(seed: int) -> None:
     urdf = urdf_for_shape(body_model, betas.numpy(), "wearer")
     names = dof_names("wearer")
     values = xyz_angles(local.numpy()).reshape(-1)
-    fk = _urdf_fk(urdf, dict(zip(names, values)), "body_wearer")
-    revolute = {j.get("name") for j in ET.fromstring(urdf).findall("joint")
-                if j.get("type") == "revolute"}
-    assert revolute == set(names) and len(names) == 153
+    root, fk = urdf_fk(urdf, dict(zip(names, values)))
+    assert root == "body_wearer"
+    revolute = [j for j in ET.fromstring(urdf).findall("joint") if j.get("type") == "revolute"]
+    assert {j.get("name") for j in revolute} == set(names) and len(names) == 153
+    for j in revolute:
+        limit = j.find("limit")
+        assert float(limit.get("lower")) < 0 < float(limit.get("upper"))
     expected = se3_to_matrix(posed.Ts_world_joint).double().numpy()
     # body_wearer has REP-103 axes: SMPL's up (+y) is its +z, SMPL's forward (+z) its +x.
     T_body_pelvis = fk["pelvis_wearer"]
