@@ -6,7 +6,8 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 # The stamp changes whenever the inputs of the environment change.
-STAMP := $(VENV)/.stamp-$(shell cat requirements.txt tools/gen_tf2_msgs.py tools/gen_hri_msgs.py setup.py | sha1sum | cut -c1-12)
+STAMP := $(VENV)/.stamp-$(shell cat requirements.txt tools/gen_msgs.py tools/gen_tf2_msgs.py tools/gen_hri_msgs.py \
+	egoallo_ros/assets/msg/IdsList.msg setup.py | sha1sum | cut -c1-12)
 ROS_ENV := . tools/ros_env.sh
 OUT ?= out/demo
 

@@ -17,58 +17,33 @@
 Generate and install the ``hri_msgs`` (ROS4HRI) message subset this package uses into a venv.
 
 Why: the estimator publishes ``/humans/bodies/tracked`` (``hri_msgs/IdsList``, REP-155), and
-PyPI has no ``hri_msgs`` wheel. Only ``IdsList`` is generated, with the definition of
-ros4hri/hri_msgs (Apache-2.0); a real install uses ``ros-jazzy-hri-msgs`` instead. The build
-is `tools/gen_tf2_msgs.py`'s (same wheels, same stamp check, idempotent).
+PyPI has no ``hri_msgs`` wheel. Only ``IdsList`` is generated, from
+``egoallo_ros/assets/msg/IdsList.msg`` (ros4hri/hri_msgs' definition, Apache-2.0), the file
+`io/ros_convert.py` registers into rosbags' typestore, so both type systems read one
+definition; a real install uses ``ros-jazzy-hri-msgs`` instead. The build is
+`tools/gen_msgs.py`'s (same template, same stamp check, idempotent).
 
 Usage: ``python3 tools/gen_hri_msgs.py [VENV] [--force] [--jobs N] [--no-install]``
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 import sys
 
-from gen_tf2_msgs import main, MsgPackage
+from gen_msgs import main, MsgPackage
+
+IDS_LIST = Path(__file__).resolve().parents[1] / "egoallo_ros" / "assets" / "msg" / "IdsList.msg"
 
 HRI_MSGS = MsgPackage(
     name="hri_msgs",
-    package_xml="""<?xml version="1.0"?>
-<?xml-model href="http://download.ros.org/schema/package_format3.xsd"
-  schematypens="http://www.w3.org/2001/XMLSchema"?>
-<package format="3">
-  <name>hri_msgs</name>
-  <version>2.0.0</version>
-  <description>ROS4HRI messages, the IdsList subset (generated locally by egoallo_ros
-    tools/gen_hri_msgs.py because PyPI has no hri_msgs wheel; definition as in
-    ros4hri/hri_msgs).</description>
-  <maintainer email="noreply@example.com">egoallo_ros</maintainer>
-  <license>Apache-2.0</license>
-  <buildtool_depend>ament_cmake</buildtool_depend>
-  <buildtool_depend>rosidl_default_generators</buildtool_depend>
-  <depend>std_msgs</depend>
-  <exec_depend>rosidl_default_runtime</exec_depend>
-  <member_of_group>rosidl_interface_packages</member_of_group>
-  <export>
-    <build_type>ament_cmake</build_type>
-  </export>
-</package>
-""",
-    cmakelists="""cmake_minimum_required(VERSION 3.16)
-project(hri_msgs)
-find_package(ament_cmake REQUIRED)
-find_package(std_msgs REQUIRED)
-find_package(rosidl_default_generators REQUIRED)
-rosidl_generate_interfaces(${PROJECT_NAME}
-  "msg/IdsList.msg"
-  DEPENDENCIES std_msgs
-)
-ament_export_dependencies(rosidl_default_runtime)
-ament_package()
-""",
-    msgs={"IdsList.msg": (
-        "# A list of the IDs of the currently tracked faces, bodies, voices or persons.\n"
-        "std_msgs/Header header\n"
-        "string[] ids\n")},
+    version="2.0.0",
+    description="ROS4HRI messages, the IdsList subset (generated locally by egoallo_ros\n"
+                "    tools/gen_hri_msgs.py because PyPI has no hri_msgs wheel; definition as in\n"
+                "    ros4hri/hri_msgs).",
+    license_id="Apache-2.0",
+    depends=("std_msgs",),
+    msgs={"IdsList.msg": IDS_LIST.read_text()},
     verify_code=(
         "import hri_msgs.msg as m;"
         "x = m.IdsList(ids=['wearer']);"
@@ -78,4 +53,4 @@ ament_package()
 )
 
 if __name__ == "__main__":
-    sys.exit(main(package=HRI_MSGS))
+    sys.exit(main(HRI_MSGS))

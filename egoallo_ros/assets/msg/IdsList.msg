@@ -1,3 +1,3 @@
-# A list of the IDs of the currently tracked faces, bodies, voices or persons (ROS4HRI).
+# A list of the IDs of the currently tracked faces, bodies, voices or persons.
 std_msgs/Header header
 string[] ids
