@@ -494,3 +494,59 @@ def test_cli_process_bag_and_estimate_read_a_bag(tmp_path: Path, one_torch_threa
                               str(tmp_path / "est.npz"), "--steps", "1", "--checkpoint",
                               str(tmp_path / "ckpt")])
     assert args.func(args) == 0 and (tmp_path / "est.npz").is_file()
+
+
+# --- export from a processed bag --------------------------------------------------------------
+
+
+def _bag_prefix(src: Path, dst: Path, seconds: float) -> Path:
+    """The first `seconds` of a bag (every topic, QoS and definitions kept), as MCAP."""
+    with bags.open_bag(src) as reader, bags.BagWriter(dst) as writer:
+        conns = {c.id: writer.add_topic(c.topic, c.msgtype, qos=list(c.ext.offered_qos_profiles),
+                                        msgdef=c.msgdef.data or None, digest=c.digest or None)
+                 for c in reader.connections}
+        stop = reader.start_time + int(seconds * 1e9)
+        for conn, stamp, raw in bags.iter_messages(reader, stop=stop):
+            writer.write_raw(conns[conn.id], stamp, raw)
+    return dst
+
+
+def test_export_from_processed_bag(tmp_path: Path, one_torch_thread: None,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Demo bag (2 s) -> process-bag (shipped prior) -> export BVH -> cpf-from-bvh: same joints."""
+    from egoallo_ros.body.joints import JOINT_NAMES
+    from egoallo_ros.cli.main import main
+    from egoallo_ros.io.demo_data import demo_bag
+    from egoallo_ros.motion.sequence import downsample_indices
+    from egoallo_ros.viz.inputs import load_bag
+
+    inp = _bag_prefix(demo_bag(), tmp_path / "in.mcap", 2.0)
+    out = tmp_path / "out.mcap"
+    assert main(["process-bag", str(inp), "--out", str(out), "--steps", "2", "--window", "32",
+                 "--hop", "16", "--no-progress"]) == 0
+    truth = load_bag(out)  # the estimator's joints as the bag's markers carry them
+    T = truth.num_frames
+    assert T == len(bags.read_cpf_trajectory(inp)) - 1 and T > 50
+    bvh, csv = tmp_path / "e.bvh", tmp_path / "e.csv"
+    for fmt, path in (("bvh", bvh), ("csv", csv)):
+        assert main(["export", str(out), "--format", fmt, "--out", str(path)]) == 0
+    assert main(["cpf-from-bvh", str(bvh), "--rig", "smpl", "--out",
+                 str(tmp_path / "back.npz")]) == 0
+    back = np.load(tmp_path / "back.npz")
+    # The bag's ~30.3 Hz stamps: the BVH keeps their median step, cpf-from-bvh resamples.
+    frame_time = float(next(line for line in bvh.read_text().splitlines()
+                            if line.startswith("Frame Time:")).split(":")[1])
+    idx = downsample_indices(T, 1.0 / frame_time)
+    d = np.linalg.norm(back["joints_world"] - truth.joints_world[idx], axis=-1)
+    assert d.mean() < 0.003 and np.percentile(d, 99) < 0.008, (d.mean(), d.max())
+    rows = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert rows.shape == (T, 1 + 7 * len(JOINT_NAMES))
+    np.testing.assert_array_equal(rows[:, 0].astype(np.int64), truth.timestamps_ns)
+    np.testing.assert_allclose(rows[:, 1:].reshape(T, 52, 7)[..., :3], truth.joints_world,
+                               atol=2e-6)
+    # A bag without estimator outputs: one line naming it and what to do.
+    capsys.readouterr()
+    assert main(["export", str(inp), "--format", "bvh", "--out", str(tmp_path / "x.bvh")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not an estimator output bag" in err, err
+    assert "process-bag" in err and str(inp) in err
