@@ -36,7 +36,13 @@ from egoallo_ros.body.model import BodyModel
 from egoallo_ros.cli.data import cpf_from_bvh
 from egoallo_ros.cli.main import main
 from egoallo_ros.geometry.numpy_se3 import quat_to_matrix, slerp_matrix, so3_matrix_log
-from egoallo_ros.motion.bvh import BvhSkeleton, read_bvh, write_bvh, Y_UP_TO_Z_UP
+from egoallo_ros.motion.bvh import (
+    BvhSkeleton,
+    matrix_to_euler,
+    read_bvh,
+    write_bvh,
+    Y_UP_TO_Z_UP,
+)
 from egoallo_ros.motion.dataset import ClipProcessor, prepare
 from egoallo_ros.motion.retarget import Retargeter
 from egoallo_ros.motion.rig import detect_rig, load_rig, parse_rig, rigs_from_args, UNITS
@@ -242,6 +248,71 @@ def test_cpf_from_bvh_other_namings(tmp_path: Path, model: BodyModel, walk: Walk
     _, p0 = forward_kinematics(seq.R_world_root, seq.p_world_root, seq.local_rots,
                                walk.target.t_parent_joint)
     assert np.abs(joints[:, 0, :2] - p0[idx, 0, :2]).max() < 0.03
+
+
+# -- frame rates under 30 Hz -------------------------------------------------------------------
+def _slow_walk(tmp: Path, fps: float) -> Path:
+    """
+    The real Bandai walk (30 Hz) as a BVH at `fps`, in its own hierarchy and channels.
+
+    Every k-th frame where 30 / fps is a whole k (exact), else its poses at times j / fps,
+    each joint slerped (positions linear) between the two nearest frames.
+    """
+    clip = read_bvh(WALK)
+    step = clip.fps / fps
+    if abs(step - round(step)) < 1e-6:
+        motion = clip.motion[::int(round(step))]
+    else:
+        rots, trans = clip.local_transforms()
+        t = np.arange(int((clip.num_frames - 1) / step) + 1) * step
+        i = np.minimum(np.floor(t).astype(int), clip.num_frames - 2)
+        a = t - i
+        R = slerp_matrix(rots[i], rots[i + 1], a[:, None, None])
+        P = (1 - a)[:, None, None] * trans[i] + a[:, None, None] * trans[i + 1]
+        cols = []
+        for j, chans in enumerate(clip.skeleton.channels):
+            order = "".join(c[0] for c in chans if c.endswith("rotation"))
+            angles = np.degrees(matrix_to_euler(R[:, j], order))
+            cols += [P[:, j, "xyz".index(c[0])] if c.endswith("position")
+                     else angles[:, order.index(c[0])] for c in chans]
+        motion = np.stack(cols, axis=1)
+    head = gzip.open(WALK, "rt").read().split("MOTION")[0]
+    rows = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in motion)
+    path = tmp / f"walk_{fps:g}hz.bvh"
+    path.write_text(f"{head}MOTION\nFrames: {len(motion)}\nFrame Time: {1.0 / fps:.8f}\n"
+                    f"{rows}\n")
+    return path
+
+
+@needs_data
+@pytest.mark.parametrize("fps,mean_m,p99_m", [(24.0, 0.003, 0.012), (10.0, 0.010, 0.04)])
+def test_slow_sources_are_interpolated_to_30hz(tmp_path: Path, model: BodyModel, fps: float,
+                                               mean_m: float, p99_m: float) -> None:
+    """
+    The walk at 24 / 10 Hz comes back as its 30 Hz motion: slerped joints, a linear root.
+
+    Compared with the 30 Hz original's joints, and with repeating each slow frame until the
+    next (what the old index rule did); 10 Hz frames are the original's, 24 Hz ones
+    interpolated from it (so both resamplings add up there). Measured: 24 Hz 1.6 mm mean
+    (repeating: 25 mm), 10 Hz 5.3 mm (repeating: 49 mm).
+    """
+    truth, _ = cpf_from_bvh(str(WALK), model, ["bandai"])
+    path = _slow_walk(tmp_path, fps)
+    slow = read_bvh(path)
+    out, info = cpf_from_bvh(str(path), model, ["bandai"])
+    n = int((slow.num_frames - 1) * 30.0 / fps + 1e-9) + 1  # no frame past the clip's end
+    assert abs(info["fps"] - fps) < 1e-3 and out["joints_world"].shape == (n, 52, 3)
+    np.testing.assert_array_equal(out["timestamps_ns"],
+                                  np.round(np.arange(n) * 1e9 / 30.0).astype(np.int64))
+    J = truth["joints_world"][:n].astype(np.float64)
+    err = np.linalg.norm(out["joints_world"] - J, axis=-1)
+    r, target, _ = ClipProcessor(model, [load_rig("bandai")]).retargeted(slow)
+    _, p = forward_kinematics(r.R_world_root, r.p_world_root, r.local_rots,
+                              target.t_parent_joint)
+    held = p[np.floor(np.arange(n) * fps / 30.0 + 1e-9).astype(int)]
+    rep = np.linalg.norm(held - J, axis=-1)
+    assert err.mean() < mean_m and np.percentile(err, 99) < p99_m, (err.mean(), err.max())
+    assert err.mean() < 0.25 * rep.mean(), (err.mean(), rep.mean())
 
 
 # -- rig files --------------------------------------------------------------------------------

@@ -18,7 +18,10 @@ Per-frame training quantities from a posed body sequence (shared by BVH and AMAS
 Input: a `PosedSequence` (pelvis frame + 51 local rotations per frame, Z-up world, metres, at
 the source frame rate) and a `TargetSkeleton`. Output: the arrays of the reference's training
 tensors (§4.5): `T_world_root`, `body_quats`, `hand_quats`, `contacts`, `T_world_cpf`,
-`T_cpf_tm1_cpf_t`, with the floor at z = 0 and raw frame 0 dropped (§3.3).
+`T_cpf_tm1_cpf_t`, with the floor at z = 0 and raw frame 0 dropped (§3.3), at 30 fps: faster
+sources by the reference's frame picking (`downsample_indices`), slower ones interpolated
+(`resample`: rotations slerped, the root linear), since repeating frames would put stalls
+and jumps into the motion the prior learns.
 """
 
 from __future__ import annotations
@@ -27,7 +30,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from egoallo_ros.geometry.numpy_se3 import matrix_to_quat, se3_from_rt, se3_relative
+from egoallo_ros.geometry.numpy_se3 import (
+    matrix_to_quat,
+    quat_slerp,
+    quat_to_matrix,
+    se3_from_rt,
+    se3_relative,
+)
 from egoallo_ros.motion.skeleton import (
     forward_kinematics,
     head_to_cpf,
@@ -124,8 +133,28 @@ def contact_labels(p21: np.ndarray, speed: np.ndarray) -> np.ndarray:
     return out
 
 
+def resample(seq: PosedSequence, dst_fps: float = TARGET_FPS) -> PosedSequence:
+    """
+    The motion at `dst_fps` by interpolation: every rotation slerped, the root position linear.
+
+    Output frame k is at time k / dst_fps (frame 0 is the source's first); the last is the
+    last at or before the source's end, so no frame is extrapolated.
+    """
+    n = seq.num_frames
+    if n < 2:
+        return replace(seq, fps=dst_fps)
+    t = np.arange(int(np.floor((n - 1) * dst_fps / seq.fps + 1e-9)) + 1) * (seq.fps / dst_fps)
+    i = np.minimum(np.floor(t + 1e-9).astype(np.int64), n - 2)
+    a = np.clip(t - i, 0.0, 1.0)
+    p = (1.0 - a)[:, None] * seq.p_world_root[i] + a[:, None] * seq.p_world_root[i + 1]
+    q_root, q_local = matrix_to_quat(seq.R_world_root), matrix_to_quat(seq.local_rots)
+    return PosedSequence(quat_to_matrix(quat_slerp(q_root[i], q_root[i + 1], a)), p,
+                         quat_to_matrix(quat_slerp(q_local[i], q_local[i + 1], a[:, None])),
+                         dst_fps)
+
+
 def downsample_indices(n: int, src_fps: float, dst_fps: float = TARGET_FPS) -> np.ndarray:
-    """Frame indices for resampling n frames from src_fps to dst_fps (reference: linspace)."""
+    """Frame indices for resampling n frames from src_fps >= dst_fps (reference: linspace)."""
     if abs(src_fps - dst_fps) < 1e-3:
         return np.arange(n)
     return np.linspace(0, n - 1, int(n * dst_fps / src_fps)).astype(np.int64)
@@ -137,12 +166,15 @@ def training_arrays(seq: PosedSequence, target: TargetSkeleton, floor_z: float |
     The stored per-frame fields of one sequence (float32; contacts bool).
 
     The floor is estimated (unless given) and moved to z = 0 with the toes ~1 cm above it;
-    contacts use speeds at the source rate; the result is then resampled to 30 fps and raw
+    a source under 30 fps is first interpolated to 30 fps (`resample`); contacts use speeds
+    at the (then) source rate; the result is then resampled to 30 fps and raw
     frame 0 is dropped from every field after computing the relative CPF motion (§3.3);
     with `drop_first=False` every frame is kept and frame 0's relative motion is the
     identity (for trajectories handed to evaluation, which drop it themselves). Also
     returns `joints_world` (T, 52, 3) and the `floor_z` that was subtracted.
     """
+    if seq.fps < TARGET_FPS - 1e-3:
+        seq = resample(seq)
     R, p = forward_kinematics(seq.R_world_root, seq.p_world_root, seq.local_rots,
                               target.t_parent_joint)
     speed = joint_speeds(p)
