@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import gzip
+import os
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -332,6 +334,30 @@ def test_training_set_round_trip(tmp_path: Path, model: BodyModel,
             np.testing.assert_array_equal(fast[k][i], x, err_msg=k)
 
 
+@needs_data
+def test_prepare_workers_write_the_same_file(tmp_path: Path, model: BodyModel) -> None:
+    """Four real clips (two skeletons) and a broken file: 2 processes write what 1 writes."""
+    bad = tmp_path / "broken.bvh"
+    bad.write_text("HIERARCHY\nROOT Hips\n{\n")
+    paths = [str(p) for p in CLIPS] + [str(bad)]
+    stats, files = [], []
+    for workers in (1, 2):
+        out = tmp_path / f"workers{workers}.h5"
+        stats.append(prepare(paths, out, model, seed=3, n_shapes=1, val_fraction=0.25,
+                             progress=False, workers=workers))
+        files.append(out)
+    assert stats[0] == stats[1]
+    assert len(stats[0]["failed_clips"]) == 1 and str(bad) in stats[0]["failed_clips"][0]
+    assert stats[0]["sources"]["bandai"]["clips"] == 4
+    with h5py.File(files[0]) as a, h5py.File(files[1]) as b:
+        assert dict(a.attrs) == dict(b.attrs)
+        names: list[str] = []
+        a.visit(lambda n: names.append(n) if isinstance(a[n], h5py.Dataset) else None)
+        assert len(names) == 16
+        for n in names:
+            np.testing.assert_array_equal(a[n][...], b[n][...], err_msg=n)
+
+
 def test_amass_synthetic(tmp_path: Path, model: BodyModel) -> None:
     rng = np.random.default_rng(0)
     T = 150
@@ -375,6 +401,11 @@ def test_cpf_from_bvh_and_cli(tmp_path: Path, model: BodyModel) -> None:
     args = parser.parse_args(["prepare-data", "--bvh", "a", "b", "--out", "x.h5",
                               "--augment-shapes", "2", "--limit", "5"])
     assert args.bvh == ["a", "b"] and args.augment_shapes == 2 and callable(args.func)
+    assert args.workers == len(os.sched_getaffinity(0))  # default: the usable CPUs
+    assert parser.parse_args(["prepare-data", "--bvh", "a", "--out", "x.h5", "--workers",
+                              "3"]).workers == 3
+    with pytest.raises(SystemExit):
+        parser.parse_args(["prepare-data", "--bvh", "a", "--out", "x.h5", "--workers", "0"])
     assert callable(parser.parse_args(["cpf-from-bvh", "f.bvh", "--out", "t.npz"]).func)
     assert callable(parser.parse_args(["render-data", "f.bvh", "--out", "a.png"]).func)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,21 @@ import numpy as np
 
 RIG_HELP = ("rig map(s): built-in names (bandai, cmu, mixamo, smpl) or YAML files; with "
             "several, each clip uses the one its joint names match (default: all built-ins)")
+
+
+def _cpu_count() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _positive(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
 
 
 def _model(path: str | None) -> Any:
@@ -65,7 +81,8 @@ def _prepare(args: argparse.Namespace) -> int:
     st = prepare(files, args.out, _model(args.model), seed=args.seed,
                  n_shapes=args.augment_shapes, val_fraction=args.val_fraction,
                  rigs=rigs_from_args(args.rig), progress=not args.no_progress,
-                 attrs={"sources": json.dumps((args.bvh or []) + (args.amass or []))})
+                 attrs={"sources": json.dumps((args.bvh or []) + (args.amass or []))},
+                 workers=args.workers)
     print(json.dumps(st, indent=2))
     return 1 if st["failed_clips"] and len(st["failed_clips"]) == len(files) else 0
 
@@ -151,6 +168,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--val-fraction", type=float, default=0.05)
     p.add_argument("--model", default=None, help="body model npz (default: shipped)")
     p.add_argument("--rig", nargs="+", metavar="NAME|FILE", help=RIG_HELP)
+    p.add_argument("--workers", type=_positive, default=_cpu_count(), metavar="N",
+                   help="processes working on clips in parallel (default: the CPUs this "
+                        "process may use); the output is the same for any N")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_prepare)
 

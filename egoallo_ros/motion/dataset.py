@@ -35,12 +35,14 @@ and the data licence.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 import json
+import multiprocessing
 import os
 from pathlib import Path
 import re
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -61,6 +63,8 @@ FIELD_SHAPES = {"T_world_root": (7,), "T_world_cpf": (7,), "T_cpf_tm1_cpf_t": (7
                 "contacts": (21,), "body_quats": (21, 4), "hand_quats": (30, 4)}
 BANDAI_LICENSE = ("Bandai-Namco-Research-Motiondataset, Bandai Namco Research Inc., "
                   "CC BY-NC 4.0 (non-commercial; models trained on it inherit this)")
+#: A β fit's cache key: (rig name, rounded skeleton offsets as bytes).
+FitKey = tuple[str, bytes]
 
 
 @dataclass
@@ -107,7 +111,7 @@ class ClipProcessor:
         """`model`: a BodyModel; `rigs`: the rig maps a clip may use (None: the built-ins)."""
         self.model = model
         self.rigs = list(rigs) if rigs is not None else rigs_from_args(None)
-        self._fits: dict[tuple[str, bytes], tuple[TargetSkeleton, float]] = {}
+        self._fits: dict[FitKey, tuple[TargetSkeleton, float]] = {}
         self._grad: np.ndarray | None = None
 
     def source_rig(self, clip: BvhClip) -> SourceRig:
@@ -124,9 +128,23 @@ class ClipProcessor:
             self._grad = height_gradient(self.model)
         return skeleton_from_model(self.model, sample_betas(self.model, rng, grad=self._grad))
 
+    @staticmethod
+    def fit_key(clip: BvhClip, rig: SourceRig) -> FitKey:
+        """What a β fit is shared by: the rig and the skeleton's offsets (to 0.001 unit)."""
+        return (rig.name, np.round(clip.skeleton.offsets, 3).tobytes())
+
+    def add_fits(self, fits: dict[FitKey, tuple[TargetSkeleton, float]]) -> None:
+        """Use these fits (skeleton, RMS residual) for clips with their keys."""
+        self._fits.update(fits)
+
+    @property
+    def fits(self) -> dict[FitKey, tuple[TargetSkeleton, float]]:
+        """The fits made or added so far, by key."""
+        return dict(self._fits)
+
     def fitted(self, clip: BvhClip, rig: SourceRig) -> tuple[TargetSkeleton, float]:
-        """Target skeleton fitted to the clip's skeleton (cached by rig and offsets)."""
-        key = (rig.name, np.round(clip.skeleton.offsets, 3).tobytes())
+        """Target skeleton fitted to the clip's skeleton (cached by `fit_key`)."""
+        key = self.fit_key(clip, rig)
         if key not in self._fits:
             betas, resid = fit_betas(self.model, clip, rig)
             self._fits[key] = (skeleton_from_model(self.model, betas), resid)
@@ -446,49 +464,132 @@ class TrainingSet:
             yield self.sample_batch(rng, batch_size, length)
 
 
+# -- preparing, in worker processes or in this one -----------------------------------------
+#: The worker's clip processor (set by `_start_worker`: one per process, with its β-fit cache).
+_PROC: ClipProcessor | None = None
+
+
+def _start_worker(model: Any, rigs: Sequence[RigMap] | None) -> None:
+    """Pool initializer: one torch thread (β fits are many tiny evaluations), a processor."""
+    import torch
+
+    global _PROC
+    torch.set_num_threads(1)
+    _PROC = ClipProcessor(model, rigs)
+
+
+def _proc() -> ClipProcessor:
+    assert _PROC is not None, "_start_worker was not called in this process"
+    return _PROC
+
+
+def _clip_fit_key(path: str) -> FitKey | None:
+    """The β-fit key of a BVH clip; None for AMASS or a clip that fails (it is reported later)."""
+    if path.endswith(".npz"):
+        return None
+    try:
+        clip = read_bvh(path)
+        return ClipProcessor.fit_key(clip, _proc().source_rig(clip))
+    except ValueError:
+        return None
+
+
+def _clip_fit(path: str) -> tuple[TargetSkeleton, float] | None:
+    """The β fit of a clip (None if it fails: its clips then fit themselves, and fail later)."""
+    try:
+        clip = read_bvh(path)
+        return _proc().fitted(clip, _proc().source_rig(clip))
+    except ValueError:
+        return None
+
+
+def _clip_records(task: tuple[str, int, int, int, dict[FitKey, tuple[TargetSkeleton, float]]]
+                  ) -> tuple[list[SequenceRecord], str | None]:
+    """The records of clip `i` (its shape samples seeded by (seed, i)), or the error."""
+    path, n_shapes, seed, i, fits = task
+    proc = _proc()
+    proc.add_fits(fits)
+    try:
+        return proc.records(path, n_shapes, np.random.default_rng([seed, i])), None
+    except ValueError as exc:  # a malformed clip: report and go on
+        return [], f"{path}: {exc}"
+
+
+@contextmanager
+def _mapper(model: Any, rigs: Sequence[RigMap] | None, workers: int
+            ) -> Iterator[Callable[[Callable[[Any], Any], Sequence[Any]], Iterator[Any]]]:
+    """An ordered lazy map over `workers` spawned processes, or in this one (workers 1)."""
+    if workers > 1:
+        ctx = multiprocessing.get_context("spawn")  # no forked torch / HDF5 state
+        with ctx.Pool(workers, _start_worker, (model, list(rigs) if rigs else None)) as pool:
+            yield lambda fn, items: pool.imap(fn, items)
+        return
+    import torch
+
+    global _PROC
+    threads = torch.get_num_threads()
+    _start_worker(model, rigs)
+    try:
+        yield lambda fn, items: map(fn, items)
+    finally:
+        _PROC = None
+        torch.set_num_threads(threads)
+
+
 def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int = 0,
             n_shapes: int = 0, val_fraction: float = 0.05, rigs: Sequence[RigMap] | None = None,
-            progress: bool = True, attrs: dict[str, Any] | None = None) -> dict[str, Any]:
+            progress: bool = True, attrs: dict[str, Any] | None = None,
+            workers: int = 1) -> dict[str, Any]:
     """
     Write the training set for BVH (and AMASS .npz) `paths`; returns its stats (JSON too).
 
     Each BVH clip goes through its rig map (`rigs`; default: detected among the built-ins).
-    Deterministic in (sorted paths, seed): each clip's shape samples use a generator seeded
-    by (seed, the clip's index in sorted order). The stats add per-source counts (clips,
-    unmirrored minutes, mean retargeting error) and each clip's retargeting error.
+    Deterministic in (sorted paths, seed), whatever `workers` (processes; 1: this one): the
+    clips sharing a rig and skeleton share one β fit, made on the first of them in sorted
+    order before any clip is processed; each clip's shape samples use a generator seeded by
+    (seed, the clip's index in sorted order); records are written in sorted order; the work
+    runs on one torch thread per process. Processes are spawned (no forked torch or HDF5
+    state), so a script calling this with workers > 1 needs the `if __name__ == "__main__"`
+    guard. The stats add per-source counts (clips, unmirrored minutes, mean retargeting
+    error) and each clip's retargeting error.
     """
     from tqdm import tqdm
 
     paths = sorted(str(p) for p in paths)
     splits = split_clips(paths, seed, val_fraction)
-    proc = ClipProcessor(model, rigs)
     a = {"seed": seed, "shape_augmentations": n_shapes, "val_fraction": val_fraction,
          "license": BANDAI_LICENSE, "num_clips": len(paths)}
     a.update(attrs or {})
-    writer = TrainingSetWriter(out, 1 + n_shapes, a)
     failed: list[str] = []
     sources: dict[str, dict[str, Any]] = {}
     errors: dict[str, tuple[str, float]] = {}
-    try:
-        for i, p in enumerate(tqdm(paths, desc="prepare-data", disable=not progress)):
-            rng = np.random.default_rng([seed, i])
-            try:
-                recs = proc.records(p, n_shapes, rng)
-            except ValueError as exc:  # a malformed clip: report and go on
-                failed.append(f"{p}: {exc}")
-                continue
-            for r in recs:
-                writer.add(r, splits[p])
-            src = sources.setdefault(recs[0].source, {"clips": 0, "minutes": 0.0})
-            src["clips"] += 1
-            src["minutes"] += recs[0].length / 30.0 / 60.0
-            if np.isfinite(recs[0].retarget_error_m):
-                errors[p] = (recs[0].source, recs[0].retarget_error_m)
-        if proc._fits:
-            writer.f.attrs["beta_fit_rms_m"] = max(r for _, r in proc._fits.values())
-        writer.f.attrs["failed_clips"] = json.dumps(failed)
-    finally:
-        writer.close()
+    with _mapper(model, rigs, max(1, min(workers, len(paths)))) as pmap:
+        first: dict[FitKey, str] = {}
+        for p, key in zip(paths, pmap(_clip_fit_key, paths)):
+            if key is not None:
+                first.setdefault(key, p)
+        fits = {k: f for k, f in zip(first, pmap(_clip_fit, list(first.values())))
+                if f is not None}
+        writer = TrainingSetWriter(out, 1 + n_shapes, a)
+        try:
+            tasks = [(p, n_shapes, seed, i, fits) for i, p in enumerate(paths)]
+            for p, (recs, error) in zip(paths, tqdm(pmap(_clip_records, tasks), total=len(paths),
+                                                    desc="prepare-data", disable=not progress)):
+                if error is not None:
+                    failed.append(error)
+                    continue
+                for r in recs:
+                    writer.add(r, splits[p])
+                src = sources.setdefault(recs[0].source, {"clips": 0, "minutes": 0.0})
+                src["clips"] += 1
+                src["minutes"] += recs[0].length / 30.0 / 60.0
+                if np.isfinite(recs[0].retarget_error_m):
+                    errors[p] = (recs[0].source, recs[0].retarget_error_m)
+            if fits:
+                writer.f.attrs["beta_fit_rms_m"] = max(r for _, r in fits.values())
+            writer.f.attrs["failed_clips"] = json.dumps(failed)
+        finally:
+            writer.close()
     st = stats(out)
     st["failed_clips"] = failed
     for name, src in sources.items():
