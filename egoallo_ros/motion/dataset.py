@@ -521,7 +521,8 @@ def _mapper(model: Any, rigs: Sequence[RigMap] | None, workers: int
     """An ordered lazy map over `workers` spawned processes, or in this one (workers 1)."""
     if workers > 1:
         ctx = multiprocessing.get_context("spawn")  # no forked torch / HDF5 state
-        with ctx.Pool(workers, _start_worker, (model, list(rigs) if rigs else None)) as pool:
+        with ctx.Pool(workers, _start_worker,
+                      (model, list(rigs) if rigs is not None else None)) as pool:
             yield lambda fn, items: pool.imap(fn, items)
         return
     import torch
