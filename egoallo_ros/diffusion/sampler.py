@@ -22,7 +22,7 @@ streaming (a 128-frame buffer whose first frames are pinned to the previous wind
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -31,6 +31,7 @@ from torch import Tensor
 from egoallo_ros.diffusion.schedule import NoiseSchedule, quadratic_ts
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.conditioning import relative_cpf_motion
+from egoallo_ros.geometry.so3 import project_to_so3
 from egoallo_ros.model.state import DenoiseState
 
 #: Guidance hook: (x̂₀ state (S, N, …), phase) → guided state. Betas and contacts pass through.
@@ -105,6 +106,20 @@ def denoise_windows(model: Denoiser, x_t: Tensor, t: int, T_world_cpf_shifted: T
     return x_0_hat / weight_sum[:, None]
 
 
+def _unpack_projected(x: Tensor, include_hands: bool, start: int) -> DenoiseState:
+    """`DenoiseState.unpack` with the body rotations of frames `start:` SVD-projected.
+
+    The pinned frames before `start` are published states, already rotations: projecting them
+    again would only cost time (an SVD per joint per frame, a window's worth every step).
+    """
+    state = DenoiseState.unpack(x, include_hands)
+    if start <= 0:
+        return replace(state, body_rotmats=project_to_so3(state.body_rotmats))
+    body = state.body_rotmats
+    return replace(state, body_rotmats=torch.cat((body[:, :start],
+                                                  project_to_so3(body[:, start:])), dim=1))
+
+
 @torch.inference_mode()
 def sample(
     model: Denoiser,
@@ -120,6 +135,7 @@ def sample(
     progress: Callable[[int, int], None] | None = None,
     ts: Sequence[int] | None = None,
     x_t_init: Tensor | None = None,
+    seam_decay: float = 0.0,
 ) -> DenoiseState:
     """Sample S trajectories of N frames from N+1 CPF poses.
 
@@ -133,6 +149,10 @@ def sample(
         ts: descending noise levels ending at 0 (default: `quadratic_ts(config.steps)`); with
             `x_t_init` (S, N, D), sampling starts from that state at level ts[0] instead of
             from pure noise (warm starts, see `diffusion/fast.py`).
+        seam_decay: with `x_0_prefix`, each step's x̂₀ of the frame k after the prefix is moved
+            by seam_decay^(k+1) times the network's miss on the last pinned frame (pinned −
+            predicted), so the new frames continue the pinned ones without a step at the seam
+            and fall back to the network's own estimate further on. 0: off (plain inpainting).
 
     Returns:
         DenoiseState with shapes (S, N, …); betas are per frame (not averaged).
@@ -164,12 +184,17 @@ def sample(
     x_t = torch.randn((num_samples, N, D), generator=generator, device=device, dtype=dtype)
     if x_t_init is not None:
         x_t = x_t_init.to(device=device, dtype=dtype)
+    pinned = 0 if x_0_prefix is None else x_0_prefix.shape[1]
     for i in range(len(ts) - 1):
         t, t_next = ts[i], ts[i + 1]
         x_0_hat = denoise_windows(model, x_t, t, shifted, T_rel, config)
         if x_0_prefix is not None:
-            x_0_hat[:, :x_0_prefix.shape[1]] = x_0_prefix
-        state = DenoiseState.unpack(x_0_hat, include_hands, project_rotmats=True)
+            if seam_decay > 0 and 0 < pinned < N:
+                miss = x_0_prefix[:, -1] - x_0_hat[:, pinned - 1]
+                fade = seam_decay ** torch.arange(1, N - pinned + 1, device=device, dtype=dtype)
+                x_0_hat[:, pinned:] += fade[None, :, None] * miss[:, None]
+            x_0_hat[:, :pinned] = x_0_prefix
+        state = _unpack_projected(x_0_hat, include_hands, pinned)
         if guidance is not None and guidance_inner:
             state = guidance(state, "inner")
         x_0_hat = state.pack()
@@ -186,7 +211,7 @@ def sample(
         if progress is not None:
             progress(i + 1, len(ts) - 1)
     # The last step has ᾱ = 1 and σ = 0, so x_t is exactly the last (projected) x̂₀.
-    state = DenoiseState.unpack(x_t, include_hands, project_rotmats=True)
+    state = _unpack_projected(x_t, include_hands, pinned)
     if guidance is not None and guidance_post:
         state = guidance(state, "post")
     return state
