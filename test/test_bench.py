@@ -129,9 +129,41 @@ def test_warm_start_pins_the_prefix(tiny: EgoDenoiser) -> None:
     assert len(calls) == 3
     packed = out.pack()
     assert packed.shape == (1, 40, TINY.d_state)
-    # Betas and contacts of pinned frames come back exactly; rotations up to SO(3) projection.
-    assert torch.allclose(packed[:, :24, :16], prefix[:, :, :16])
+    # The pinned frames come back exactly (they are not projected again).
+    assert torch.equal(packed[:, :24], prefix)
     assert torch.isfinite(packed).all()
+
+
+def test_warm_start_from_the_previous_guess(tiny: EgoDenoiser) -> None:
+    """`x_0_guess` is where the frames after the prefix start; the prefix stays pinned."""
+    Ts = _poses(41)
+    first = sample(tiny, Ts, 0.0, 1, SamplerConfig(steps=3)).pack()
+    fast = FastSamplerConfig(steps=1, t_restart=200)
+    out = {}
+    for name, guess in (("held", None), ("guess", first[:, 24:30])):
+        out[name] = sample_fast(tiny, Ts, 0.0, 1, SamplerConfig(),
+                                torch.Generator().manual_seed(0), x_0_prefix=first[:, :24],
+                                fast=fast, x_0_guess=guess).pack()
+        assert torch.equal(out[name][:, :24], first[:, :24])
+    assert not torch.allclose(out["held"][:, 24:30], out["guess"][:, 24:30])
+
+
+def test_seam_decay_carries_the_miss_over(tiny: EgoDenoiser) -> None:
+    """New frames move by decay^(k+1) × the network's miss on the last pinned frame."""
+    Ts = _poses(41)
+    prefix = sample(tiny, Ts, 0.0, 1, SamplerConfig(steps=3)).pack()[:, :24]
+    out = {}
+    for decay in (0.0, 0.8):
+        out[decay] = sample_fast(tiny, Ts, 0.0, 1, SamplerConfig(),
+                                 torch.Generator().manual_seed(0), x_0_prefix=prefix,
+                                 fast=FastSamplerConfig(steps=1, t_restart=300,
+                                                        seam_decay=decay)).pack()
+    # Betas are not projected: their shift is exactly the faded miss.
+    shift = (out[0.8] - out[0.0])[0, 24:, :16]
+    assert shift.abs().amax() > 1e-4
+    torch.testing.assert_close(shift[1:], 0.8 * shift[:-1], rtol=1e-3, atol=1e-6)
+    with pytest.raises(ValueError, match="seam_decay"):
+        FastSamplerConfig(seam_decay=1.0)
 
 
 def test_simulated_stream_accounts_latency(tiny: EgoDenoiser) -> None:

@@ -27,7 +27,8 @@ in one run (so the ratios hold on a loaded machine):
 - `max_burst_frames`: most frames one `feed` returned (`flush_frames`: what the final flush
   returned, the provisional frames of the end of the stream); `output_jitter_ms`: std of the
   intervals between consecutive returned frames (frames of one call count as 0 ms apart);
-- `streaming_rtf`: stream duration / time spent in `feed` and `flush`;
+- `streaming_rtf`: stream duration / time spent in `feed` and `flush` (`_cpu`: their CPU
+  time, which a loaded machine inflates less);
 - `seam_step_mm` / `inner_step_mm`: median joint displacement between consecutive frames
   across a window boundary and within one (a jump at the seams would show as a gap);
 - accuracy on held-out training-set slices: MPJPE against the mocap and foot skate of each
@@ -54,6 +55,7 @@ from egoallo_ros.pipeline.stream import (
     LOW_LATENCY,
     StreamConfig,
     StreamingEstimator,
+    WindowRun,
 )
 
 
@@ -83,21 +85,25 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     arrival = (stamps - stamps[0]) * 1e-9
     arrival_of = {int(s): float(a) for s, a in zip(stamps, arrival)}
     estimator.set_floor_z(traj.floor_z)
-    now = busy = 0.0
+    now = busy = busy_cpu = 0.0
     returned: list[float] = []
     latencies: list[float] = []
     bursts: list[int] = []
     frames: list[FrameEstimate] = []
+    runs: list[WindowRun] = []
 
     def call(fn: Callable[[], list[FrameEstimate]]) -> int:
-        nonlocal now, busy
-        t0 = time.perf_counter()
+        nonlocal now, busy, busy_cpu
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         dt = time.perf_counter() - t0
+        busy_cpu += time.process_time() - c0
         now += dt
         busy += dt
         if out:
             bursts.append(len(out))
+            if estimator.last_window is not None:
+                runs.append(estimator.last_window)
         for f in out:
             if frames and f.timestamp_ns <= frames[-1].timestamp_ns:
                 raise AssertionError(f"frame {f.timestamp_ns} returned out of order or twice")
@@ -119,11 +125,13 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     joints = np.stack([f.joints_world for f in frames]) if frames else np.zeros((0, 52, 3))
     step = np.linalg.norm(np.diff(joints, axis=0), axis=-1).mean(-1) * 1e3  # (F-1,) mm
     seam = np.diff([f.window_index for f in frames]) != 0
+    full = [w.wall_s for w in runs if w.buffer_fill == estimator.config.window + 1]
     result = {
         "poses": int(len(stamps)), "frames_returned": len(frames),
         "stamps_preserved": [f.timestamp_ns for f in frames] == [int(s) for s in stamps[1:]],
-        "duration_s": duration, "processing_s": busy,
+        "duration_s": duration, "processing_s": busy, "processing_cpu_s": busy_cpu,
         "streaming_rtf": duration / busy if busy > 0 else float("inf"),
+        "streaming_rtf_cpu": duration / busy_cpu if busy_cpu > 0 else float("inf"),
         "latency_p50_s": float(np.percentile(lat, 50)),
         "latency_p95_s": float(np.percentile(lat, 95)),
         "latency_max_s": float(lat.max()),
@@ -133,6 +141,10 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
         "windows": len(bursts) + int(flushed > 0),
         "seam_step_mm": float(np.median(step[seam])) if seam.any() else None,
         "inner_step_mm": float(np.median(step[~seam])) if (~seam).any() else None,
+        "window_wall_s_median": float(np.median([w.wall_s for w in runs])) if runs else None,
+        "full_window_wall_s_median": float(np.median(full)) if full else None,
+        "window_wall_s": [w.wall_s for w in runs],
+        "latencies_s": [float(v) for v in latencies],
     }
     return result, frames
 

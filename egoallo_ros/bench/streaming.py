@@ -17,16 +17,16 @@
 from __future__ import annotations
 
 from dataclasses import replace
-import math
 from typing import Any
 
 import numpy as np
 import torch
 
+from egoallo_ros.bench.latency import simulate_consumer
 from egoallo_ros.bench.settings import StreamVariant
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
-from egoallo_ros.pipeline.stream import StreamingEstimator, WindowRun
+from egoallo_ros.pipeline.stream import StreamingEstimator
 
 
 def make_estimator(variant: StreamVariant, backends: dict[str, Denoiser], body_model: Any,
@@ -49,54 +49,21 @@ def simulate_stream(estimator: StreamingEstimator, traj: CpfTrajectory,
                     poll_s: float = 0.01) -> dict[str, Any]:
     """Feed poses at their recorded pacing to one worker, as the estimator node does.
 
-    Simulated time: pose i arrives at (stamp_i − stamp_0); the worker (polling every `poll_s`
-    when idle) feeds each pose once it has arrived; a window occupies it for its measured wall
-    time. When the stream ends the frames short of a hop are flushed (the node does so once
-    its input has been idle for `idle_flush_s`; here the end is known at once), so every frame
-    is emitted. A frame's latency is its emission time minus its pose's arrival, so it counts
-    the wait for the hop, any backlog and the window itself. RTF = stream duration / total
-    processing time.
+    The simulation is `bench.latency.simulate_consumer` (pose i arrives at stamp_i − stamp_0,
+    each `feed` occupies the worker for its measured time, the stream ends with a `flush`, so
+    every frame is emitted); this gives its figures under the throughput names of the main
+    bench. A frame's latency counts the wait for the hop, any backlog and the window itself.
+    RTF = stream duration / total processing time.
     """
-    stamps = np.asarray(traj.timestamps_ns, dtype=np.int64)
-    arrival = (stamps - stamps[0]) * 1e-9
-    estimator.set_floor_z(traj.floor_z)
-    arrival_of = {int(s): float(a) for s, a in zip(stamps, arrival)}
-    now = 0.0
-    windows: list[WindowRun] = []
-    latencies: list[float] = []
-
-    def emitted(frames: list[Any]) -> None:
-        nonlocal now
-        if not frames or estimator.last_window is None:
-            return
-        windows.append(estimator.last_window)
-        now += estimator.last_window.wall_s
-        latencies.extend(now - arrival_of[f.timestamp_ns] for f in frames)
-
-    for i in range(len(stamps)):
-        if arrival[i] > now:
-            now = math.ceil(arrival[i] / poll_s - 1e-9) * poll_s
-        emitted(estimator.feed(int(stamps[i]), traj.T_world_cpf[i]))
-    emitted(estimator.flush())
-    duration = float(arrival[-1] - arrival[0]) + (float(np.median(np.diff(arrival)))
-                                                  if len(arrival) > 1 else 0.0)
-    busy = sum(w.wall_s for w in windows)
-    busy_cpu = sum(w.cpu_s for w in windows)
-    lat = np.asarray(latencies) if latencies else np.zeros(1)
-    full = [w.wall_s for w in windows if w.buffer_fill == estimator.config.window + 1]
+    r, _ = simulate_consumer(estimator, traj, poll_s)
     return {
-        "duration_s": duration, "poses": int(len(stamps)), "frames_emitted": len(latencies),
-        "windows": len(windows), "processing_s": busy, "processing_cpu_s": busy_cpu,
-        "rtf": duration / busy if busy > 0 else float("inf"),
-        "rtf_cpu": duration / busy_cpu if busy_cpu > 0 else float("inf"),
-        "latency_p50_s": float(np.percentile(lat, 50)),
-        "latency_p95_s": float(np.percentile(lat, 95)),
-        "latency_max_s": float(lat.max()),
-        "window_wall_s_median": float(np.median([w.wall_s for w in windows]))
-        if windows else None,
-        "full_window_wall_s_median": float(np.median(full)) if full else None,
-        "latencies_s": [float(v) for v in latencies],
-        "window_wall_s": [w.wall_s for w in windows],
+        "duration_s": r["duration_s"], "poses": r["poses"], "frames_emitted": r["frames_returned"],
+        "windows": r["windows"], "processing_s": r["processing_s"],
+        "processing_cpu_s": r["processing_cpu_s"], "rtf": r["streaming_rtf"],
+        "rtf_cpu": r["streaming_rtf_cpu"],
+        **{k: r[k] for k in ("latency_p50_s", "latency_p95_s", "latency_max_s",
+                             "window_wall_s_median", "full_window_wall_s_median",
+                             "latencies_s", "window_wall_s")},
     }
 
 
