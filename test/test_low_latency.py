@@ -35,13 +35,14 @@ from egoallo_ros.guidance.params import GuidanceParams
 from egoallo_ros.io.bags import read_cpf_trajectory
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
+from egoallo_ros.model.config import DenoiserConfig
 from egoallo_ros.model.state import DenoiseState
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 from egoallo_ros.pipeline.metrics import foot_skate
 from egoallo_ros.pipeline.stream import FrameEstimate, LOW_LATENCY, StreamingEstimator
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "data" / "demo" / "aria_sample.mcap"
-#: Poses streamed per run: 24 windows of the 64-frame preset, the buffer full for the last ones.
+#: Poses streamed per run: 35 windows of the 32-frame preset, the buffer full for most.
 POSES = 75
 
 
@@ -61,6 +62,24 @@ def demo() -> CpfTrajectory:
     return CpfTrajectory(traj.timestamps_ns[:POSES], traj.T_world_cpf[:POSES], traj.floor_z)
 
 
+class _Counting:
+    """The real denoiser, counting its calls."""
+
+    def __init__(self, denoiser: Denoiser) -> None:
+        self.denoiser, self.n = denoiser, 0
+
+    @property
+    def config(self) -> DenoiserConfig:
+        return self.denoiser.config
+
+    def __call__(self, x_t_packed: torch.Tensor, t: torch.Tensor, T_world_cpf: torch.Tensor,
+                 T_cpf_tm1_cpf_t: torch.Tensor, *,
+                 project_output_rotmats: bool = False) -> torch.Tensor:
+        self.n += 1
+        return self.denoiser(x_t_packed, t, T_world_cpf, T_cpf_tm1_cpf_t,
+                             project_output_rotmats=project_output_rotmats)
+
+
 def _copy(f: FrameEstimate) -> dict[str, np.ndarray]:
     return {k: np.array(getattr(f, k)) for k in ("T_world_root", "local_quats", "joints_world")}
 
@@ -70,14 +89,15 @@ def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser
     """≤ 2 frames per feed, a fixed lag, input stamps and poses, published frames kept."""
     hop, lookahead = LOW_LATENCY.hop, LOW_LATENCY.lookahead
     assert hop <= 2 and LOW_LATENCY.window + 1 < POSES
-    stream = StreamingEstimator(denoiser, body_model, LOW_LATENCY)
+    calls = _Counting(denoiser)
+    stream = StreamingEstimator(calls, body_model, LOW_LATENCY)
     stream.set_floor_z(demo.floor_z)
     pose_of = {int(s): T for s, T in zip(demo.timestamps_ns, demo.T_world_cpf)}
     frames: list[FrameEstimate] = []
     published: list[dict[str, np.ndarray]] = []
     for i, (stamp, pose) in enumerate(zip(demo.timestamps_ns, demo.T_world_cpf)):
         out = stream.feed(int(stamp), pose)
-        assert len(out) <= hop
+        assert len(out) <= 2
         frames += out
         published += [_copy(f) for f in out]
         # Pose i completes frame i (N + 1 poses give N frames); only the `lookahead` newest
@@ -88,6 +108,9 @@ def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser
             np.testing.assert_allclose(f.T_world_cpf, pose_of[f.timestamp_ns], atol=1e-6)
     waiting = POSES - 1 - len(frames)
     assert lookahead <= waiting <= lookahead + hop - 1
+    # One network call every `sample_every` windows after the first (cold) one.
+    windows = stream._window_index
+    assert calls.n == LOW_LATENCY.steps + (windows - 1) // LOW_LATENCY.sample_every
     rest = stream.flush()
     assert len(rest) == waiting and stream.flush() == []
     frames += rest

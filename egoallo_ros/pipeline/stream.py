@@ -41,14 +41,22 @@ aria_hamer when it has image hands too (`guidance.params.hand_mode`).
 Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
 time as the poses do, never in a burst. A frame sampled as the newest of its window has no
 later head motion to go on (the gait phase is read from it), so the `lookahead` = 4 newest
-frames of each window stay provisional: sampled, not emitted, re-sampled by the next window.
+frames of each window stay provisional: sampled, not emitted, re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
 already acted on. Each frame thus arrives 4–5 poses (≈ 0.15 s) plus one window after its
 pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
-be: 64 frames (the pinned published frames carry the longer context), two network calls, and
-body guidance `"live"` — a few LM iterations over only the frames the window emits, with the
-two published frames before them held fixed (`guide(..., fixed_frames=...)`) so smoothness and
-foot contact act across the seam without moving what was published.
+be: every second window samples (`sample_every` = 2), with one network call over 32 frames
+(the pinned published frames carry the context); the window between two samples only poses
+the next 2 of the last sample's provisional frames, which have seen 2–3 later poses instead of
+4–5. With one call there is no later step for inpainting to act through, so each sample's new
+frames take over its miss on the last published frame, fading by `seam_decay` per frame
+(`diffusion/sampler.py`): no step at the seams. A warm start (t_restart < 1000) would begin
+from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–600 froze the
+motion on a held-out walk (254–264 mm MPJPE against 146 mm for two calls from t = 1000), so
+the preset restarts from noise. Body guidance
+`"live"` runs a few LM iterations over only the frames up to the next sample, the two
+published frames before them held fixed (`guide(..., fixed_frames=...)`); the preset leaves it
+off, since holding the published feet froze them on locomotion (README, Known limits).
 """
 
 from __future__ import annotations
@@ -60,7 +68,7 @@ import time
 import numpy as np
 import torch
 
-from egoallo_ros.body.model import BodyModel
+from egoallo_ros.body.model import BodyModel, ShapedBody, T_world_root_from_cpf
 from egoallo_ros.body.urdf import height_proxy
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
@@ -77,7 +85,7 @@ from egoallo_ros.io.aria import WristPalmSamples
 from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.state import DenoiseState
-from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
+from egoallo_ros.pipeline.estimate import load_default_denoiser, local_quats_of
 
 
 #: Guidance modes that consume image hand observations.
@@ -94,6 +102,23 @@ _MIN_JUMP_S = 0.01
 #: Published frames held fixed before the emitted ones in "live" guidance: the velocity
 #: smoothness term spans three frames, so two carry every seam residual.
 _LIVE_CONTEXT = 2
+#: Sampled β go to `ShapeHold` in batches of at least this many frames (one hop-16 window):
+#: its bone-length test shapes the body model once per batch, not once per 2-frame window.
+_SHAPE_BATCH = 16
+
+
+def _cat_frames(a: DenoiseState, b: DenoiseState) -> DenoiseState:
+    """The frames of `a` then those of `b` (both (S, ·, …))."""
+    if not b.betas.shape[1]:
+        return a
+    if not a.betas.shape[1]:
+        return b
+    hand_rotmats = None
+    if a.hand_rotmats is not None and b.hand_rotmats is not None:
+        hand_rotmats = torch.cat((a.hand_rotmats, b.hand_rotmats), dim=1)
+    return DenoiseState(torch.cat((a.betas, b.betas), dim=1),
+                        torch.cat((a.body_rotmats, b.body_rotmats), dim=1),
+                        torch.cat((a.contacts, b.contacts), dim=1), hand_rotmats)
 
 
 def float32_safe(values: np.ndarray | float) -> bool:
@@ -287,6 +312,12 @@ class StreamConfig:
     warm_start: bool = True
     warm_steps: int = 4
     t_restart: int = 400
+    #: Seam correction (`sampler.sample`'s seam_decay): 0 is plain inpainting.
+    seam_decay: float = 0.0
+    #: Windows per network sample: the windows between emit the next frames of the last
+    #: sample's provisional ones (guided and posed), so it needs (sample_every − 1)·hop ≤
+    #: lookahead. 1: every window samples.
+    sample_every: int = 1
     #: Guidance mode of windows with hand observations (`push_hand`): "hamer_wrist" (hand
     #: pose + wrist) or "hamer_reproj2" (+ keypoint reprojection). Others use "no_hands".
     hand_mode: str = "hamer_wrist"
@@ -306,6 +337,11 @@ class StreamConfig:
         if (self.steps < 1 or self.num_samples < 1 or self.warm_steps < 1
                 or self.guidance_iters < 1):
             raise ValueError("steps, warm_steps, num_samples and guidance_iters must be ≥ 1")
+        if not 1 <= self.sample_every or (self.sample_every - 1) * self.hop > self.lookahead:
+            raise ValueError(f"sample_every must be >= 1 with (sample_every - 1) * hop <= "
+                             f"lookahead, got {self.sample_every}")
+        if not 0.0 <= self.seam_decay < 1.0:
+            raise ValueError(f"seam_decay must be in [0, 1), got {self.seam_decay}")
         if not self.shape_tolerance_m > 0 or self.shape_horizon < 1:
             raise ValueError("shape_tolerance_m must be > 0 and shape_horizon >= 1")
         if not 1 <= self.t_restart <= 1000:
@@ -319,15 +355,17 @@ class StreamConfig:
     def fast(self) -> FastSamplerConfig:
         """The sampler settings these streaming settings imply."""
         return FastSamplerConfig(steps=self.warm_steps, t_restart=self.t_restart,
-                                 cold_steps=self.steps, warm_start=self.warm_start)
+                                 cold_steps=self.steps, warm_start=self.warm_start,
+                                 seam_decay=self.seam_decay)
 
 
 #: Teleoperation: two frames every two poses, each 4 poses late, never a burst (module
-#: docstring). t_restart 1000: restarting the new frames from the held last frame at t ≤ 600
-#: made them stand still, and live guidance then froze the feet (a held-out walk, hop 2 without
-#: lookahead: 272–294 mm, 153 mm from full noise); the pinned frames enter through inpainting.
-LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=4, steps=10, warm_steps=2,
-                           t_restart=1000, guidance="live", guidance_iters=2)
+#: docstring). One network call from t = 1000 every second window, the seam carried over
+#: (seam_decay 0.9); live guidance is off: with the published frames held it froze the feet on
+#: locomotion (README, Known limits).
+LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=4, steps=10, warm_steps=1,
+                           t_restart=1000, seam_decay=0.9, sample_every=2, guidance="off",
+                           guidance_iters=2)
 
 
 @dataclass(frozen=True)
@@ -388,8 +426,12 @@ class StreamingEstimator:
         self._stamps: deque[int] = deque(maxlen=config.window + 1)
         self._poses: deque[np.ndarray] = deque(maxlen=config.window + 1)
         self._emitted: dict[int, np.ndarray] = {}  # stamp → packed x₀ (S, D) of emitted frames
+        #: stamp → packed x₀ (S, D) the last window sampled for its provisional frames.
+        self._provisional: dict[int, np.ndarray] = {}
         self._new_frames = 0
         self._window_index = 0
+        #: Windows since the last one that sampled (`sample_every`).
+        self._since_sample = 0
         self._hands: deque[TimedHand] = deque(maxlen=4 * (config.window + 1))
         self._T_camera_cpf: np.ndarray | None = None
         self._hand_frames = 0
@@ -399,6 +441,10 @@ class StreamingEstimator:
         self._wrist_frames = 0
         #: The stream's body shape; kept over `reset` (the same wearer).
         self.shape = ShapeHold(self._body_model, config.shape_tolerance_m, config.shape_horizon)
+        #: (F, 16) sampled β of emitted frames not yet given to `shape`.
+        self._shape_rows: list[np.ndarray] = []
+        #: The body model shaped with the held β (reshaped only when `shape` changes it).
+        self._shaped: ShapedBody | None = None
         #: The last window run (None before the first).
         self.last_window: WindowRun | None = None
 
@@ -428,7 +474,9 @@ class StreamingEstimator:
         self._stamps.clear()
         self._poses.clear()
         self._emitted.clear()
+        self._provisional.clear()
         self._new_frames = 0
+        self._since_sample = 0
 
     def set_T_camera_cpf(self, T_camera_cpf: np.ndarray) -> None:
         """The CPF → camera extrinsic (7,) wxyz_xyz the hand observations need."""
@@ -510,10 +558,11 @@ class StreamingEstimator:
 
     def _guide_live(self, state: DenoiseState, first_new: int,
                     stamps: list[int]) -> DenoiseState:
-        """`state` (S, N, …) of the emitted frames, those from `first_new` on guided.
+        """`state` (S, N, …) of the frames up to the last to emit before the next sample,
+        those from `first_new` on guided.
 
-        The LM sees only the emitted frames and up to `_LIVE_CONTEXT` published ones before
-        them, so its cost follows the hop, not the window.
+        The LM sees only those frames and up to `_LIVE_CONTEXT` published ones before them,
+        so its cost follows the hop, not the window.
         """
         lo = max(first_new - _LIVE_CONTEXT, 0)
         hands = self._hand_observations(stamps[lo:])
@@ -523,15 +572,21 @@ class StreamingEstimator:
         T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
         guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
                           params, hands=hands, fixed_frames=first_new - lo)
-        if lo == 0:
-            return guided
-        head = state.apply(lambda x: x[:, :lo])
-        hand_rotmats = None
-        if head.hand_rotmats is not None and guided.hand_rotmats is not None:
-            hand_rotmats = torch.cat((head.hand_rotmats, guided.hand_rotmats), dim=1)
-        return DenoiseState(torch.cat((head.betas, guided.betas), dim=1),
-                            torch.cat((head.body_rotmats, guided.body_rotmats), dim=1),
-                            torch.cat((head.contacts, guided.contacts), dim=1), hand_rotmats)
+        return _cat_frames(state.apply(lambda x: x[:, :lo]), guided)
+
+    def _held_shape(self, betas: np.ndarray) -> ShapedBody:
+        """Give the new frames' sampled β (F, 16) to `shape`; the body with the held β."""
+        self._shape_rows.append(betas)
+        if self.shape.betas is None or sum(len(b) for b in self._shape_rows) >= _SHAPE_BATCH:
+            if self.shape.update(np.concatenate(self._shape_rows)):
+                self._shaped = None
+            self._shape_rows = []
+        if self._shaped is None:
+            assert self.shape.betas is not None
+            with torch.inference_mode():
+                self._shaped = self._body_model.with_shape(
+                    torch.as_tensor(self.shape.betas, dtype=torch.float32))
+        return self._shaped
 
     def feed(self, timestamp_ns: int, T_world_cpf: np.ndarray,
              defer: bool = False) -> list[FrameEstimate]:
@@ -576,22 +631,13 @@ class StreamingEstimator:
             return self._new_frames >= min(due, self.config.window)
         return self._new_frames >= due
 
-    def _run_window(self, final: bool = False) -> list[FrameEstimate]:
-        """Sample the buffer's window and return the frames not emitted before, in order.
-
-        All but the `lookahead` newest of them, unless `final`.
-        """
-        wall, cpu = time.perf_counter(), time.process_time()
-        self._hand_frames = self._wrist_frames = 0
-        stamps = list(self._stamps)[1:]
-        Ts = torch.as_tensor(np.stack(self._poses), dtype=torch.float32)
-        prefix_rows = []
-        for s in stamps:
-            if s not in self._emitted:
-                break
-            prefix_rows.append(self._emitted[s])
+    def _sample(self, stamps: list[int], Ts: torch.Tensor, prefix_rows: list[np.ndarray],
+                guess_rows: list[np.ndarray]) -> DenoiseState:
+        """The window sampled (S, N, …): the emitted frames pinned, warm from the last sample."""
         prefix = (torch.as_tensor(np.stack(prefix_rows, axis=1), dtype=torch.float32)
                   if prefix_rows else None)
+        guess = (torch.as_tensor(np.stack(guess_rows, axis=1), dtype=torch.float32)
+                 if guess_rows else None)
         # The buffer never holds more than one window: no overlap, so no second, truncated
         # window over its last frames (a third more network work for less context).
         cfg = SamplerConfig(steps=self.config.steps, window=self.config.window, overlap=0)
@@ -604,23 +650,68 @@ class StreamingEstimator:
             guidance = make_guidance(self._body_model, window, hands=hands, aria=aria,
                                      mode=hand_mode(hands is not None, aria is not None,
                                                     self.config.hand_mode))
-        state = sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
-                            self._generator, guidance=guidance,
-                            guidance_inner=self.config.guidance == "inner",
-                            guidance_post=guidance is not None, x_0_prefix=prefix,
-                            fast=self.config.fast)
+        return sample_fast(self._denoiser, Ts, self._floor_z, self.config.num_samples, cfg,
+                           self._generator, guidance=guidance,
+                           guidance_inner=self.config.guidance == "inner",
+                           guidance_post=guidance is not None, x_0_prefix=prefix,
+                           fast=self.config.fast, x_0_guess=guess)
+
+    def _run_window(self, final: bool = False) -> list[FrameEstimate]:
+        """Sample the buffer's window and return the frames not emitted before, in order.
+
+        All but the `lookahead` newest of them, unless `final`. Between samples (with
+        `sample_every` > 1) the frames come from the last sample's provisional ones instead.
+        """
+        wall, cpu = time.perf_counter(), time.process_time()
+        self._hand_frames = self._wrist_frames = 0
+        stamps = list(self._stamps)[1:]
+        Ts = torch.as_tensor(np.stack(self._poses), dtype=torch.float32)
+        prefix_rows = []
+        for s in stamps:
+            if s not in self._emitted:
+                break
+            prefix_rows.append(self._emitted[s])
         first_new = len(prefix_rows)
         end = len(stamps) if final else len(stamps) - self.config.lookahead
-        state = state.apply(lambda x: x[:, :end])
-        if self.config.guidance == "live":
-            state = self._guide_live(state, first_new, stamps[:end])
+        guess_rows = []
+        for s in stamps[first_new:]:
+            if s not in self._provisional:
+                break
+            guess_rows.append(self._provisional[s])
+        self._since_sample += 1
+        if (not final and prefix_rows and self._since_sample < self.config.sample_every
+                and len(guess_rows) >= end - first_new):
+            # What the last sample (and its live guidance) made of these frames, seen then
+            # with fewer later poses.
+            state = DenoiseState.unpack(torch.as_tensor(np.stack(
+                prefix_rows + guess_rows[:end - first_new], axis=1)),
+                self._denoiser.config.include_hands)
+        else:
+            self._since_sample = 0
+            state = self._sample(stamps, Ts, prefix_rows, guess_rows)
+            # Live guidance covers the frames the windows up to the next sample emit.
+            guided = end if final else min(end + (self.config.sample_every - 1)
+                                           * self.config.hop, len(stamps))
+            if self.config.guidance == "live":
+                state = _cat_frames(self._guide_live(state.apply(lambda x: x[:, :guided]),
+                                                     first_new, stamps[:guided]),
+                                    state.apply(lambda x: x[:, guided:]))
+            provisional = state.apply(lambda x: x[:, end:]).pack().numpy()
+            self._provisional = {stamps[end + k]: provisional[:, k]
+                                 for k in range(len(stamps) - end)}
+            state = state.apply(lambda x: x[:, :end])
         new = state.apply(lambda x: x[:, first_new:])
-        self.shape.update(new.betas.mean(dim=0).double().numpy())
+        body = self._held_shape(new.betas.mean(dim=0).double().numpy())
         assert self.shape.betas is not None
         held = torch.as_tensor(self.shape.betas, dtype=torch.float32).expand(new.betas.shape)
         with torch.inference_mode():
-            posed = pose_bodies(self._body_model, replace(new, betas=held),
-                                Ts[1 + first_new:1 + end])
+            local = local_quats_of(new)
+            batch = local.shape[:-2]
+            shaped = ShapedBody(body.model, *(v.expand(batch + v.shape) for v in (
+                body.betas, body.verts_zero, body.joints_zero, body.t_parent_joint,
+                body.root_offset)))
+            T_world_cpf = Ts[1 + first_new:1 + end].expand(local.shape[:-2] + (7,))
+            posed = shaped.with_pose(T_world_root_from_cpf(shaped, local, T_world_cpf), local)
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
         # What is pinned is what was published: the new frames with the held β.
