@@ -205,7 +205,17 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
     mean = {n: {k: float(np.mean([r[n][k] for r in rows])) for k in ("mpjpe_mm", "foot_skate")}
             for n in names}
     ref = mean["offline_30"]["mpjpe_mm"]
-    return {"clips": rows, "mean": mean,
+
+    def se(values: list[float]) -> float | None:
+        return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+
+    # Standard errors over the clips: of each mean, and of the paired difference to offline 30.
+    stderr = {n: {"mpjpe_mm": se([r[n]["mpjpe_mm"] for r in rows]),
+                  "foot_skate": se([r[n]["foot_skate"] for r in rows]),
+                  "mpjpe_minus_offline_30_mm": se([r[n]["mpjpe_mm"] - r["offline_30"]["mpjpe_mm"]
+                                                   for r in rows])}
+              for n in names}
+    return {"clips": rows, "mean": mean, "stderr": stderr,
             "mpjpe_vs_offline_30": {n: mean[n]["mpjpe_mm"] / ref - 1.0 for n in names},
             "mocap_foot_skate": float(np.mean([r["mocap_foot_skate"] for r in rows]))}
 
@@ -228,7 +238,10 @@ def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajec
         result["settings"] = {"window": v.stream.window, "hop": v.stream.hop,
                               "warm_steps": v.stream.warm_steps,
                               "t_restart": v.stream.t_restart, "guidance": v.stream.guidance,
-                              "guidance_iters": v.stream.guidance_iters}
+                              "guidance_iters": v.stream.guidance_iters,
+                              "lookahead": v.stream.lookahead,
+                              "seam_decay": v.stream.seam_decay,
+                              "sample_every": v.stream.sample_every}
         out["variants"][v.name] = result
         log(f"latency {v.name}: p50 {result['latency_p50_s']:.3f} s, p95 "
             f"{result['latency_p95_s']:.3f} s, max {result['latency_max_s']:.3f} s, burst "
@@ -257,7 +270,11 @@ def format_latency_table(report: dict[str, Any]) -> str:
                      f"{r['foot_skate']:6.3f} {seam:>13s}")
     acc = report.get("accuracy")
     if acc:
-        lines.append("accuracy on val slices, MPJPE mm (vs offline 30) / foot skate: " + ", ".join(
-            f"{k} {v['mpjpe_mm']:.1f} ({acc['mpjpe_vs_offline_30'][k] * 100:+.1f} %) / "
-            f"{v['foot_skate']:.3f}" for k, v in acc["mean"].items()))
+        def pm(value: float | None) -> str:
+            return "" if value is None else f" ± {value:.1f}"
+
+        lines.append("accuracy on val slices, MPJPE mm ± SE (vs offline 30) / foot skate: "
+                     + ", ".join(f"{k} {v['mpjpe_mm']:.1f}{pm(acc['stderr'][k]['mpjpe_mm'])} "
+                                 f"({acc['mpjpe_vs_offline_30'][k] * 100:+.1f} %) / "
+                                 f"{v['foot_skate']:.3f}" for k, v in acc["mean"].items()))
     return "\n".join(lines)
