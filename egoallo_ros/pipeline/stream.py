@@ -40,15 +40,15 @@ aria_hamer when it has image hands too (`guidance.params.hand_mode`).
 
 Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
 time as the poses do, never in a burst. A frame sampled as the newest of its window has no
-later head motion to go on (the gait phase is read from it), so the `lookahead` = 4 newest
+later head motion to go on (the gait phase is read from it), so the `lookahead` = 3 newest
 frames of each window stay provisional: sampled, not emitted, re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
-already acted on. Each frame thus arrives 4–5 poses (≈ 0.15 s) plus one window after its
+already acted on. Each frame thus arrives 3–4 poses (≈ 0.12 s) plus one window after its
 pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
 be: every second window samples (`sample_every` = 2), with one network call over 32 frames
 (the pinned published frames carry the context); the window between two samples only poses
-the next 2 of the last sample's provisional frames, which have seen 2–3 later poses instead of
-4–5. With one call there is no later step for inpainting to act through, so each sample's new
+the next 2 of the last sample's provisional frames, which have seen 1–2 later poses instead of
+3–4 (a lookahead of 4 was not measurably better on held-out clips). With one call there is no later step for inpainting to act through, so each sample's new
 frames take over its miss on the last published frame, fading by `seam_decay` per frame
 (`diffusion/sampler.py`): no step at the seams. A warm start (t_restart < 1000) would begin
 from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–600 froze the
@@ -359,11 +359,11 @@ class StreamConfig:
                                  seam_decay=self.seam_decay)
 
 
-#: Teleoperation: two frames every two poses, each 4 poses late, never a burst (module
+#: Teleoperation: two frames every two poses, each 3–4 poses late, never a burst (module
 #: docstring). One network call from t = 1000 every second window, the seam carried over
 #: (seam_decay 0.9); live guidance is off: with the published frames held it froze the feet on
 #: locomotion (README, Known limits).
-LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=4, steps=10, warm_steps=1,
+LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=3, steps=10, warm_steps=1,
                            t_restart=1000, seam_decay=0.9, sample_every=2, guidance="off",
                            guidance_iters=2)
 
