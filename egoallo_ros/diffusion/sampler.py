@@ -29,9 +29,9 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.diffusion.schedule import NoiseSchedule, quadratic_ts
+from egoallo_ros.geometry.so3 import project_to_so3
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.conditioning import relative_cpf_motion
-from egoallo_ros.geometry.so3 import project_to_so3
 from egoallo_ros.model.state import DenoiseState
 
 #: Guidance hook: (x̂₀ state (S, N, …), phase) → guided state. Betas and contacts pass through.

@@ -48,9 +48,10 @@ pose. Such a window must cost well under two pose periods, so it is cheap everyw
 be: every second window samples (`sample_every` = 2), with one network call over 32 frames
 (the pinned published frames carry the context); the window between two samples only poses
 the next 2 of the last sample's provisional frames, which have seen 1–2 later poses instead of
-3–4 (a lookahead of 4 was not measurably better on held-out clips). With one call there is no later step for inpainting to act through, so each sample's new
-frames take over its miss on the last published frame, fading by `seam_decay` per frame
-(`diffusion/sampler.py`): no step at the seams. A warm start (t_restart < 1000) would begin
+3–4 (a lookahead of 4 was not measurably better on held-out clips). With one call there is no
+later step for inpainting to act through, so each sample's new frames take over its miss on
+the last published frame, fading by `seam_decay` per frame (`diffusion/sampler.py`): no step
+at the seams. A warm start (t_restart < 1000) would begin
 from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–600 froze the
 motion on a held-out walk (254–264 mm MPJPE against 146 mm for two calls from t = 1000), so
 the preset restarts from noise. Body guidance
@@ -558,8 +559,7 @@ class StreamingEstimator:
 
     def _guide_live(self, state: DenoiseState, first_new: int,
                     stamps: list[int]) -> DenoiseState:
-        """`state` (S, N, …) of the frames up to the last to emit before the next sample,
-        those from `first_new` on guided.
+        """`state` (S, N, …) up to the next sample's frames, guided from `first_new` on.
 
         The LM sees only those frames and up to `_LIVE_CONTEXT` published ones before them,
         so its cost follows the hop, not the window.
