@@ -27,7 +27,8 @@ in one run (so the ratios hold on a loaded machine):
 - `max_burst_frames`: most frames one `feed` returned (`flush_frames`: what the final flush
   returned, the provisional frames of the end of the stream); `output_jitter_ms`: std of the
   intervals between consecutive returned frames (frames of one call count as 0 ms apart);
-- `streaming_rtf`: stream duration / time spent in `feed` and `flush`;
+- `streaming_rtf`: stream duration / time spent in `feed` and `flush` (`_cpu`: their CPU
+  time, which a loaded machine inflates less);
 - `seam_step_mm` / `inner_step_mm`: median joint displacement between consecutive frames
   across a window boundary and within one (a jump at the seams would show as a gap);
 - accuracy on held-out training-set slices: MPJPE against the mocap and foot skate of each
@@ -54,6 +55,7 @@ from egoallo_ros.pipeline.stream import (
     LOW_LATENCY,
     StreamConfig,
     StreamingEstimator,
+    WindowRun,
 )
 
 
@@ -83,21 +85,25 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     arrival = (stamps - stamps[0]) * 1e-9
     arrival_of = {int(s): float(a) for s, a in zip(stamps, arrival)}
     estimator.set_floor_z(traj.floor_z)
-    now = busy = 0.0
+    now = busy = busy_cpu = 0.0
     returned: list[float] = []
     latencies: list[float] = []
     bursts: list[int] = []
     frames: list[FrameEstimate] = []
+    runs: list[WindowRun] = []
 
     def call(fn: Callable[[], list[FrameEstimate]]) -> int:
-        nonlocal now, busy
-        t0 = time.perf_counter()
+        nonlocal now, busy, busy_cpu
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         dt = time.perf_counter() - t0
+        busy_cpu += time.process_time() - c0
         now += dt
         busy += dt
         if out:
             bursts.append(len(out))
+            if estimator.last_window is not None:
+                runs.append(estimator.last_window)
         for f in out:
             if frames and f.timestamp_ns <= frames[-1].timestamp_ns:
                 raise AssertionError(f"frame {f.timestamp_ns} returned out of order or twice")
@@ -119,11 +125,13 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     joints = np.stack([f.joints_world for f in frames]) if frames else np.zeros((0, 52, 3))
     step = np.linalg.norm(np.diff(joints, axis=0), axis=-1).mean(-1) * 1e3  # (F-1,) mm
     seam = np.diff([f.window_index for f in frames]) != 0
+    full = [w.wall_s for w in runs if w.buffer_fill == estimator.config.window + 1]
     result = {
         "poses": int(len(stamps)), "frames_returned": len(frames),
         "stamps_preserved": [f.timestamp_ns for f in frames] == [int(s) for s in stamps[1:]],
-        "duration_s": duration, "processing_s": busy,
+        "duration_s": duration, "processing_s": busy, "processing_cpu_s": busy_cpu,
         "streaming_rtf": duration / busy if busy > 0 else float("inf"),
+        "streaming_rtf_cpu": duration / busy_cpu if busy_cpu > 0 else float("inf"),
         "latency_p50_s": float(np.percentile(lat, 50)),
         "latency_p95_s": float(np.percentile(lat, 95)),
         "latency_max_s": float(lat.max()),
@@ -133,6 +141,10 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
         "windows": len(bursts) + int(flushed > 0),
         "seam_step_mm": float(np.median(step[seam])) if seam.any() else None,
         "inner_step_mm": float(np.median(step[~seam])) if (~seam).any() else None,
+        "window_wall_s_median": float(np.median([w.wall_s for w in runs])) if runs else None,
+        "full_window_wall_s_median": float(np.median(full)) if full else None,
+        "window_wall_s": [w.wall_s for w in runs],
+        "latencies_s": [float(v) for v in latencies],
     }
     return result, frames
 
@@ -193,7 +205,17 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
     mean = {n: {k: float(np.mean([r[n][k] for r in rows])) for k in ("mpjpe_mm", "foot_skate")}
             for n in names}
     ref = mean["offline_30"]["mpjpe_mm"]
-    return {"clips": rows, "mean": mean,
+
+    def se(values: list[float]) -> float | None:
+        return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+
+    # Standard errors over the clips: of each mean, and of the paired difference to offline 30.
+    stderr = {n: {"mpjpe_mm": se([r[n]["mpjpe_mm"] for r in rows]),
+                  "foot_skate": se([r[n]["foot_skate"] for r in rows]),
+                  "mpjpe_minus_offline_30_mm": se([r[n]["mpjpe_mm"] - r["offline_30"]["mpjpe_mm"]
+                                                   for r in rows])}
+              for n in names}
+    return {"clips": rows, "mean": mean, "stderr": stderr,
             "mpjpe_vs_offline_30": {n: mean[n]["mpjpe_mm"] / ref - 1.0 for n in names},
             "mocap_foot_skate": float(np.mean([r["mocap_foot_skate"] for r in rows]))}
 
@@ -216,7 +238,10 @@ def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajec
         result["settings"] = {"window": v.stream.window, "hop": v.stream.hop,
                               "warm_steps": v.stream.warm_steps,
                               "t_restart": v.stream.t_restart, "guidance": v.stream.guidance,
-                              "guidance_iters": v.stream.guidance_iters}
+                              "guidance_iters": v.stream.guidance_iters,
+                              "lookahead": v.stream.lookahead,
+                              "seam_decay": v.stream.seam_decay,
+                              "sample_every": v.stream.sample_every}
         out["variants"][v.name] = result
         log(f"latency {v.name}: p50 {result['latency_p50_s']:.3f} s, p95 "
             f"{result['latency_p95_s']:.3f} s, max {result['latency_max_s']:.3f} s, burst "
@@ -245,7 +270,11 @@ def format_latency_table(report: dict[str, Any]) -> str:
                      f"{r['foot_skate']:6.3f} {seam:>13s}")
     acc = report.get("accuracy")
     if acc:
-        lines.append("accuracy on val slices, MPJPE mm (vs offline 30) / foot skate: " + ", ".join(
-            f"{k} {v['mpjpe_mm']:.1f} ({acc['mpjpe_vs_offline_30'][k] * 100:+.1f} %) / "
-            f"{v['foot_skate']:.3f}" for k, v in acc["mean"].items()))
+        def pm(value: float | None) -> str:
+            return "" if value is None else f" ± {value:.1f}"
+
+        lines.append("accuracy on val slices, MPJPE mm ± SE (vs offline 30) / foot skate: "
+                     + ", ".join(f"{k} {v['mpjpe_mm']:.1f}{pm(acc['stderr'][k]['mpjpe_mm'])} "
+                                 f"({acc['mpjpe_vs_offline_30'][k] * 100:+.1f} %) / "
+                                 f"{v['foot_skate']:.3f}" for k, v in acc["mean"].items()))
     return "\n".join(lines)
