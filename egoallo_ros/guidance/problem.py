@@ -28,7 +28,10 @@ bandwidth 2; `linearize` assembles it directly in banded form (never as a T×T m
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
+import weakref
 
 import numpy as np
 import torch
@@ -94,6 +97,86 @@ def _levels(parents: tuple[int, ...], num: int) -> list[list[int]]:
     for j in range(num):
         depth.append(0 if parents[j] < 0 else depth[parents[j]] + 1)
     return [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
+
+
+class _Layout:
+    """What a problem's structure needs that depends only on the body tree and the term set.
+
+    Built once per (body model, joint count, kinematic terms, dtype, device) and shared by every
+    problem of that kind: the streaming guidance builds a small problem for every window, where
+    rebuilding these tables cost as much as the LM itself.
+    """
+
+    def __init__(self, parents: tuple[int, ...], J: int, wrists: bool, reproj: bool,
+                 dtype: torch.dtype, device: torch.device) -> None:
+        sign = _sign_matrix(parents, J)
+        # A joint's own rotation never moves its position: position terms see sign without
+        # its diagonal, so e.g. the fingertip joints (no child is reprojected) stay out of the
+        # coupled blocks.
+        sign_pos = sign.copy()
+        np.fill_diagonal(sign_pos, 0.0)
+        self.sign = torch.as_tensor(sign, dtype=dtype, device=device)
+        self.sign_pos = torch.as_tensor(sign_pos, dtype=dtype, device=device)
+        positions = list(TORSO_JOINTS) + list(FOOT_JOINTS)
+        if reproj:
+            positions += [j for side in REPROJ_JOINTS for j in side]
+        touched = np.abs(sign_pos[positions]).sum(0) > 0
+        if wrists:
+            touched |= np.abs(sign[list(WRISTS)]).sum(0) > 0
+        # Hand joints first: only body joints carry the velocity term (the second band), and
+        # the banded solver wants those variables last (`BlockBanded.off2` holds just them).
+        self.coupled_joints = sorted((j for j in range(J) if touched[j]),
+                                     key=lambda j: (j < NUM_BODY, j))
+        self.free_joints = [j for j in range(J) if not touched[j]]
+        # FK in level order: each level is a contiguous slice, its parents one gather.
+        levels = _levels(parents, J)
+        order = [j for level in levels for j in level]
+        pos = {j: i for i, j in enumerate(order)}
+        self.fk_order = torch.tensor(order, device=device)
+        self.fk_unorder = torch.tensor([pos[j] for j in range(J)], device=device)
+        #: (start, end, parents' indices within the previous level or None for the first).
+        self.fk_levels: list[tuple[int, int, Tensor | None]] = []
+        start = 0
+        for d, level in enumerate(levels):
+            par = None if d == 0 else torch.tensor(
+                [levels[d - 1].index(parents[j]) for j in level], device=device)
+            self.fk_levels.append((start, start + len(level), par))
+            start += len(level)
+        self.sign_cache: dict[tuple, Tensor] = {}
+        self.deps_cache: dict[tuple[tuple[int, ...], bool], tuple[list[int], Tensor]] = {}
+
+
+#: Layouts and shape maps by body model (id, with a weak reference to tell a reused id).
+_LAYOUTS: dict[tuple, tuple[weakref.ref, _Layout]] = {}
+_SHAPE_MAPS: dict[tuple, tuple[weakref.ref, tuple[Tensor, Tensor]]] = {}
+
+
+def _cached(cache: dict[tuple, tuple[weakref.ref, Any]], model: BodyModel, key: tuple,
+            build: Callable[[], Any]) -> Any:
+    full = (id(model),) + key
+    hit = cache.get(full)
+    if hit is not None and hit[0]() is model:
+        return hit[1]
+    value = build()
+    cache[full] = (weakref.ref(model), value)
+    return value
+
+
+def _shape_map(body_model: BodyModel, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The shaped quantities guidance needs as an affine map of the betas.
+
+    (B + 1, 51·3 + 3): row 0 at β = 0, row 1 + i the change per unit β_i, columns the parent
+    offsets (51, 3) then the head → CPF offset (3). `BodyModel.with_shape` is affine in β, so
+    this is exact; it saves shaping the whole mesh for every problem.
+    """
+    def build() -> tuple[Tensor, Tensor]:
+        B = body_model.num_betas
+        betas = torch.cat((torch.zeros(1, B), torch.eye(B))).to(device)
+        shaped = body_model.with_shape(betas)
+        out = torch.cat((shaped.t_parent_joint.reshape(B + 1, -1),
+                         shaped.T_head_cpf()[..., 4:]), dim=-1)
+        return out[0], out[1:] - out[0]
+    return _cached(_SHAPE_MAPS, body_model, (str(device),), build)
 
 
 def _log_of_matrix(R: Tensor) -> Tensor:
@@ -253,34 +336,27 @@ class GuidanceProblem:
         J = 51 if self.optimize_hands else NUM_BODY
         self.J = J
 
-        parents = body_model.parent_indices
-        self.parents = parents[:J]
-        self.levels = _levels(parents, J)
-        self.head_chain = _ancestors(parents, HEAD)[::-1]
-        sign = _sign_matrix(parents, J)
-        self.sign = torch.as_tensor(sign, dtype=dtype, device=device)
-        targets = list(TORSO_JOINTS) + list(FOOT_JOINTS)
-        if self.use_hamer_wrist or self.use_aria:
-            targets += list(WRISTS)
-        if self.use_reproj:
-            targets += [j for side in REPROJ_JOINTS for j in side]
-        touched = np.abs(sign[targets]).sum(0) > 0
-        # Hand joints first: only body joints carry the velocity term (the second band), and
-        # the banded solver wants those variables last (`BlockBanded.off2` holds just them).
-        self.coupled_joints = sorted((j for j in range(J) if touched[j]),
-                                     key=lambda j: (j < NUM_BODY, j))
-        self.free_joints = [j for j in range(J) if not touched[j]]
-        self._sign_cache: dict[tuple, Tensor] = {}
-        self._deps_cache: dict[tuple[int, ...], tuple[list[int], Tensor]] = {}
+        wrists = self.use_hamer_wrist or self.use_aria
+        layout = _cached(_LAYOUTS, body_model, (J, wrists, self.use_reproj, dtype, str(device)),
+                         lambda: _Layout(body_model.parent_indices, J, wrists, self.use_reproj,
+                                         dtype, device))
+        self.layout = layout
+        self.sign, self.sign_pos = layout.sign, layout.sign_pos
+        self.coupled_joints, self.free_joints = layout.coupled_joints, layout.free_joints
         self._buffers: dict[str, Tensor] = {}
 
-        shaped = body_model.with_shape(betas.to(device=device, dtype=torch.float32)
-                                       .mean(dim=1, keepdim=True))
-        self.t_parent = shaped.t_parent_joint[..., :J, :].to(dtype)  # (S, 1, J, 3)
-        self.cpf_offset = shaped.T_head_cpf()[..., 4:].to(dtype)  # (S, 1, 3) p_cpf − p_head
+        base, dirs = _shape_map(body_model, device)
+        mean_betas = betas.to(device=device, dtype=torch.float32).mean(dim=1)  # (S, B')
+        shaped = base + mean_betas @ dirs[:mean_betas.shape[-1]]  # (S, 51·3 + 3)
+        t_parent = shaped[:, :-3].reshape(S, 1, -1, 3)[:, :, :J].to(dtype)  # (S, 1, J, 3)
+        self.t_parent_ordered = t_parent[:, :, layout.fk_order]
+        self.cpf_offset = shaped[:, None, -3:].to(dtype)  # (S, 1, 3) p_cpf − p_head
         T_world_cpf = T_world_cpf.to(device=device, dtype=dtype)
         self.R_world_cpf = quat_to_matrix(T_world_cpf[:, :4])  # (T, 3, 3)
         self.p_world_cpf = T_world_cpf[:, 4:]
+        # The CPF frame has the head's orientation; the head sits at the CPF minus its offset.
+        self.p_world_head = self.p_world_cpf - (self.R_world_cpf @ self.cpf_offset[..., None]
+                                                )[..., 0]  # (S, T, 3)
 
         q0 = matrix_to_quat(body_rotmats.to(dtype))
         if self.optimize_hands:
@@ -334,29 +410,23 @@ class GuidanceProblem:
         FK with the root at identity, one batched step per tree level; then Eq. 10: the root is
         the pose that puts T_root_head · T_head_cpf onto T_world_cpf.
         """
-        R_loc = q2m(quats)
-        t = self.t_parent
-        Rs: list[Tensor | None] = [None] * self.J
-        ps: list[Tensor | None] = [None] * self.J
-        batch = quats.shape[:2]
-        for level in self.levels:
-            par = [self.parents[j] for j in level]
-            R_l = R_loc[:, :, level]
-            t_l = t[:, :, level].expand(batch + (len(level), 3))
-            if par[0] < 0:  # children of the root (all of a level share root-ness here)
-                R_new, p_new = R_l, t_l
-            else:
-                R_p = torch.stack([Rs[p] for p in par], dim=2)
-                p_p = torch.stack([ps[p] for p in par], dim=2)
-                R_new = R_p @ R_l
-                p_new = p_p + (R_p @ t_l[..., None])[..., 0]
-            for k, j in enumerate(level):
-                Rs[j] = R_new[:, :, k]
-                ps[j] = p_new[:, :, k]
-        R_rj = torch.stack(Rs, dim=2)
-        p_rj = torch.stack(ps, dim=2)
-        R_wh = self.R_world_cpf  # the CPF frame has the head's orientation
-        p_wh = self.p_world_cpf - (R_wh @ self.cpf_offset[..., None])[..., 0]  # (S, T, 3)
+        lay = self.layout
+        R_loc = q2m(quats.index_select(2, lay.fk_order))
+        t = self.t_parent_ordered
+        Rs: list[Tensor] = []
+        ps: list[Tensor] = []
+        for a, b, par in lay.fk_levels:
+            R_l, t_l = R_loc[:, :, a:b], t[:, :, a:b]
+            if par is None:  # children of the root
+                Rs.append(R_l)
+                ps.append(t_l.expand(R_l.shape[:-1]))
+            else:  # parents all sit on the previous level
+                R_p = Rs[-1].index_select(2, par)
+                Rs.append(R_p @ R_l)
+                ps.append(ps[-1].index_select(2, par) + (R_p @ t_l[..., None])[..., 0])
+        R_rj = torch.cat(Rs, dim=2).index_select(2, lay.fk_unorder)
+        p_rj = torch.cat(ps, dim=2).index_select(2, lay.fk_unorder)
+        R_wh, p_wh = self.R_world_cpf, self.p_world_head
         R_wr = R_wh @ R_rj[:, :, HEAD].transpose(-1, -2)
         p_wr = p_wh - (R_wr @ p_rj[:, :, HEAD, :, None])[..., 0]
         R_w = R_wr[:, :, None] @ R_rj
@@ -466,29 +536,32 @@ class GuidanceProblem:
             buf = self._buffers[name] = blocks.new_empty(shape)
         return _embed_blockdiag(blocks, buf)
 
-    def _dependencies(self, targets: list[int]) -> tuple[list[int], Tensor]:
+    def _dependencies(self, targets: list[int], rotation: bool = False
+                      ) -> tuple[list[int], Tensor]:
         """The coupled joints that move any of `targets`, and their coupled-block columns.
 
+        Position only, or position and orientation (`rotation`: the target's own joint too).
         Three columns per joint; cached per target list.
         """
-        key = tuple(targets)
-        if key not in self._deps_cache:
-            moves = self.sign[targets].abs().sum(0) > 0
+        key = (tuple(targets), rotation)
+        if key not in self.layout.deps_cache:
+            sign = self.sign if rotation else self.sign_pos
+            moves = sign[targets].abs().sum(0) > 0
             joints = [j for j in self.coupled_joints if bool(moves[j])]
             pos = {j: i for i, j in enumerate(self.coupled_joints)}
             cols = torch.tensor([3 * pos[j] + a for j in joints for a in range(3)],
                                 device=self.sign.device)
-            self._deps_cache[key] = (joints, cols)
-        return self._deps_cache[key]
+            self.layout.deps_cache[key] = (joints, cols)
+        return self.layout.deps_cache[key]
 
-    def _signs(self, targets: list[int], variables: list[int]) -> Tensor:
-        """sign[k, j] expanded over the variable axes, (K, 1, 3V); cached."""
-        key = (tuple(targets), tuple(variables))
-        if key not in self._sign_cache:
-            sg = self.sign[targets][:, variables]
-            self._sign_cache[key] = sg[:, None, :, None].expand(
+    def _signs(self, targets: list[int], variables: list[int], rotation: bool) -> Tensor:
+        """sign[k, j] (`sign_pos` for positions) expanded over the variable axes, (K, 1, 3V)."""
+        key = (tuple(targets), tuple(variables), rotation)
+        if key not in self.layout.sign_cache:
+            sg = (self.sign if rotation else self.sign_pos)[targets][:, variables]
+            self.layout.sign_cache[key] = sg[:, None, :, None].expand(
                 len(targets), 1, len(variables), 3).reshape(len(targets), 1, -1)
-        return self._sign_cache[key]
+        return self.layout.sign_cache[key]
 
     def _position_jacobian(self, ev: Evaluation, targets: list[int],
                            variables: list[int]) -> Tensor:
@@ -504,14 +577,14 @@ class GuidanceProblem:
         X = (skew(ev.p[:, :, variables]) @ Rv).permute(0, 1, 3, 2, 4).reshape(S, T, 1, 3, 3 * V)
         Y = (skew(ev.p[:, :, targets]).reshape(S, T, 3 * K, 3) @ Rv_row).reshape(
             S, T, K, 3, 3 * V)
-        return (X - Y) * self._signs(targets, variables)
+        return (X - Y) * self._signs(targets, variables, rotation=False)
 
     def _rotation_jacobian(self, ev: Evaluation, targets: list[int],
                            variables: list[int]) -> Tensor:
         """d ω_k (world axis) / d δ_j (S, T, K, 3, 3V): sign·R_j."""
         S, T = ev.p.shape[:2]
         Rv_row = ev.R[:, :, variables].permute(0, 1, 3, 2, 4).reshape(S, T, 1, 3, -1)
-        return Rv_row * self._signs(targets, variables)
+        return Rv_row * self._signs(targets, variables, rotation=True)
 
     def linearize(self, ev: Evaluation) -> LinearSystem:
         """JᵀJ (banded) and g = Jᵀr at `ev`; valid until the next call (shared buffers)."""
@@ -614,7 +687,7 @@ class GuidanceProblem:
             gk[:, 1:].index_add_(2, cf, _tt(Jb, r[..., None])[..., 0])
         if self.use_hamer_wrist or self.use_aria:
             for side, wrist in enumerate(WRISTS):
-                vw, cw = self._dependencies([wrist])
+                vw, cw = self._dependencies([wrist], rotation=True)
                 Jpw = self._position_jacobian(ev, [wrist], vw)[:, :, 0]  # (S, T, 3, k)
                 Jrw = self._rotation_jacobian(ev, [wrist], vw)[:, :, 0]
                 RwT = ev.R[:, :, wrist].transpose(-1, -2)  # (S, T, 3, 3)
