@@ -163,12 +163,15 @@ def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int |
     ref = torch.linalg.solve(H + lam[:, None, None] * torch.eye(N, dtype=torch.float64),
                              rhs.reshape(B, N, 1))[..., 0]
     torch.testing.assert_close(band.solve(rhs, lam, group=group).reshape(B, N), ref)
+    if group is None:  # small enough for the dense path: check the banded one too
+        torch.testing.assert_close(band.solve(rhs, lam, dense=False).reshape(B, N), ref)
     if band2_vars and band2_vars == list(range(n - len(band2_vars), n)):
         m = len(band2_vars)
         tail = BlockBanded(band.diag, band.off1, band.off2[:, :, -m:, -m:])
         torch.testing.assert_close(tail.to_dense(), H)
         torch.testing.assert_close(tail.matvec(x).reshape(B, N), (H @ x.reshape(B, N, 1))[..., 0])
         torch.testing.assert_close(tail.solve(rhs, lam, group=group).reshape(B, N), ref)
+        torch.testing.assert_close(tail.solve(rhs, lam, dense=False).reshape(B, N), ref)
 
 
 def test_forward_kinematics_matches_body_model(model: BodyModel) -> None:

@@ -36,6 +36,11 @@ from torch import Tensor
 #: reprojection) 99 vs 200 ms; n = 63 (hands + wrist) 44 vs 24 ms (more, smaller kernels lose).
 PENTADIAGONAL_MIN_BLOCK = 96
 
+#: Up to this much work, B·(T·n)³, a system is factored as one dense matrix: a streamed window
+#: (T ≈ 6) or a short chain is a few small kernels that way instead of a frame loop, whose
+#: per-kernel overhead dominates there. About where the two meet at 1 thread.
+DENSE_MAX_WORK = 2e7
+
 
 @dataclass
 class BlockBanded:
@@ -90,7 +95,7 @@ class BlockBanded:
         return H.reshape(B, T * n, T * n)
 
     def solve(self, rhs: Tensor, damping: Tensor | float = 0.0,
-              group: int | None = None) -> Tensor:
+              group: int | None = None, dense: bool | None = None) -> Tensor:
         """x (B, T, n) with (H + damping·I) x = rhs (B, T, n); damping is (B,) or scalar.
 
         Group K = bandwidth frames per super-frame (a block-tridiagonal matrix): tiny blocks
@@ -98,12 +103,17 @@ class BlockBanded:
         sequential block Cholesky. Blocks of `PENTADIAGONAL_MIN_BLOCK` or more with bandwidth 2
         use the block-pentadiagonal Cholesky instead, which also skips the zero rows/columns of
         the second band (only body joints carry the velocity term). An explicit `group`
-        forces the sequential block-tridiagonal path with K frames per super-frame. A block
-        that is not positive definite yields NaNs (the LM then rejects the step) rather than
-        raising.
+        forces the sequential block-tridiagonal path with K frames per super-frame. Small
+        systems (`DENSE_MAX_WORK`; `dense` forces either way) are solved as one dense matrix.
+        A block that is not positive definite yields NaNs (the LM then rejects the step)
+        rather than raising.
         """
         B, T, n, _ = self.diag.shape
         bw = self.bandwidth
+        if dense is None:
+            dense = group is None and B * (T * n) ** 3 <= DENSE_MAX_WORK
+        if dense:
+            return self._solve_dense(rhs, damping)
         reduce = group is None and n * max(bw, 1) <= 16
         if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
             return self._solve_pentadiagonal(rhs, damping)
@@ -147,6 +157,16 @@ class BlockBanded:
         solver = block_cyclic_reduction_solve if reduce else block_tridiagonal_solve
         x = solver(D, C[:, 1:], rhs.reshape(B, M, size))
         return x.reshape(B, Tp, n)[:, :T]
+
+    def _solve_dense(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
+        """`solve` through the dense (T·n)² matrix (NaN where it is not positive definite)."""
+        B, T, n, _ = self.diag.shape
+        H = self.to_dense()
+        damping = torch.as_tensor(damping, dtype=H.dtype, device=H.device)
+        H.diagonal(dim1=-2, dim2=-1).add_(damping.expand(B)[:, None])
+        L, info = torch.linalg.cholesky_ex(H)
+        x = torch.cholesky_solve(rhs.reshape(B, T * n, 1), L).reshape(B, T, n)
+        return torch.where((info == 0)[:, None, None], x, torch.nan)
 
     def _solve_pentadiagonal(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
         """`solve` for bandwidth 2.

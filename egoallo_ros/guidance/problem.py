@@ -357,6 +357,7 @@ class GuidanceProblem:
         # The CPF frame has the head's orientation; the head sits at the CPF minus its offset.
         self.p_world_head = self.p_world_cpf - (self.R_world_cpf @ self.cpf_offset[..., None]
                                                 )[..., 0]  # (S, T, 3)
+        self.fk_bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device)
 
         q0 = matrix_to_quat(body_rotmats.to(dtype))
         if self.optimize_hands:
@@ -412,25 +413,24 @@ class GuidanceProblem:
         """
         lay = self.layout
         R_loc = q2m(quats.index_select(2, lay.fk_order))
-        t = self.t_parent_ordered
-        Rs: list[Tensor] = []
-        ps: list[Tensor] = []
+        # Local 4×4 transforms [R t; 0 1], world ones as their top 3×4 rows: one gather and one
+        # matmul per tree level.
+        t = self.t_parent_ordered.expand(R_loc.shape[:-1])
+        M = torch.cat((torch.cat((R_loc, t[..., None]), dim=-1),
+                       self.fk_bottom.expand(R_loc.shape[:-2] + (1, 4))), dim=-2)
+        Ws: list[Tensor] = []
         for a, b, par in lay.fk_levels:
-            R_l, t_l = R_loc[:, :, a:b], t[:, :, a:b]
             if par is None:  # children of the root
-                Rs.append(R_l)
-                ps.append(t_l.expand(R_l.shape[:-1]))
+                Ws.append(M[:, :, a:b, :3])
             else:  # parents all sit on the previous level
-                R_p = Rs[-1].index_select(2, par)
-                Rs.append(R_p @ R_l)
-                ps.append(ps[-1].index_select(2, par) + (R_p @ t_l[..., None])[..., 0])
-        R_rj = torch.cat(Rs, dim=2).index_select(2, lay.fk_unorder)
-        p_rj = torch.cat(ps, dim=2).index_select(2, lay.fk_unorder)
-        R_wh, p_wh = self.R_world_cpf, self.p_world_head
-        R_wr = R_wh @ R_rj[:, :, HEAD].transpose(-1, -2)
-        p_wr = p_wh - (R_wr @ p_rj[:, :, HEAD, :, None])[..., 0]
-        R_w = R_wr[:, :, None] @ R_rj
-        p_w = (R_wr[:, :, None] @ p_rj[..., None])[..., 0] + p_wr[:, :, None]
+                Ws.append(Ws[-1].index_select(2, par) @ M[:, :, a:b])
+        W = torch.cat(Ws, dim=2).index_select(2, lay.fk_unorder)  # (S, T, J, 3, 4)
+        W_head = W[:, :, HEAD]
+        R_wr = self.R_world_cpf @ W_head[..., :3].transpose(-1, -2)
+        p_wr = self.p_world_head - (R_wr @ W_head[..., 3:])[..., 0]
+        W_w = R_wr[:, :, None] @ W
+        R_w = W_w[..., :3]
+        p_w = W_w[..., 3] + p_wr[:, :, None]
         return R_w, p_w
 
     def retract(self, quats: Tensor, delta: Tensor) -> Tensor:
