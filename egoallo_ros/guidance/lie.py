@@ -24,8 +24,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from egoallo_ros.geometry import skew
-
 
 def _inv_coeff(phi: Tensor) -> Tensor:
     """c(θ) = 1/θ² − (1 + cos θ)/(2θ sin θ) (...,), the [φ]×² coefficient of Jr⁻¹.
@@ -146,19 +144,34 @@ def _matrix_table() -> Tensor:
     return M.reshape(16, 9)
 
 
-_TABLES: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
+def _skew_table() -> Tensor:
+    """E (3, 9): [v]× flattened = v @ E."""
+    E = torch.zeros(3, 3, 3, dtype=torch.float64)
+    for i, a, b, s in ((2, 0, 1, -1), (1, 0, 2, 1), (2, 1, 0, 1), (0, 1, 2, -1), (1, 2, 0, -1),
+                       (0, 2, 1, 1)):
+        E[i, a, b] = s
+    return E.reshape(3, 9)
 
 
-def _tables(ref: Tensor) -> tuple[Tensor, Tensor]:
+_TABLES: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor, Tensor]] = {}
+
+
+def _tables(ref: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     key = (ref.dtype, ref.device)
     if key not in _TABLES:
-        _TABLES[key] = (_product_table().to(ref), _matrix_table().to(ref))
+        _TABLES[key] = (_product_table().to(ref), _matrix_table().to(ref),
+                        _skew_table().to(ref))
     return _TABLES[key]
+
+
+def skew(v: Tensor) -> Tensor:
+    """[v]× (..., 3, 3) for v (..., 3) as one small matmul (`geometry.skew` takes ten kernels)."""
+    return (v @ _tables(v)[2]).reshape(v.shape[:-1] + (3, 3))
 
 
 def qmul(a: Tensor, b: Tensor) -> Tensor:
     """a ⊗ b (..., 4), broadcasting, as one outer product and one (16 × 4) matmul."""
-    C, _ = _tables(a)
+    C = _tables(a)[0]
     outer = a[..., :, None] * b[..., None, :]
     return outer.reshape(outer.shape[:-2] + (16,)) @ C
 
@@ -170,6 +183,6 @@ def qconj(q: Tensor) -> Tensor:
 
 def q2m(q: Tensor) -> Tensor:
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) (no normalization)."""
-    _, M = _tables(q)
+    M = _tables(q)[1]
     outer = q[..., :, None] * q[..., None, :]
     return (outer.reshape(outer.shape[:-2] + (16,)) @ M).reshape(q.shape[:-1] + (3, 3))

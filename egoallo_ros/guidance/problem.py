@@ -44,12 +44,11 @@ from egoallo_ros.geometry import (
     quat_normalize,
     quat_to_matrix,
     se3_log,
-    skew,
     so3_exp,
     so3_log,
 )
 from egoallo_ros.guidance.banded import BlockBanded
-from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, so3_jr_inv
+from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, skew, so3_jr_inv
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.params import GuidanceParams
 
@@ -193,9 +192,14 @@ def _embed_blockdiag(blocks: Tensor, out: Tensor | None = None) -> Tensor:
     return out
 
 
-def _tt(a: Tensor, b: Tensor) -> Tensor:
-    """aᵀ b over the last two dims."""
-    return a.transpose(-1, -2) @ b
+def _gram(blocks: list[Tensor], r: Tensor) -> Tensor:
+    """[J₁ … J_k r]ᵀ [J₁ … J_k r] (..., K + 1, K + 1), K the blocks' total columns.
+
+    Every JᵢᵀJⱼ and Jᵢᵀr of a term in one matmul: at these sizes the kernel count, not the
+    flops, is what costs (r (..., m), each Jᵢ (..., m, kᵢ)).
+    """
+    K = torch.cat([*blocks, r[..., None]], dim=-1)
+    return K.transpose(-1, -2) @ K
 
 
 @dataclass
@@ -600,8 +604,9 @@ class GuidanceProblem:
         g = torch.zeros(S, T, J, 3, dtype=dt, device=dev)
 
         def unary(Jm: Tensor, r: Tensor, sl: slice) -> None:
-            jd[:, :, sl] += _tt(Jm, Jm)
-            g[:, :, sl] += (_tt(Jm, r[..., None]))[..., 0]
+            G = _gram([Jm], r)
+            jd[:, :, sl] += G[..., :3, :3]
+            g[:, :, sl] += G[..., :3, 3]
 
         # One batched Jr⁻¹ for every rotation log (Jl⁻¹(φ) = Jr⁻¹(φ)ᵀ), one batch of matrices.
         jr_all = so3_jr_inv(ev.aux["logs"])
@@ -642,15 +647,17 @@ class GuidanceProblem:
             Ja = Jc @ RbT
             Jb = -Jc @ (R_M.transpose(-1, -2) + RbT)
             sl = slice(0, nb)
-            jd[:, :-2, sl] += _tt(Ja, Ja)
-            jd[:, 1:-1, sl] += _tt(Jb, Jb)
-            jd[:, 2:, sl] += _tt(Jc, Jc)
-            j1[:, :-1, sl] += _tt(Jb, Ja)
-            j1[:, 1:, sl] += _tt(Jc, Jb)
-            j2[:, :, sl] += _tt(Jc, Ja)
-            g[:, :-2, sl] += _tt(Ja, r[..., None])[..., 0]
-            g[:, 1:-1, sl] += _tt(Jb, r[..., None])[..., 0]
-            g[:, 2:, sl] += _tt(Jc, r[..., None])[..., 0]
+            G = _gram([Ja, Jb, Jc], r)
+            a, b, c = slice(0, 3), slice(3, 6), slice(6, 9)
+            jd[:, :-2, sl] += G[..., a, a]
+            jd[:, 1:-1, sl] += G[..., b, b]
+            jd[:, 2:, sl] += G[..., c, c]
+            j1[:, :-1, sl] += G[..., b, a]
+            j1[:, 1:, sl] += G[..., c, b]
+            j2[:, :, sl] += G[..., c, a]
+            g[:, :-2, sl] += G[..., a, 9]
+            g[:, 1:-1, sl] += G[..., b, 9]
+            g[:, 2:, sl] += G[..., c, 9]
 
         # Dense per-frame blocks from kinematic terms. Each term only moves with the joints
         # above its targets (plus the head chain, through the CPF alignment), so its Jacobian
@@ -662,11 +669,10 @@ class GuidanceProblem:
         gk = torch.zeros(S, T, n, dtype=dt, device=dev)
         rows: list[tuple[Tensor, Tensor, Tensor]] = []  # unary (J (S,T,m,k), r (S,T,m), cols)
 
-        def add_gram(M: Tensor, J_a: Tensor, J_b: Tensor, cols: Tensor) -> None:
-            """M[..., cols, cols] += J_bᵀ J_a (M (S, T', n, n), J (S, T', m, k))."""
+        def add_gram(M: Tensor, block: Tensor, cols: Tensor) -> None:
+            """M[..., cols, cols] += block (M (S, T', n, n), block (S, T', k, k))."""
             flat = (cols[:, None] * n + cols[None, :]).reshape(-1)
-            M.view(S, M.shape[1], n * n).index_add_(2, flat, _tt(J_b, J_a).reshape(
-                S, M.shape[1], -1))
+            M.view(S, M.shape[1], n * n).index_add_(2, flat, block.reshape(S, M.shape[1], -1))
 
         torso = list(TORSO_JOINTS)
         vt, ct = self._dependencies(torso)
@@ -680,11 +686,13 @@ class GuidanceProblem:
             Ja = (c[..., None, None] * Jf[:, :-1]).reshape(S, T - 1, -1, len(cf))
             Jb = -(c[..., None, None] * Jf[:, 1:]).reshape(S, T - 1, -1, len(cf))
             r = ev.terms["skate"].reshape(S, T - 1, -1)
-            add_gram(Dk[:, :-1], Ja, Ja, cf)
-            add_gram(Dk[:, 1:], Jb, Jb, cf)
-            add_gram(B1k, Ja, Jb, cf)
-            gk[:, :-1].index_add_(2, cf, _tt(Ja, r[..., None])[..., 0])
-            gk[:, 1:].index_add_(2, cf, _tt(Jb, r[..., None])[..., 0])
+            k = len(cf)
+            G = _gram([Ja, Jb], r)
+            add_gram(Dk[:, :-1], G[..., :k, :k], cf)
+            add_gram(Dk[:, 1:], G[..., k:-1, k:-1], cf)
+            add_gram(B1k, G[..., k:-1, :k], cf)
+            gk[:, :-1].index_add_(2, cf, G[..., :k, -1])
+            gk[:, 1:].index_add_(2, cf, G[..., k:-1, -1])
         if self.use_hamer_wrist or self.use_aria:
             for side, wrist in enumerate(WRISTS):
                 vw, cw = self._dependencies([wrist], rotation=True)
@@ -721,8 +729,9 @@ class GuidanceProblem:
                 rows.append((Jrep.reshape(S, T, -1, len(cr)),
                              ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
         for Jm, r, cols in rows:
-            add_gram(Dk, Jm, Jm, cols)
-            gk.index_add_(2, cols, _tt(Jm, r.reshape(S, T, -1)[..., None])[..., 0])
+            G = _gram([Jm], r.reshape(S, T, -1))
+            add_gram(Dk, G[..., :-1, :-1], cols)
+            gk.index_add_(2, cols, G[..., :-1, -1])
         g[:, :, cj] += gk.reshape(S, T, len(cj), 3)
 
         body_cj = [j for j in cj if j < nb]  # the last of the coupled joints
@@ -741,8 +750,10 @@ class GuidanceProblem:
     def _pair(jd: Tensor, j1: Tensor, g: Tensor, Ja: Tensor, Jb: Tensor, r: Tensor,
               sl: slice) -> None:
         """Accumulate a (t, t+1) rotation term's per-joint blocks."""
-        jd[:, :-1, sl] += _tt(Ja, Ja)
-        jd[:, 1:, sl] += _tt(Jb, Jb)
-        j1[:, :, sl] += _tt(Jb, Ja)
-        g[:, :-1, sl] += _tt(Ja, r[..., None])[..., 0]
-        g[:, 1:, sl] += _tt(Jb, r[..., None])[..., 0]
+        G = _gram([Ja, Jb], r)
+        a, b = slice(0, 3), slice(3, 6)
+        jd[:, :-1, sl] += G[..., a, a]
+        jd[:, 1:, sl] += G[..., b, b]
+        j1[:, :, sl] += G[..., b, a]
+        g[:, :-1, sl] += G[..., a, 6]
+        g[:, 1:, sl] += G[..., b, 6]
