@@ -42,7 +42,7 @@ from egoallo_ros.guidance.synthetic import clip_hand_observations, load_body_mod
 MODES = {
     "body": ("no_hands", "body only (63 vars/frame)"),
     "hands": ("hamer_wrist", "hands + wrist SE(3) (153 vars/frame)"),
-    "reproj": ("hamer_reproj2", "hands + wrist + reprojection, post phase (153, coupled)"),
+    "reproj": ("hamer_reproj2", "hands + wrist + reprojection, post phase (153, 117 coupled)"),
 }
 
 

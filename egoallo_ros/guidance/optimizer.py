@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.geometry import quat_to_matrix
+from egoallo_ros.guidance.lie import q2m
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.params import GuidanceParams, MODE_ALIASES, MODES
 from egoallo_ros.guidance.problem import GuidanceProblem, NUM_BODY
@@ -64,7 +64,7 @@ def guide(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
     with torch.no_grad():
         problem = build_problem(body_model, T_world_cpf, state, params, hands, aria)
         result = solve_lm(problem, linear_solver=pinned_solver(fixed_frames))
-        R = quat_to_matrix(result.quats).to(state.body_rotmats.dtype)
+        R = q2m(result.quats).to(state.body_rotmats.dtype)  # unit quats (q_init or retracted)
         hand_rotmats = state.hand_rotmats
         if problem.optimize_hands:
             hand_rotmats = R[:, :, NUM_BODY:]

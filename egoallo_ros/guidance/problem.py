@@ -192,11 +192,17 @@ def _embed_blockdiag(blocks: Tensor, out: Tensor | None = None) -> Tensor:
     return out
 
 
+def _tt(a: Tensor, b: Tensor) -> Tensor:
+    """aᵀ b over the last two dims."""
+    return a.transpose(-1, -2) @ b
+
+
 def _gram(blocks: list[Tensor], r: Tensor) -> Tensor:
     """[J₁ … J_k r]ᵀ [J₁ … J_k r] (..., K + 1, K + 1), K the blocks' total columns.
 
-    Every JᵢᵀJⱼ and Jᵢᵀr of a term in one matmul: at these sizes the kernel count, not the
-    flops, is what costs (r (..., m), each Jᵢ (..., m, kᵢ)).
+    Every JᵢᵀJⱼ and Jᵢᵀr of a kinematic term in one matmul (r (..., m), each Jᵢ (..., m, kᵢ)).
+    Not for the per-joint 3×3 rotation blocks: at large T the wider products cost more there
+    than the kernels they save.
     """
     K = torch.cat([*blocks, r[..., None]], dim=-1)
     return K.transpose(-1, -2) @ K
@@ -219,11 +225,7 @@ class Evaluation:
 
     @property
     def cost(self) -> Tensor:
-        S = self.quats.shape[0]
-        total = self.quats.new_zeros(S)
-        for r in self.terms.values():
-            total = total + r.reshape(S, -1).square().sum(-1)
-        return total
+        return self.residual_vector().square().sum(-1)
 
     def residual_vector(self) -> Tensor:
         """All weighted residuals flattened, (S, m) (for the dense reference)."""
@@ -379,7 +381,10 @@ class GuidanceProblem:
         #: Which axes of a foot's frame-to-frame motion the skating term penalizes (3,).
         self.skate_axes = torch.tensor([1.0, 1.0, params.skate_vertical_scale],
                                        dtype=dtype, device=device)
-        _, p0 = self.forward_kinematics(q0)
+        # The LM starts by evaluating q_init: keep its FK (a streamed window's problem is tiny,
+        # so every pass over the tree shows).
+        self._fk_init = self.forward_kinematics(q0)
+        p0 = self._fk_init[1]
         self.p_torso_init = p0[:, :, list(TORSO_JOINTS)]
 
         if hands is not None and (self.use_hamer_pose or self.use_hamer_wrist
@@ -452,7 +457,7 @@ class GuidanceProblem:
         `linearize`, so rejected LM steps never pay for them.
         """
         P = self.params
-        R, p = self.forward_kinematics(quats)
+        R, p = self._fk_init if quats is self.q_init else self.forward_kinematics(quats)
         terms: dict[str, Tensor] = {}
         aux: dict[str, Tensor] = {}
         nb = NUM_BODY
@@ -604,9 +609,8 @@ class GuidanceProblem:
         g = torch.zeros(S, T, J, 3, dtype=dt, device=dev)
 
         def unary(Jm: Tensor, r: Tensor, sl: slice) -> None:
-            G = _gram([Jm], r)
-            jd[:, :, sl] += G[..., :3, :3]
-            g[:, :, sl] += G[..., :3, 3]
+            jd[:, :, sl] += _tt(Jm, Jm)
+            g[:, :, sl] += (_tt(Jm, r[..., None]))[..., 0]
 
         # One batched Jr⁻¹ for every rotation log (Jl⁻¹(φ) = Jr⁻¹(φ)ᵀ), one batch of matrices.
         jr_all = so3_jr_inv(ev.aux["logs"])
@@ -647,17 +651,15 @@ class GuidanceProblem:
             Ja = Jc @ RbT
             Jb = -Jc @ (R_M.transpose(-1, -2) + RbT)
             sl = slice(0, nb)
-            G = _gram([Ja, Jb, Jc], r)
-            a, b, c = slice(0, 3), slice(3, 6), slice(6, 9)
-            jd[:, :-2, sl] += G[..., a, a]
-            jd[:, 1:-1, sl] += G[..., b, b]
-            jd[:, 2:, sl] += G[..., c, c]
-            j1[:, :-1, sl] += G[..., b, a]
-            j1[:, 1:, sl] += G[..., c, b]
-            j2[:, :, sl] += G[..., c, a]
-            g[:, :-2, sl] += G[..., a, 9]
-            g[:, 1:-1, sl] += G[..., b, 9]
-            g[:, 2:, sl] += G[..., c, 9]
+            jd[:, :-2, sl] += _tt(Ja, Ja)
+            jd[:, 1:-1, sl] += _tt(Jb, Jb)
+            jd[:, 2:, sl] += _tt(Jc, Jc)
+            j1[:, :-1, sl] += _tt(Jb, Ja)
+            j1[:, 1:, sl] += _tt(Jc, Jb)
+            j2[:, :, sl] += _tt(Jc, Ja)
+            g[:, :-2, sl] += _tt(Ja, r[..., None])[..., 0]
+            g[:, 1:-1, sl] += _tt(Jb, r[..., None])[..., 0]
+            g[:, 2:, sl] += _tt(Jc, r[..., None])[..., 0]
 
         # Dense per-frame blocks from kinematic terms. Each term only moves with the joints
         # above its targets (plus the head chain, through the CPF alignment), so its Jacobian
@@ -750,10 +752,8 @@ class GuidanceProblem:
     def _pair(jd: Tensor, j1: Tensor, g: Tensor, Ja: Tensor, Jb: Tensor, r: Tensor,
               sl: slice) -> None:
         """Accumulate a (t, t+1) rotation term's per-joint blocks."""
-        G = _gram([Ja, Jb], r)
-        a, b = slice(0, 3), slice(3, 6)
-        jd[:, :-1, sl] += G[..., a, a]
-        jd[:, 1:, sl] += G[..., b, b]
-        j1[:, :, sl] += G[..., b, a]
-        g[:, :-1, sl] += G[..., a, 6]
-        g[:, 1:, sl] += G[..., b, 6]
+        jd[:, :-1, sl] += _tt(Ja, Ja)
+        jd[:, 1:, sl] += _tt(Jb, Jb)
+        j1[:, :, sl] += _tt(Jb, Ja)
+        g[:, :-1, sl] += _tt(Ja, r[..., None])[..., 0]
+        g[:, 1:, sl] += _tt(Jb, r[..., None])[..., 0]
