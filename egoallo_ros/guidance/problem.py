@@ -164,17 +164,17 @@ def _cached(cache: dict[tuple, tuple[weakref.ref, Any]], model: BodyModel, key: 
 def _shape_map(body_model: BodyModel, device: torch.device) -> tuple[Tensor, Tensor]:
     """The shaped quantities guidance needs as an affine map of the betas.
 
-    (B + 1, 51·3 + 3): row 0 at β = 0, row 1 + i the change per unit β_i, columns the parent
-    offsets (51, 3) then the head → CPF offset (3). `BodyModel.with_shape` is affine in β, so
-    this is exact; it saves shaping the whole mesh for every problem.
+    base (51·3 + 3,) at β = 0 and dirs (B, 51·3 + 3), the change per unit β_i; columns the
+    parent offsets (51, 3) then the head → CPF offset (3). `BodyModel.with_shape` is affine in
+    β, so this is exact; it saves shaping the whole mesh for every problem.
     """
     def build() -> tuple[Tensor, Tensor]:
         B = body_model.num_betas
-        betas = torch.cat((torch.zeros(1, B), torch.eye(B))).to(device)
+        betas = torch.cat((torch.zeros(1, B), torch.eye(B)))
         shaped = body_model.with_shape(betas)
         out = torch.cat((shaped.t_parent_joint.reshape(B + 1, -1),
                          shaped.T_head_cpf()[..., 4:]), dim=-1)
-        return out[0], out[1:] - out[0]
+        return out[0].to(device), (out[1:] - out[0]).to(device)
     return _cached(_SHAPE_MAPS, body_model, (str(device),), build)
 
 
