@@ -41,7 +41,7 @@ from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from egoallo_ros.body import urdf
 from egoallo_ros.body.joints import FOOT_JOINTS, LEFT_WRIST, RIGHT_WRIST
-from egoallo_ros.geometry.numpy_se3 import se3_compose
+from egoallo_ros.geometry.numpy_se3 import matrix_to_quat, se3_compose
 from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
 
 #: The one typestore every bag tool uses (Jazzy definitions, incl. tf2_msgs and Marker.texture).
@@ -516,6 +516,62 @@ def to_cdr(msg: Any) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(msg, msg.__msgtype__))
 
 
+#: The stamp and first float64 value the templates of `FrameCdr` carry, to be found again.
+_SENTINEL_NS = 1_234_567_890_987_654_321
+_SENTINEL_BASE = 98_765.4321
+
+
+def _ros7(T: np.ndarray) -> np.ndarray:
+    """wxyz_xyz poses (..., 7) → ROS field order (..., 7): position x, y, z, then x, y, z, w."""
+    return np.asarray(T, dtype=np.float64)[..., [4, 5, 6, 1, 2, 3, 0]]
+
+
+class _Template:
+    """CDR bytes of one message whose layout never changes, with stamp and values patched in.
+
+    Built from a message whose header stamps are `_SENTINEL_NS`; its float64 `slots` (object,
+    attribute: a float, or a float64 array of fixed length) are overwritten here with distinct
+    sentinels, whose bytes are located once. `fill` writes a stamp and the values (in slot
+    order) into a copy.
+    """
+
+    def __init__(self, msg: Any, slots: list[tuple[Any, str]], stamps: int) -> None:
+        """Serialize `msg` (`stamps` headers at `_SENTINEL_NS`) with sentinels in `slots`."""
+        sizes = [np.size(getattr(obj, attr)) for obj, attr in slots]
+        sentinels = _SENTINEL_BASE + np.arange(sum(sizes)) * 0.0078125
+        k = 0
+        for (obj, attr), n in zip(slots, sizes):
+            old = getattr(obj, attr)
+            setattr(obj, attr, sentinels[k:k + n].copy() if isinstance(old, np.ndarray)
+                    else float(sentinels[k]))
+            k += n
+        data = to_cdr(msg)
+        self.data = np.frombuffer(data, dtype=np.uint8).copy()
+        # CDR aligns a float64 to 8 bytes after the 4-byte encapsulation header, a uint32 to 4,
+        # and keeps the fields in order: the sentinels are every 8th byte from 4, in order.
+        words = np.frombuffer(data, dtype="<f8", offset=4, count=(len(data) - 4) // 8)
+        at = np.flatnonzero(np.isin(words, sentinels))
+        if not np.array_equal(words[at], sentinels):
+            raise AssertionError(f"{msg.__msgtype__} template: float64 sentinels not found")
+        self.value_bytes = ((4 + 8 * at)[:, None] + np.arange(8)).reshape(-1)
+        u4 = np.frombuffer(data, dtype="<u4", count=len(data) // 4)
+        sec, nsec = split_ns(_SENTINEL_NS)
+        hits = np.flatnonzero((u4[:-1] == sec) & (u4[1:] == nsec))
+        if len(hits) != stamps:
+            raise AssertionError(f"{msg.__msgtype__} template: {len(hits)} stamps, not {stamps}")
+        self.stamp_bytes = (4 * hits)[:, None] + np.arange(8)
+
+    def fill(self, stamp: int, values: np.ndarray) -> bytes:
+        """The message's CDR bytes with `stamp` in every header and `values` in the slots."""
+        out = self.data.copy()
+        out[self.value_bytes] = np.ascontiguousarray(values, dtype="<f8").reshape(-1).view(
+            np.uint8)
+        sec, nsec = split_ns(stamp)  # int32, uint32: out of range raises, as rosbags does
+        out[self.stamp_bytes] = np.concatenate([np.array([sec], "<i4").view(np.uint8),
+                                                np.array([nsec], "<u4").view(np.uint8)])
+        return out.tobytes()
+
+
 class ShapeLatch:
     """Decide when the latched shape outputs go out: first frame, then when β moves > tol."""
 
@@ -536,3 +592,107 @@ class ShapeLatch:
 def json_string(obj: Any) -> Any:
     """std_msgs/String holding compact JSON."""
     return string(json.dumps(obj, sort_keys=True))
+
+
+def _pose_slots(pose: Any) -> list[tuple[Any, str]]:
+    """A geometry_msgs/Pose's 7 float64 fields in `_ros7` order."""
+    return ([(pose.position, a) for a in "xyz"] + [(pose.orientation, a) for a in "xyzw"])
+
+
+class FrameCdr:
+    """`to_cdr` of every `frame_outputs` message, at a fraction of the cost (the node's path).
+
+    Why: a frame's messages hold up to 159 transforms, 154 marker points and 153 joint angles;
+    built as rosbags objects and serialized field by field they cost ≈ 10 ms per frame, a third
+    of a 30 Hz period. For given names their layout never changes (the strings and sequence
+    lengths are fixed), so each is serialized once as a `_Template`, and a frame only writes
+    its stamp and its float64 values, computed with vectorised numpy, into a copy. The bytes
+    decode to the same messages as `frame_outputs` (test/test_frame_cdr.py).
+    """
+
+    def __init__(self, names: OutputNames = OutputNames()) -> None:
+        """Serialize the templates of `names` (about 20 ms, once)."""
+        self.names = names
+        s, w, bid = _SENTINEL_NS, names.world_frame, names.body_id
+        I7 = np.array([1.0, 0, 0, 0, 0, 0, 0])
+        self._templates: dict[str, _Template] = {}
+        js = joint_state(s, np.tile([1.0, 0, 0, 0], (51, 1)), bid)
+        self._templates["joint_states"] = _Template(js, [(js, "position")], 1)
+        for key in ("root_pose", "head_pose", *(f"teleop_{p}" for p in TELEOP_PARTS)):
+            msg = pose_stamped(s, w, I7)
+            self._templates[key] = _Template(msg, _pose_slots(msg.pose), 1)
+        poses = teleop_poses(s, w, [I7] * 3)
+        self._templates["teleop_poses"] = _Template(
+            poses, [slot for p in poses.poses for slot in _pose_slots(p)], 1)
+        for joint_tf in (True, False):
+            tf = tf_message(body_transforms(s, names, I7, np.tile([1.0, 0, 0, 0], (51, 1)),
+                                            np.zeros((51, 3)), I7, np.tile(I7, (51, 1)),
+                                            joint_tf=joint_tf))
+            self._templates[f"tf_{joint_tf}"] = _Template(tf, [
+                slot for t in tf.transforms for slot in
+                [(t.transform.translation, a) for a in "xyz"]
+                + [(t.transform.rotation, a) for a in "xyzw"]], len(tf.transforms))
+        contacts = foot_contacts(s, np.zeros(21), bid)
+        self._templates["foot_contacts"] = _Template(contacts, [(contacts, "position")], 1)
+        markers = skeleton_markers(s, names, np.zeros((52, 3)))
+        self._templates["markers"] = _Template(markers, [
+            (p, a) for m in markers.markers for p in m.points for a in "xyz"],
+            len(markers.markers))
+        self._templates["tracked"] = _Template(ids_list(s, [bid]), [], 1)
+        parents = _parents()
+        #: Joint rows of the marker points, in `skeleton_markers` order.
+        self._marker_rows = np.concatenate([
+            rows for lo, hi in ((0, 22), (22, 52)) for rows in (
+                np.arange(lo, hi),
+                np.array([(parents[j - 1], j) for j in range(max(lo, 1), hi)]).reshape(-1))])
+        self._pelvis = np.concatenate([matrix_to_quat(urdf.R_BODY_ROOT), np.zeros(3)])
+
+    def _transforms(self, frame: Any, angles: np.ndarray, offsets: np.ndarray,
+                    joint_tf: bool) -> np.ndarray:
+        """wxyz_xyz (M, 7) of `body_transforms`' transforms, in its order, vectorised.
+
+        `angles (51, 3)`: the frame's `urdf.xyz_angles` (its JointState values).
+        """
+        T_world_body = se3_compose(np.asarray(frame.T_world_root, dtype=np.float64),
+                                   urdf.T_ROOT_BODY)
+        rows = [T_world_body[None]]
+        if joint_tf:
+            half = angles / 2.0
+            links = np.zeros((51, 3, 7))
+            links[:, :, 0] = np.cos(half)
+            links[:, [0, 1, 2], [1, 2, 3]] = np.sin(half)
+            links[:, 0, 4:] = offsets
+            rows += [self._pelvis[None], links.reshape(-1, 7)]
+        Ts = np.asarray(frame.Ts_world_joint, dtype=np.float64)
+        rows.append(np.stack([np.asarray(frame.T_world_cpf, dtype=np.float64),
+                              Ts[LEFT_WRIST], Ts[RIGHT_WRIST]]))
+        return np.concatenate(rows)
+
+    def __call__(self, frame: Any, *, offsets: np.ndarray | None = None, tf: bool = True,
+                 joint_tf: bool = True, markers: bool = True) -> dict[str, bytes]:
+        """Key → CDR bytes of `frame_outputs(frame, self.names, ...)`, in the same order."""
+        s = int(frame.timestamp_ns)
+        t = self._templates
+        Ts = np.asarray(frame.Ts_world_joint, dtype=np.float64)
+        teleop = _ros7(np.stack([np.asarray(frame.T_world_cpf, dtype=np.float64),
+                                 Ts[LEFT_WRIST], Ts[RIGHT_WRIST]]))
+        angles = urdf.xyz_angles(np.asarray(frame.local_quats, dtype=np.float64))
+        out = {
+            "joint_states": t["joint_states"].fill(s, angles),
+            "root_pose": t["root_pose"].fill(s, _ros7(frame.T_world_root)),
+            "head_pose": t["head_pose"].fill(s, teleop[0]),
+            **{f"teleop_{part}": t[f"teleop_{part}"].fill(s, teleop[k])
+               for k, part in enumerate(TELEOP_PARTS)},
+            "teleop_poses": t["teleop_poses"].fill(s, teleop),
+        }
+        if tf:
+            rest = shape_offsets(frame) if offsets is None else offsets
+            out["tf"] = t[f"tf_{joint_tf}"].fill(
+                s, _ros7(self._transforms(frame, angles, rest, joint_tf)))
+        out["foot_contacts"] = t["foot_contacts"].fill(
+            s, np.asarray(frame.contacts, dtype=np.float64)[list(FOOT_JOINTS)])
+        if markers:
+            out["markers"] = t["markers"].fill(
+                s, np.asarray(frame.joints_world, dtype=np.float64)[self._marker_rows])
+        out["tracked"] = t["tracked"].fill(s, np.zeros(0))
+        return out
