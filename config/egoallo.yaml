@@ -31,18 +31,18 @@
     cpf_pose_topic: egoallo/cpf_pose
     floor_topic: /aria/floor_height
     rate_hz: 30.0
-    window: 128
-    hop: 16
-    steps: 10                         # a window started from noise (the first)
-    warm_start: true                  # later windows restart from the published frames
-    warm_steps: 4
-    t_restart: 400
+    stream_mode: windowed             # windowed (hop 16, bursts of 16) | low_latency (hop 2)
+    # The preset gives the defaults of window, hop, lookahead, steps, warm_start, warm_steps,
+    # t_restart, guidance and guidance_iters; set one here and it wins over the preset, e.g.
+    #   windowed: window 128, hop 16, lookahead 0, steps 10, warm_steps 4, t_restart 400,
+    #             guidance "off"
+    #   low_latency: window 64, hop 2, lookahead 4, steps 10, warm_steps 2, t_restart 1000,
+    #             guidance live, guidance_iters 2
     threads: 1                        # torch intra-op threads; 1 is fastest on 2 busy cores
     backend: eager                    # or onnx (ONNX Runtime; exports once, cached)
     num_samples: 1
     seed: 0
-    guidance: "off"                   # quoted: a bare off is a YAML boolean
-    use_hands: false                  # guide with hand observations (needs guidance post|inner)
+    use_hands: false                  # guide with hand observations (needs guidance on)
     hand_source: images               # images (egoallo/hands/*), mps (MPS wrists) or both
     mps_wrist_topic: /aria/mps/wrist_and_palm
     hands_topic: egoallo/hands

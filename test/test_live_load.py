@@ -33,9 +33,10 @@ pytest.importorskip("tf2_msgs.msg", reason="tf2_msgs not generated: run tools/ge
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402, I100
 from geometry_msgs.msg import PoseStamped  # noqa: E402
+import numpy as np  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
+from std_msgs.msg import Float64, String  # noqa: E402
 
 from test_nodes import (  # noqa: E402
     BASE_NS,
@@ -129,3 +130,67 @@ def test_overload_burst_degrades_without_a_reset(graph: Graph, body_npz: Path) -
                          and d.get("resets") == "0"
                          for d in diag_values(diags, "estimator")), 5,
              "the back-pressure counters on /diagnostics")
+
+
+def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
+        graph: Graph, body_npz: Path) -> None:
+    """stream_mode low_latency over DDS: ≤ 2 frames per window, latency and loss on /diagnostics.
+
+    CPF poses at their 30 Hz pace; three of them never sent (as DDS would lose them): the
+    estimator counts one gap of three missing poses.
+    """
+    est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "body_model": str(body_npz), "stream_mode":
+            "low_latency", "back_pressure": False, "diagnostics_period_s": 0.2}.items()]))
+    assert (est.hop, est.lookahead, est.estimator.config.guidance) == (2, 4, "live")
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    floor = graph.probe.create_publisher(Float64, "/aria/floor_height", LATCHED_QOS)
+    floor.publish(Float64(data=0.0))
+    pub = graph.probe.create_publisher(PoseStamped, "egoallo/cpf_pose", CPF_STREAM_QOS)
+    wait_for(lambda: pub.get_subscription_count() >= 1, 10, "the estimator to subscribe")
+    stamps = [BASE_NS + round(k * PERIOD_NS) for k in range(60)]
+    start = time.monotonic()
+    for k, s in enumerate(stamps[:40]):
+        time.sleep(max(0.0, start + k / 30.0 - time.monotonic()))
+        pub.publish(pose_msg(s, T_world_device((s - BASE_NS) * 1e-9)))
+    wait_for(lambda: len(joints) >= 39 - est.lookahead - 1, 120, "the frames of 40 poses")
+    wait_for(lambda: est.counts["frames_published"] == 39, 30, "the idle flush")
+    # Every window published at most hop frames, but the final flush (the lookahead).
+    first = list(est.window_first_stamps)
+    js = [stamp_to_ns(m.header.stamp) for m in joints]
+    assert js == stamps[1:40]
+    runs = np.diff([js.index(s) for s in first] + [len(js)])
+    assert max(runs[:-1]) <= 2 and runs[-1] <= 2 + est.lookahead, runs
+    wait_for(lambda: any(float(d.get("latency_p95_s", 0)) > 0 and d.get("frames_behind") == "0"
+                         for d in diag_values(diags, "estimator")), 5,
+             "latency percentiles and frames behind on /diagnostics")
+    d = [d for d in diag_values(diags, "estimator") if float(d.get("latency_p95_s", 0)) > 0][-1]
+    assert 0 < float(d["latency_p50_s"]) <= float(d["latency_p95_s"])
+    assert float(d["worker_busy_s"]) > 0
+    for s in stamps[43:]:  # 40, 41, 42 lost on the way
+        pub.publish(pose_msg(s, T_world_device((s - BASE_NS) * 1e-9)))
+    wait_for(lambda: est.counts["input_gaps"] == 1, 10, "the lost poses to be counted")
+    assert est.counts["input_missing"] == 3
+    wait_for(lambda: any(d.get("input_missing") == "3" for d in diag_values(diags, "estimator")),
+             5, "the counted loss on /diagnostics")
+
+
+def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
+    """A short `egoallo bench --soak` (tiny random model): the figures #19 asks for are there."""
+    from egoallo_ros.io.demo_data import demo_bag
+    from egoallo_ros.soak import run_soak
+
+    report = run_soak(3.0, str(demo_bag()), interval_s=1.0, log=lambda s: None,
+                      estimator_params={"checkpoint": "random:tiny",
+                                        "body_model": str(body_npz), "steps": 2})
+    assert report["frames"] > 0 and report["input_hz"] > 20  # the bag's own device poses
+    assert report["intervals"] and {"output_hz", "p95_s"} <= set(report["intervals"][0])
+    assert {"start", "end", "max"} <= set(report["rss_mb"])
+    assert report["latency"]["p95_s"] is not None and report["max_burst_frames"] >= 1
+    lost = report["lost"]
+    assert lost["sent_not_received_by_pose_node"] == (
+        report["input_poses"] - report["drops"]["pose"]["received"])
+    assert {"pose_node_input_missing", "estimator_input_missing"} <= set(lost)
+    assert report["streaming_rtf"] > 0 and report["foot_skate"] is not None

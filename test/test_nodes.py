@@ -75,7 +75,7 @@ from egoallo_ros.nodes.common import (  # noqa: E402
 from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
-from egoallo_ros.nodes.pose_node import PoseNode, Resampler  # noqa: E402
+from egoallo_ros.nodes.pose_node import GapCounter, PoseNode, Resampler  # noqa: E402
 
 TFMessage = tf2_msgs_msg.TFMessage
 REPO = Path(__file__).resolve().parents[1]
@@ -270,6 +270,45 @@ def test_resampler_grid_interpolation_and_restart() -> None:
     assert restarted and [s for s, _ in samples] == [BASE_NS + 2_000_000_000]
 
 
+def test_gap_counter_counts_missing_poses_at_any_rate() -> None:
+    """Gaps beyond 1.5 median steps are counted as missing poses; breaks and jitter are not."""
+    for step in (1_000_000, 33_333_333):  # 1 kHz device poses, a 30 Hz VIO
+        gaps = GapCounter(max_step_ns=500_000_000)
+        rng = np.random.default_rng(0)
+        t = 0
+        for k in range(400):
+            t += int(step * rng.uniform(0.9, 1.1))  # clock jitter: no loss
+            if k == 100:
+                t += 3 * step  # 3 poses lost
+            if k == 200:
+                t += step  # 1 pose lost
+            gaps.add(t)
+        assert (gaps.gaps, gaps.missing) == (2, 4), step
+        gaps.add(t + 10**9)  # beyond max_step_ns: a stream break, not a loss
+        assert (gaps.gaps, gaps.missing) == (2, 4)
+
+
+def test_stream_mode_presets_and_explicit_overrides(ros_context: Any) -> None:
+    """stream_mode gives the window parameters' defaults; one set explicitly wins."""
+    def node(**params: Any) -> EstimatorNode:
+        return EstimatorNode(context=ros_context, estimator_factory=lambda n: None,
+                             parameter_overrides=[Parameter(k, value=v)
+                                                  for k, v in params.items()])
+
+    windowed, low = node(), node(stream_mode="low_latency")
+    tuned = node(stream_mode="low_latency", hop=4, guidance="post")
+    try:
+        assert windowed.stream_mode == "windowed"
+        assert (windowed.window, windowed.hop, windowed.lookahead, windowed.guidance) == (
+            128, 16, 0, "off")
+        assert (low.window, low.hop, low.lookahead, low.warm_steps, low.t_restart,
+                low.guidance, low.guidance_iters) == (64, 2, 4, 2, 1000, "live", 2)
+        assert (tuned.window, tuned.hop, tuned.guidance) == (64, 4, "post")
+    finally:
+        for n in (windowed, low, tuned):
+            n.destroy_node()
+
+
 def test_joint_angles_match_rotations_and_urdf() -> None:
     """JointState angles rebuild the local rotations; the URDF's revolute joints are the names."""
     g = torch.Generator().manual_seed(0)
@@ -393,6 +432,7 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     assert pose.drop_counts["stamp_backwards"] == 1
     assert pose.drop_counts["wrong_frame"] == 1
     assert pose.resets == 0 and est.counts["resets"] == 0
+    assert (pose.loss.gaps, est.counts["input_gaps"]) == (0, 0)  # reliable: nothing lost
     wait_for(lambda: any(d.get("dropped") == "5" for d in diag_values(diags, "pose input")),
              5, "the drop counts on /diagnostics")
     d = [d for d in diag_values(diags, "pose input") if d.get("dropped") == "5"][-1]
@@ -768,8 +808,11 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
     (EstimatorNode, {"teleop_head_frame": ""}, r"'teleop_head_frame'.*non-empty"),
     (EstimatorNode, {"body_id": "we-arer"}, r"'body_id'.*letters, digits and underscores"),
     (EstimatorNode, {"hop": 200}, r"'hop' = 200 must not exceed window"),
+    (EstimatorNode, {"stream_mode": "fast"}, r"'stream_mode' must be one of \['windowed'"),
+    (EstimatorNode, {"stream_mode": "low_latency", "lookahead": 63},
+     r"'lookahead' = 63 must not exceed window - hop \(62\)"),
     (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
-    (EstimatorNode, {"use_hands": True}, r"'use_hands'.*needs guidance post or inner"),
+    (EstimatorNode, {"use_hands": True}, r"'use_hands'.*needs guidance post, inner or live"),
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
      r"'hand_guidance_mode'.*hamer_wrist.*hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),

@@ -55,6 +55,15 @@ the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_
 (`mps`: std_msgs/Float64MultiArray rows as `aria-to-bag` writes them, device frame, with the
 `aria_device` → `cpf_frame` extrinsic from `/tf_static`), or `both`.
 
+`stream_mode` picks the streaming preset (`STREAM_PRESETS`): `windowed` (hop 16 over 128
+frames, bursts of 16, no guidance) or `low_latency` (`stream.LOW_LATENCY`: two frames every
+two poses, 4 frames of lookahead, live body guidance). The preset gives the defaults of the
+window parameters; any of them set explicitly wins. /diagnostics carries the latency a consumer
+sees (pose received → its frame published, in the node) as p50/p95 over the last
+`LATENCY_HORIZON_S`, `frames_behind` (poses queued or buffered without their frame yet), the
+worker's busy seconds, and CPF poses lost before they arrived (`input_gaps`, `input_missing`:
+a stamp step of 1.5 periods up to 1 s).
+
 Frames are emitted a hop at a time; when no pose has arrived for `idle_flush_s` (a bag or
 stream ended), the frames short of a hop are emitted too, so every pose after the first gets
 its frame. Every input is checked before it reaches the sampler (float32): a CPF pose must be
@@ -111,12 +120,30 @@ from egoallo_ros.nodes.common import (
     TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
-from egoallo_ros.pipeline.stream import ContinuityGate, float32_safe, HAND_SOURCES
+from egoallo_ros.pipeline.stream import (
+    ContinuityGate,
+    float32_safe,
+    GUIDANCE_MODES,
+    HAND_SOURCES,
+    LOW_LATENCY,
+    StreamConfig,
+)
 
 #: Relative tolerance of the CPF stamp step around one period (the pose node's grid is exact).
 STEP_TOLERANCE = 0.1
 #: Steady off-period steps in a row that make a rate mismatch.
 _MISMATCH_RUN = 3
+
+#: `stream_mode` → the streaming preset whose settings are the defaults of window, hop,
+#: lookahead, steps, warm_start, warm_steps, t_restart, guidance and guidance_iters.
+STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(),
+                                           "low_latency": LOW_LATENCY}
+#: Seconds of recent frames the latency percentiles on /diagnostics cover.
+LATENCY_HORIZON_S = 5.0
+#: A CPF stamp step beyond this many periods (and at most `_MAX_LOSS_S`) is counted as lost
+#: input (`input_gaps`, `input_missing`); longer breaks are stream restarts, not losses.
+GAP_FACTOR = 1.5
+_MAX_LOSS_S = 1.0
 
 #: Why `ContinuityGate` drops a pose (each a counter on /diagnostics).
 GATE_REASONS = ("stamp_backwards", "duplicate_stamp", "stamp_step", "implausible_speed")
@@ -155,15 +182,17 @@ def default_estimator_factory(settings: Any) -> Any:
     `checkpoint`: "" = the shipped default, "random:<config>" = random weights of a named
     config (tests, smoke runs; meaningless output), else a checkpoint folder.
     """
-    from egoallo_ros.pipeline.stream import StreamConfig, StreamingEstimator
+    from egoallo_ros.pipeline.stream import StreamingEstimator
 
-    config = StreamConfig(window=settings.window, hop=settings.hop, steps=settings.steps,
-                          num_samples=settings.num_samples, seed=settings.seed,
-                          guidance=settings.guidance, warm_start=settings.warm_start,
-                          warm_steps=settings.warm_steps, t_restart=settings.t_restart,
-                          hand_mode=settings.hand_guidance_mode,
-                          shape_tolerance_m=settings.shape_tolerance_m,
-                          shape_horizon=settings.shape_horizon)
+    # From the preset, so whatever else it sets (now or later) comes with it.
+    config = replace(STREAM_PRESETS[settings.stream_mode], window=settings.window,
+                     hop=settings.hop, lookahead=settings.lookahead, steps=settings.steps,
+                     num_samples=settings.num_samples, seed=settings.seed,
+                     guidance=settings.guidance, guidance_iters=settings.guidance_iters,
+                     warm_start=settings.warm_start, warm_steps=settings.warm_steps,
+                     t_restart=settings.t_restart, hand_mode=settings.hand_guidance_mode,
+                     shape_tolerance_m=settings.shape_tolerance_m,
+                     shape_horizon=settings.shape_horizon)
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
     denoiser = None
@@ -218,6 +247,7 @@ class EstimatorNode(Node):
         #: Set while the CPF stream's steady step is not one period (a rate_hz mismatch).
         self.rate_error = ""
         self._names = self._output_names(self.teleop_frames)
+        self._frame_cdr = rc.FrameCdr(self._names)
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         #: Rest offsets (51, 3) of the latched URDF: the joint transforms on /tf use them.
         self._offsets: np.ndarray | None = None
@@ -225,7 +255,8 @@ class EstimatorNode(Node):
                        "dropped_queue_full": 0, "dropped_invalid": 0,
                        **{f"dropped_{why}": 0 for why in GATE_REASONS},
                        "floor_dropped_invalid": 0, "window_errors": 0, "idle_flushes": 0,
-                       "windows_skipped": 0, "gaps_bridged": 0}
+                       "windows_skipped": 0, "gaps_bridged": 0, "input_gaps": 0,
+                       "input_missing": 0}
         if self.use_hands and self.hand_source != "mps":
             self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
                             "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
@@ -240,6 +271,11 @@ class EstimatorNode(Node):
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
         self._window_s = deque(maxlen=50)
         self._latency_s = 0.0
+        #: (monotonic publish time, latency s) of the frames of the last `LATENCY_HORIZON_S`.
+        self._recent_latency: deque[tuple[float, float]] = deque()
+        #: Seconds the worker spent feeding, sampling and publishing (busy fraction, RTF).
+        self.worker_busy_s = 0.0
+        self._last_arrived: int | None = None  # newest CPF stamp that arrived (loss count)
         self._stamp_latency_s = 0.0
         self._floor_z: float | None = None
 
@@ -293,20 +329,34 @@ class EstimatorNode(Node):
         self.rate_hz: float = declare(
             self, "rate_hz", 30.0, "Rate of the CPF stream; any other stamp step resets.",
             float_range=(1.0, 1000.0))
-        self.window: int = declare(self, "window", 128, "Frames per diffusion window.",
-                                   int_range=(2, 4096))
-        self.hop: int = declare(self, "hop", 16, "New frames between windows (<= window).",
-                                int_range=(1, 4096))
+        self.stream_mode: str = declare(
+            self, "stream_mode", "windowed",
+            "Streaming preset: windowed (hop 16 over 128 frames, frames in bursts of 16, no "
+            "guidance) or low_latency (hop 2 over 64 frames, 4 frames of lookahead, live body "
+            "guidance: every frame about 0.15 s plus one window after its pose). It gives the "
+            "defaults of window, hop, lookahead, steps, warm_start, warm_steps, t_restart, "
+            "guidance and guidance_iters; any of them set explicitly wins.",
+            choices=tuple(STREAM_PRESETS))
+        preset = STREAM_PRESETS[self.stream_mode]
+        self.window: int = declare(self, "window", preset.window,
+                                   "Frames per diffusion window.", int_range=(2, 4096))
+        self.hop: int = declare(self, "hop", preset.hop,
+                                "New frames between windows (<= window).", int_range=(1, 4096))
+        self.lookahead: int = declare(
+            self, "lookahead", preset.lookahead,
+            "Newest frames of each window kept provisional (sampled, not published, re-sampled "
+            "by the next window): each published frame has seen this many later poses.",
+            int_range=(0, 4095))
         self.steps: int = declare(
-            self, "steps", 10, "Denoising steps of a window started from noise (the first).",
-            int_range=(1, 1000))
+            self, "steps", preset.steps,
+            "Denoising steps of a window started from noise (the first).", int_range=(1, 1000))
         self.warm_start: bool = declare(
-            self, "warm_start", True,
+            self, "warm_start", preset.warm_start,
             "Start later windows from the published frames, partially re-noised.")
-        self.warm_steps: int = declare(self, "warm_steps", 4,
+        self.warm_steps: int = declare(self, "warm_steps", preset.warm_steps,
                                        "Network calls of a warm-started window.",
                                        int_range=(1, 1000))
-        self.t_restart: int = declare(self, "t_restart", 400,
+        self.t_restart: int = declare(self, "t_restart", preset.t_restart,
                                       "Noise level a warm window restarts from.",
                                       int_range=(1, 1000))
         self.threads: int = declare(
@@ -320,12 +370,17 @@ class EstimatorNode(Node):
                                         int_range=(1, 64))
         self.seed: int = declare(self, "seed", 0, "Sampler seed.", int_range=(0, 2**31 - 1))
         self.guidance: str = declare(
-            self, "guidance", "off",
-            "Body-only LM guidance: off, post (each window's result) or inner (every step).",
-            choices=("off", "post", "inner"), live=True)
+            self, "guidance", preset.guidance,
+            "LM guidance: off, post (each window's result, 20 iterations over the window), "
+            "inner (every step too) or live (guidance_iters iterations over only the frames "
+            "a window publishes, the published ones before them held).",
+            choices=GUIDANCE_MODES, live=True)
+        self.guidance_iters: int = declare(
+            self, "guidance_iters", preset.guidance_iters,
+            "LM iterations of live guidance per window.", int_range=(1, 100))
         self.use_hands: bool = declare(
             self, "use_hands", False,
-            "Guide with hand observations (hand_source; needs guidance post or inner, and "
+            "Guide with hand observations (hand_source; needs guidance post, inner or live, and "
             "/tf_static connecting cpf_frame to the camera frame or aria_device).")
         self.hand_source: str = declare(
             self, "hand_source", "images",
@@ -398,6 +453,9 @@ class EstimatorNode(Node):
             self, "CPF poses and floor heights", resync_default=3)
         if self.hop > self.window:
             reject(self, "hop", self.hop, f"must not exceed window ({self.window})")
+        if self.lookahead > self.window - self.hop:
+            reject(self, "lookahead", self.lookahead,
+                   f"must not exceed window - hop ({self.window - self.hop})")
         for name in ("cpf_pose_topic", "floor_topic", "hands_topic", "mps_wrist_topic"):
             if not getattr(self, name):
                 reject(self, name, "", "must not be empty")
@@ -417,7 +475,8 @@ class EstimatorNode(Node):
         `values`: all of them, the changed ones new; raises `ParameterValueError`.
         """
         if self.use_hands and values["guidance"] == "off":
-            reject(self, "use_hands", True, "needs guidance post or inner (guidance is 'off')")
+            reject(self, "use_hands", True,
+                   "needs guidance post, inner or live (guidance is 'off')")
         frames = [values[f"teleop_{part}_frame"] for part in rc.TELEOP_PARTS]
         for part, frame in zip(rc.TELEOP_PARTS, frames):
             check_frame_id(self, f"teleop_{part}_frame", frame)
@@ -447,6 +506,7 @@ class EstimatorNode(Node):
         if teleop != self.teleop_frames:
             self.teleop_frames = teleop
             self._names = self._output_names(teleop)
+            self._frame_cdr = rc.FrameCdr(self._names)
         if "guidance" in values or "hand_guidance_mode" in values:
             self.guidance = values.get("guidance", self.guidance)
             self.hand_guidance_mode = values.get("hand_guidance_mode", self.hand_guidance_mode)
@@ -474,10 +534,26 @@ class EstimatorNode(Node):
                                        throttle_duration_sec=5.0)
                 return
             T[:4] /= np.linalg.norm(T[:4])
+            stamp = stamp_to_ns(msg.header.stamp)
+            self._count_loss(stamp)
             self._make_room()
             self._last_recv = time.monotonic()
-            self._queue.append(("pose", (stamp_to_ns(msg.header.stamp), T, self._last_recv)))
+            self._queue.append(("pose", (stamp, T, self._last_recv)))
         self._wake.trigger()
+
+    def _count_loss(self, stamp: int) -> None:
+        """Count CPF poses lost before they reached us (a step of 1.5–30 periods: `input_*`).
+
+        The pose node's grid is exact, so such a step is poses DDS (or the pose node) lost; a
+        pose-node restart after a long input gap can show here too.
+        """
+        last, self._last_arrived = self._last_arrived, max(stamp, self._last_arrived or stamp)
+        if last is None or stamp <= last:
+            return
+        step = stamp - last
+        if GAP_FACTOR * self._period_ns < step <= _MAX_LOSS_S * 1e9:
+            self.counts["input_gaps"] += 1
+            self.counts["input_missing"] += max(1, round(step / self._period_ns) - 1)
 
     def _make_room(self) -> None:
         """At `max_queue`, drop the oldest pose or hand (counted); floor and /tf_static stay."""
@@ -542,7 +618,8 @@ class EstimatorNode(Node):
 
         Runs when an input arrives (the guard condition) and on the idle check. With the queue
         empty and no pose for `idle_flush_s`, the frames short of a hop are emitted too (a
-        later pose continues from them, as from any window).
+        later pose continues from them, as from any window). `worker_busy_s` adds up the time
+        each input and flush took, as it goes (a worker that is behind never returns).
         """
         while True:
             with self._lock:
@@ -554,27 +631,31 @@ class EstimatorNode(Node):
                 behind = any(k == "pose" for k, _ in self._queue)
                 bridge = kind == "pose" and self._bridge
                 self._bridge = self._bridge and not bridge
-            if kind == "floor":
-                self._floor_z = item
-                self.estimator.set_floor_z(item)
-                continue
-            if kind == "tf_static":
-                self._add_tf_static(item)
-                continue
-            if kind == "hand":
-                self._add_hand(*item)
-                continue
-            if kind == "wrist":
-                self._add_wrist(item)
-                continue
-            if kind == "params":
-                self._apply_live(item)
-                continue
-            self._offer(*item, behind=behind, bridge=bridge)
+            t0 = time.perf_counter()
+            self._handle(kind, item, behind, bridge)
+            self.worker_busy_s += time.perf_counter() - t0
         if idle and self.idle_flush_s > 0:
+            t0 = time.perf_counter()
             self._count_drops(self._gate.expire())  # a break nothing confirmed
             if self._guarded(self._flush):
                 self.counts["idle_flushes"] += 1
+            self.worker_busy_s += time.perf_counter() - t0
+
+    def _handle(self, kind: str, item: Any, behind: bool, bridge: bool) -> None:
+        """Take one queued input (`_work`); `behind`/`bridge` as `_offer` takes them."""
+        if kind == "floor":
+            self._floor_z = item
+            self.estimator.set_floor_z(item)
+        elif kind == "tf_static":
+            self._add_tf_static(item)
+        elif kind == "hand":
+            self._add_hand(*item)
+        elif kind == "wrist":
+            self._add_wrist(item)
+        elif kind == "params":
+            self._apply_live(item)
+        else:
+            self._offer(*item, behind=behind, bridge=bridge)
 
     def _offer(self, stamp: int, T: np.ndarray, recv: float, behind: bool = False,
                bridge: bool = False) -> None:
@@ -726,16 +807,21 @@ class EstimatorNode(Node):
                 self._send(key, msg)
             self._set_description(shape["urdf"].data)
         for f in frames:
-            outputs = rc.frame_outputs(f, self._names, offsets=self._offsets,
-                                       tf=self.publish_tf, joint_tf=self.publish_joint_tf,
-                                       markers=self.publish_markers)
-            for key, msg in outputs.items():
-                self._send(key, msg)
+            outputs = self._frame_cdr(f, offsets=self._offsets, tf=self.publish_tf,
+                                      joint_tf=self.publish_joint_tf,
+                                      markers=self.publish_markers)
+            for key, data in outputs.items():
+                self.output_pubs[key].publish(data)
             self.counts["frames_published"] += 1
+        now = time.monotonic()
         newest = frames[-1].timestamp_ns
-        recv = self._recv_wall.get(newest)
-        if recv is not None:
-            self._latency_s = time.monotonic() - recv
+        for f in frames:
+            recv = self._recv_wall.get(f.timestamp_ns)
+            if recv is not None:
+                self._latency_s = now - recv
+                self._recent_latency.append((now, self._latency_s))
+        while self._recent_latency and self._recent_latency[0][0] < now - LATENCY_HORIZON_S:
+            self._recent_latency.popleft()
         self._stamp_latency_s = (self.get_clock().now().nanoseconds - newest) * 1e-9
         for s in [s for s in self._recv_wall if s <= newest]:
             del self._recv_wall[s]
@@ -749,7 +835,11 @@ class EstimatorNode(Node):
         """Latency, buffer fill, drops, time per window on /diagnostics."""
         with self._lock:
             counts, queued = dict(self.counts), len(self._queue)
+            queued_poses = sum(kind == "pose" for kind, _ in self._queue)
         win = list(self._window_s)
+        now = time.monotonic()
+        recent = [lat for t, lat in list(self._recent_latency) if t >= now - LATENCY_HORIZON_S]
+        p50, p95 = (np.percentile(recent, [50, 95]).tolist() if recent else (0.0, 0.0))
         if self.rate_error:
             level, text = DiagnosticStatus.ERROR, self.rate_error
         elif reset_reason:
@@ -760,7 +850,11 @@ class EstimatorNode(Node):
             f"{self.get_name()}: estimator", self.body_id, level, text,
             [*counts.items(), ("queued", queued),
              ("buffer_fill", self.estimator.buffer_fill), ("window", self.window),
-             ("latency_s", self._latency_s), ("stamp_latency_s", self._stamp_latency_s),
+             ("latency_s", self._latency_s), ("latency_p50_s", float(p50)),
+             ("latency_p95_s", float(p95)), ("latency_frames", len(recent)),
+             ("frames_behind", queued_poses + self.estimator.pending_frames),
+             ("stamp_latency_s", self._stamp_latency_s),
+             ("worker_busy_s", self.worker_busy_s),
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
              ("window_time_s_max", float(np.max(win)) if win else 0.0),
              ("window_hand_frames", self._hand_frames),

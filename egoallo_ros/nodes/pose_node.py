@@ -27,11 +27,17 @@ rigid CPF offset). A restart (a reset diagnostic) starts a new grid; gaps up to 
 bridged by interpolation, so the output has either exact grid spacing or a step other than one
 period, which is how the estimator recognises a reset.
 
+Input lost on the way (DDS drops best-effort samples before any callback sees them) is
+counted from the stamps the continuity gate accepts (`GapCounter`): a step longer than 1.5× the
+median of the recent steps and no longer than `max_gap_s` is a gap of `round(step / median) − 1`
+missing poses (`input_gaps`, `input_missing` on /diagnostics); longer breaks restart the stream.
+
 Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 900).
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 import threading
 from typing import Callable
@@ -75,6 +81,48 @@ CPF_SOURCES = ("tf_static", "parameter", "identity")
 DROP_REASONS = ("non_finite", "implausible_position", "non_unit_quaternion", "stamp_backwards",
                 "duplicate_stamp", "stamp_step", "implausible_speed", "wrong_frame",
                 "waiting_for_tf_static")
+
+
+class GapCounter:
+    """Count poses missing from a stream of increasing stamps, at whatever rate it runs.
+
+    A step beyond `factor` × the median of the last `history` steps (and at most `max_step_ns`,
+    beyond which it is a break, not a loss) is one gap of round(step / median) − 1 poses. The
+    median is refreshed every `history // 4` steps, so the count costs almost nothing at 1 kHz.
+    """
+
+    def __init__(self, max_step_ns: int, factor: float = 1.5, history: int = 128) -> None:
+        """Count gaps up to `max_step_ns`."""
+        self.max_step_ns, self.factor = max_step_ns, factor
+        self._steps: deque[int] = deque(maxlen=history)
+        self._refresh = max(history // 4, 1)
+        self._since = 0
+        self._median: float | None = None
+        self._last: int | None = None
+        self.gaps = 0
+        self.missing = 0
+
+    def add(self, stamp_ns: int) -> None:
+        """Take the next stamp of the stream (the continuity gate's accepted ones: increasing)."""
+        last = self._last
+        if last is not None and stamp_ns <= last:
+            return
+        self._last = stamp_ns
+        if last is None:
+            return
+        step = stamp_ns - last
+        if (self._median is not None and self.factor * self._median < step
+                <= self.max_step_ns):
+            self.gaps += 1
+            self.missing += max(1, round(step / self._median) - 1)
+        self._steps.append(step)
+        self._since += 1
+        if self._median is None or self._since >= self._refresh:
+            self._median, self._since = float(np.median(self._steps)), 0
+
+    def reset(self) -> None:
+        """Forget the last stamp (a stream restart: the step across it is no loss)."""
+        self._last = None
 
 
 @dataclass
@@ -210,6 +258,8 @@ class PoseNode(Node):
         self._gate = ContinuityGate(1, int(round(self.max_gap_s * 1e9)), self.max_speed_mps,
                                     self.resync_poses)
         self.drop_counts: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        #: Poses lost before they reached the node (gaps in the stamps).
+        self.loss = GapCounter(int(round(self.max_gap_s * 1e9)))
         self.received = 0
         self.published = 0
         self.resets = 0
@@ -303,6 +353,7 @@ class PoseNode(Node):
             self._drop(why)
         if result.restart:
             self._resampler.reset()
+            self.loss.reset()
             self.resets += 1
             self._last_reset_gap_s = (result.accepted[0][0] - last) * 1e-9
             self.get_logger().warn(
@@ -310,6 +361,7 @@ class PoseNode(Node):
                 f"{self._last_reset_gap_s:.3f} s, max_gap_s = {self.max_gap_s}): restarting")
             self.publish_diagnostics()
         for s, T_s in result.accepted:
+            self.loss.add(s)
             self._publish(self._resampler.add(s, T_s)[0])
         return None
 
@@ -347,6 +399,7 @@ class PoseNode(Node):
             [("received", self.received), ("published", self.published),
              ("dropped", dropped), *((f"dropped_{k}", v) for k, v in self.drop_counts.items()),
              ("resets", self.resets), ("last_reset_gap_s", self._last_reset_gap_s),
+             ("input_gaps", self.loss.gaps), ("input_missing", self.loss.missing),
              ("held_for_resync", self._gate.held),
              ("rate_hz", self.rate_hz)])
         self.diag_pub.publish(diagnostic_array(self, status))
