@@ -24,8 +24,17 @@ runs them: the pose node on its own single-threaded executor, the estimator on a
 multi-threaded one. The bag's `/tf_static` and floor height are published latched first.
 
 Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
-its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max and the drops and
-degradations by cause (pose node and estimator counters).
+its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max, the drops and
+degradations by cause (pose node and estimator counters), the input lost on the way (poses
+sent but never received by the pose node, and the gaps both nodes count from the stamps), and
+how the frames came: the largest burst (frames received less than `BURST_GAP_S` apart), the
+jitter (std of the intervals between received frames), the estimator's real-time factor (the
+stream seconds it published / the seconds its worker was busy) and the foot skate of the
+received bodies (from the skeleton markers).
+
+`egoallo bench --dds-latency SECONDS` (`run_dds_latency`) soaks each streaming preset of the
+estimator (`stream_mode`: the old `windowed` defaults, then `low_latency`) one after the other
+in one run and reports these figures side by side.
 """
 
 from __future__ import annotations
@@ -38,6 +47,11 @@ import numpy as np
 
 from egoallo_ros.io import bags
 from egoallo_ros.io import ros_convert as rc
+
+#: Frames received closer together than this are one burst (`max_burst_frames`).
+BURST_GAP_S = 0.005
+#: The presets `run_dds_latency` compares, in order: the old defaults, then low latency.
+DDS_LATENCY_MODES = ("windowed", "low_latency")
 
 
 def _rss_mb() -> float:
@@ -76,19 +90,24 @@ def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, n
 
 
 def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s: float = 5.0,
-             log: Callable[[str], None] = print) -> dict[str, Any]:
+             log: Callable[[str], None] = print, estimator_params: dict[str, Any] | None = None,
+             warmup_s: float = 0.0) -> dict[str, Any]:
     """Soak the nodes for `seconds` of live input; the report (see the module docstring).
 
     `bag` gives `/tf_static` and the floor height (and the device poses without
-    `device_csv`, an MPS trajectory of the same recording). The DDS environment must already be
-    loopback-only (the CLI sees to it).
+    `device_csv`, an MPS trajectory of the same recording). `estimator_params` override the
+    estimator's defaults. Frames of poses sent in the first `warmup_s` (the first window's
+    one-off start-up) are left out of the overall latency and burst figures, not of the
+    intervals. The DDS environment must already be loopback-only (the CLI sees to it).
     """
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
+    from visualization_msgs.msg import Marker, MarkerArray
 
     from egoallo_ros.nodes.bag_player import message_class
     from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
@@ -126,7 +145,8 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
     nodes: list[Any] = []
     try:
         pose = PoseNode(context=context)
-        est = EstimatorNode(context=context)
+        est = EstimatorNode(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in (estimator_params or {}).items()])
         driver = Node("egoallo_soak_driver", context=context)
         nodes += [pose, est, driver]
         single.add_node(pose)
@@ -142,14 +162,24 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         for pub, (_, _, raw) in zip(latched, [r for r in records if r[0] != bags.DEVICE_POSE]):
             pub.publish(raw)
         received: list[tuple[int, float]] = []
+        bodies: dict[int, np.ndarray] = {}
         lock = threading.Lock()
 
         def on_joints(msg: JointState) -> None:
             with lock:
                 received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
 
-        driver.create_subscription(JointState, f"/humans/bodies/{est.body_id}/joint_states",
-                                   on_joints, BURST_QOS)
+        def on_markers(msg: MarkerArray) -> None:
+            spheres = [m for m in msg.markers
+                       if m.action == Marker.ADD and m.type == Marker.SPHERE_LIST]
+            if spheres:
+                joints = np.array([[p.x, p.y, p.z] for m in spheres for p in m.points])
+                with lock:
+                    bodies[rc.stamp_ns(spheres[0].header.stamp)] = joints
+
+        prefix = f"/humans/bodies/{est.body_id}"
+        driver.create_subscription(JointState, f"{prefix}/joint_states", on_joints, BURST_QOS)
+        driver.create_subscription(MarkerArray, f"{prefix}/markers", on_markers, BURST_QOS)
         pose_pub = driver.create_publisher(type(poses[0]), pose.input_topic, QoSProfile(
             depth=1000, reliability=ReliabilityPolicy.RELIABLE))
         deadline = time.monotonic() + 60.0
@@ -184,28 +214,53 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         rss.append((time.monotonic() - start, _rss_mb()))
         with lock:
             got = list(received)
+            skeletons = [bodies[s] for s in sorted(bodies)]
         counts = {"pose": {"received": pose.received, "published": pose.published,
-                           "resets": pose.resets, **pose.drop_counts},
+                           "resets": pose.resets, **pose.drop_counts,
+                           "input_gaps": pose.loss.gaps, "input_missing": pose.loss.missing},
                   "estimator": dict(est.counts)}
+        busy_s, period_s, mode = est.worker_busy_s, 1.0 / est.rate_hz, est.stream_mode
     finally:
         for ex in (single, multi):
             ex.shutdown(timeout_sec=5.0)
         for node in reversed(nodes):
             node.destroy_node()
         rclpy.shutdown(context=context)
-    report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s)
+    report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s,
+                     warmup_s)
+    report["stream_mode"] = mode
+    report["lost"] = {
+        "sent_not_received_by_pose_node": int(len(stamps) - counts["pose"]["received"]),
+        "pose_node_input_missing": counts["pose"]["input_missing"],
+        "estimator_input_missing": counts["estimator"]["input_missing"]}
+    report["worker_busy_s"] = busy_s
+    published = counts["estimator"]["frames_published"]
+    report["streaming_rtf"] = published * period_s / busy_s if busy_s > 0 else None
+    if len(skeletons) > 1 and all(b.shape == (52, 3) for b in skeletons):
+        from egoallo_ros.pipeline.metrics import foot_skate
+
+        joints = np.stack(skeletons)
+        report["foot_skate"] = foot_skate(joints)
+        report["foot_skate_per_frame"] = report["foot_skate"] / (len(joints) - 1)
+    else:
+        report["foot_skate"] = report["foot_skate_per_frame"] = None
     return {"source": device_csv or bag, **report}
 
 
 def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,
             end_input: float, got: list[tuple[int, float]], rss: list[tuple[float, float]],
-            counts: dict[str, Any], interval_s: float) -> dict[str, Any]:
-    """Rates, latencies and memory per interval and overall."""
+            counts: dict[str, Any], interval_s: float, warmup_s: float = 0.0) -> dict[str, Any]:
+    """Rates, latencies, bursts and memory per interval and overall."""
     frame_stamps = np.array([s for s, _ in got], dtype=np.int64)
     recv = np.array([w for _, w in got])
     # A grid stamp can be emitted once the first device pose at or after it was published.
     first = np.clip(np.searchsorted(stamps, frame_stamps, side="left"), 0, len(stamps) - 1)
     latency = recv - sent_wall[first] if len(got) else np.zeros(0)
+    steady = sent_wall[first] - start >= warmup_s if len(got) else np.zeros(0, bool)
+    order = np.sort(recv[steady])
+    gaps = np.diff(order)
+    # Bursts: runs of frames received less than BURST_GAP_S apart.
+    runs = np.diff(np.flatnonzero(np.r_[True, gaps >= BURST_GAP_S, True]))
 
     def stats(x: np.ndarray) -> dict[str, float | None]:
         if not len(x):
@@ -227,8 +282,58 @@ def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: fl
         "input_poses": int(len(stamps)), "input_hz": float(len(stamps) / max(input_s, 1e-9)),
         "frames": int(len(got)),
         "output_hz": float(np.sum(recv <= end_input) / max(input_s, 1e-9)) if len(got) else 0.0,
-        "latency": stats(latency), "intervals": intervals,
+        "latency": stats(latency[steady]), "warmup_s": warmup_s,
+        "max_burst_frames": int(runs.max()) if len(order) else 0,
+        "output_jitter_ms": float(np.std(gaps) * 1e3) if len(gaps) > 1 else None,
+        "intervals": intervals,
         "rss_mb": {"start": rss_mb[0], "end": rss_mb[-1], "max": max(rss_mb),
                    "samples": [(round(t, 1), round(m, 1)) for t, m in rss]},
         "drops": counts,
     }
+
+
+#: The figures `run_dds_latency` puts side by side (report key → table column).
+DDS_LATENCY_COLUMNS = {"latency_p50_s": "p50 s", "latency_p95_s": "p95 s",
+                       "latency_max_s": "max s", "max_burst_frames": "burst",
+                       "output_jitter_ms": "jitter ms", "streaming_rtf": "RTF",
+                       "output_hz": "out Hz", "foot_skate_per_frame": "skate/frame"}
+
+
+def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
+                    modes: tuple[str, ...] = DDS_LATENCY_MODES, warmup_s: float = 2.0,
+                    estimator_params: dict[str, Any] | None = None,
+                    log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Soak each `stream_mode` for `seconds`, one after the other; the figures side by side.
+
+    Latency here is what a consumer over DDS sees: a pose sent by the driver → its frame's
+    joint state received, through the real pose node and estimator (`run_soak`).
+    """
+    out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
+    for mode in modes:
+        soak = run_soak(seconds, bag, device_csv, log=log, warmup_s=warmup_s,
+                        estimator_params={**(estimator_params or {}), "stream_mode": mode})
+        lat = soak["latency"]
+        out["modes"][mode] = {
+            "latency_p50_s": lat["p50_s"], "latency_p95_s": lat["p95_s"],
+            "latency_max_s": lat["max_s"],
+            **{k: soak[k] for k in ("max_burst_frames", "output_jitter_ms", "streaming_rtf",
+                                    "output_hz", "foot_skate", "foot_skate_per_frame",
+                                    "frames", "input_hz", "lost", "worker_busy_s")},
+            "resets": soak["drops"]["estimator"]["resets"],
+            "windows_skipped": soak["drops"]["estimator"]["windows_skipped"],
+            "rss_mb": soak["rss_mb"]["max"], "soak": soak}
+        log(f"dds latency {mode}: " + format_dds_latency(out).splitlines()[-1])
+    return out
+
+
+def format_dds_latency(report: dict[str, Any]) -> str:
+    """`run_dds_latency`'s figures as a plain-text table, one row per mode."""
+    def cell(v: Any) -> str:
+        return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+    lines = [f"{'over DDS (' + str(round(report['seconds'])) + ' s)':22s} "
+             + " ".join(f"{c:>11s}" for c in DDS_LATENCY_COLUMNS.values())]
+    for mode, r in report["modes"].items():
+        cells = " ".join(f"{cell(r[k]):>11s}" for k in DDS_LATENCY_COLUMNS)
+        lines.append(f"{mode:22s} {cells}")
+    return "\n".join(lines)

@@ -31,6 +31,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--soak", type=float, default=None, metavar="SECONDS",
                    help="instead: the real Aria walk at 1 kHz through the real nodes over DDS "
                         "for SECONDS (output rate, latency, RSS over time, drops by cause)")
+    p.add_argument("--dds-latency", type=float, default=None, metavar="SECONDS",
+                   help="instead: that soak for SECONDS per streaming preset (stream_mode "
+                        "windowed, then low_latency) in one run: latency p50/p95/max (pose "
+                        "sent -> its joint state received), bursts, jitter, RTF, output rate, "
+                        "foot skate, side by side")
     p.set_defaults(func=_bench)
 
 
@@ -114,31 +119,35 @@ def _latency(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    if args.soak is not None:
+    if args.soak is not None or args.dds_latency is not None:
         return _soak(args)
     return run_from_args(args)
 
 
 def _soak(args: argparse.Namespace) -> int:
-    """`--soak SECONDS`: print the soak report as JSON (and write it with --json)."""
+    """`--soak` / `--dds-latency SECONDS`: print the report (and write it with --json)."""
     import json
 
     import os
 
     from egoallo_ros.io.demo_data import demo_bag
     from egoallo_ros.nodes import dds_env
-    from egoallo_ros.soak import run_soak
+    from egoallo_ros.soak import format_dds_latency, run_dds_latency, run_soak
 
-    if not args.soak > 0:
-        raise ValueError(f"--soak needs a positive number of seconds, got {args.soak}")
+    soak = args.soak is not None
+    seconds = args.soak if soak else args.dds_latency
+    if not seconds > 0:
+        raise ValueError(f"{'--soak' if soak else '--dds-latency'} needs a positive number of "
+                         f"seconds, got {seconds}")
     dds_env.apply(os.environ, os.getpid(), force=False)  # the caller's own settings win
     # The real 1 kHz walk of the same recording when the shared Aria sample is there.
     csv = (Path(__file__).resolve().parents[3] / "shared" / "data" / "aria" / "mps_sample"
            / "trajectory" / "closed_loop_trajectory.csv")
-    report = run_soak(args.soak, str(demo_bag()), str(csv) if csv.is_file() else None,
-                      log=lambda s: print(s, flush=True))
+    source = str(csv) if csv.is_file() else None
+    run = run_soak if soak else run_dds_latency
+    report = run(seconds, str(demo_bag()), source, log=lambda s: print(s, flush=True))
     text = json.dumps(report, indent=1)
-    print(text)
+    print(text if soak else format_dds_latency(report))
     if args.json:
         Path(args.json).write_text(text + "\n")
     return 0
