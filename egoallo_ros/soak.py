@@ -20,8 +20,11 @@ device poses (the MPS `closed_loop_trajectory.csv`; without it the demo bag's ow
 are published in real time, ping-ponged (forward, then backward in time order with the
 clock still running forward) so the walk stays continuous for as long as asked, into the pose
 node and the estimator with their default parameters (the shipped prior), as `egoallo_bringup`
-runs them: the pose node on its own single-threaded executor, the estimator on a
-multi-threaded one. The bag's `/tf_static` and floor height are published latched first.
+runs them (one process): the pose node on its own single-threaded executor, the estimator on
+a multi-threaded one. The world outside the bringup runs in a second process (`_world`), as it
+does live: it publishes the bag's `/tf_static` and floor height latched, then the poses, and
+receives the outputs like any consumer, so its 1 kHz publishing and its decoding take no time
+from the nodes' interpreter. Times are on the one monotonic clock both processes share.
 
 Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
 its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max, the drops and
@@ -39,6 +42,7 @@ in one run and reports these figures side by side.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any, Callable
@@ -64,6 +68,17 @@ def _rss_mb() -> float:
     except OSError:
         pass
     return 0.0
+
+
+def _cpu_s(tid: int | None = None) -> float:
+    """User + system CPU seconds of this process, or of its thread `tid` (0 without /proc)."""
+    path = f"/proc/self/task/{tid}/stat" if tid is not None else "/proc/self/stat"
+    try:
+        with open(path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -100,127 +115,96 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
     one-off start-up) are left out of the overall latency and burst figures, not of the
     intervals. The DDS environment must already be loopback-only (the CLI sees to it).
     """
+    import multiprocessing
+
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
-    from visualization_msgs.msg import Marker, MarkerArray
 
+    from egoallo_ros.geometry import pose_to_wxyz_xyz
     from egoallo_ros.nodes.bag_player import message_class
-    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
     from egoallo_ros.nodes.estimator_node import EstimatorNode
     from egoallo_ros.nodes.pose_node import PoseNode
 
     with bags.open_bag(bag) as reader:
         records = [(c.topic, c.msgtype, bytes(raw)) for c, _, raw in bags.iter_messages(
             reader, [bags.DEVICE_POSE, bags.TF_STATIC, bags.FLOOR_HEIGHT])]
-    poses = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
-             if topic == bags.DEVICE_POSE]
     if device_csv is not None:
-        from geometry_msgs.msg import PoseStamped
-
-        from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
         from egoallo_ros.io.aria import read_closed_loop_trajectory
 
         traj = read_closed_loop_trajectory(device_csv)
-        poses = []
-        for s, T in zip(traj.timestamps_ns.tolist(), traj.T_world_device):
-            msg = PoseStamped()
-            msg.header.stamp, msg.header.frame_id = ns_to_stamp(int(s)), bags.WORLD_FRAME
-            p, q = msg.pose.position, msg.pose.orientation
-            (p.x, p.y, p.z), (q.x, q.y, q.z, q.w) = wxyz_xyz_to_pose(T)
-            poses.append(msg)
-    if len(poses) < 2:
+        pose_stamps = np.asarray(traj.timestamps_ns, dtype=np.int64)
+        T_poses = np.asarray(traj.T_world_device, dtype=np.float64)
+    else:
+        msgs = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
+                if topic == bags.DEVICE_POSE]
+        pose_stamps = np.array([rc.stamp_ns(m.header.stamp) for m in msgs], dtype=np.int64)
+        T_poses = np.array([pose_to_wxyz_xyz(
+            (m.pose.position.x, m.pose.position.y, m.pose.position.z),
+            (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+             m.pose.orientation.w)) for m in msgs]).reshape(-1, 7)
+    if len(pose_stamps) < 2:
         raise ValueError(f"{bag}: fewer than 2 poses on {bags.DEVICE_POSE}")
-    order, stamps = _ping_pong_stamps(
-        np.array([rc.stamp_ns(p.header.stamp) for p in poses], dtype=np.int64), seconds)
+    order, stamps = _ping_pong_stamps(pose_stamps, seconds)
 
     context = rclpy.Context()
     rclpy.init(context=context)
     single = SingleThreadedExecutor(context=context)
     multi = MultiThreadedExecutor(num_threads=3, context=context)
     nodes: list[Any] = []
+    # The world outside the bringup (the device's publisher, a consumer) is another process,
+    # as it is live: its 1 kHz publishing and its decoding do not take this process's GIL.
+    pipe, child_end = multiprocessing.get_context("spawn").Pipe()
+    world = multiprocessing.get_context("spawn").Process(
+        target=_world, args=(child_end,), daemon=True, name="egoallo_soak_world")
+    world.start()
     try:
         pose = PoseNode(context=context)
         est = EstimatorNode(context=context, parameter_overrides=[
             Parameter(k, value=v) for k, v in (estimator_params or {}).items()])
-        driver = Node("egoallo_soak_driver", context=context)
-        nodes += [pose, est, driver]
+        nodes += [pose, est]
         single.add_node(pose)
-        for node in (est, driver):
-            multi.add_node(node)
+        multi.add_node(est)
         threads = [threading.Thread(target=ex.spin, daemon=True) for ex in (single, multi)]
         for t in threads:
             t.start()
-        latched = [driver.create_publisher(message_class(t), topic,
-                                           TF_STATIC_QOS if topic == bags.TF_STATIC
-                                           else LATCHED_QOS)
-                   for topic, t, _ in records if topic != bags.DEVICE_POSE]
-        for pub, (_, _, raw) in zip(latched, [r for r in records if r[0] != bags.DEVICE_POSE]):
-            pub.publish(raw)
-        received: list[tuple[int, float]] = []
-        bodies: dict[int, np.ndarray] = {}
-        lock = threading.Lock()
-
-        def on_joints(msg: JointState) -> None:
-            with lock:
-                received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
-
-        def on_markers(msg: MarkerArray) -> None:
-            spheres = [m for m in msg.markers
-                       if m.action == Marker.ADD and m.type == Marker.SPHERE_LIST]
-            if spheres:
-                joints = np.array([[p.x, p.y, p.z] for m in spheres for p in m.points])
-                with lock:
-                    bodies[rc.stamp_ns(spheres[0].header.stamp)] = joints
-
-        prefix = f"/humans/bodies/{est.body_id}"
-        driver.create_subscription(JointState, f"{prefix}/joint_states", on_joints, BURST_QOS)
-        driver.create_subscription(MarkerArray, f"{prefix}/markers", on_markers, BURST_QOS)
-        pose_pub = driver.create_publisher(type(poses[0]), pose.input_topic, QoSProfile(
-            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        pipe.send({"latched": [r for r in records if r[0] != bags.DEVICE_POSE],
+                   "T": T_poses[order], "stamps": stamps, "input_topic": pose.input_topic,
+                   "prefix": f"/humans/bodies/{est.body_id}"})
         deadline = time.monotonic() + 60.0
         while pose._T_device_cpf is None or est._floor_z is None:
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or not world.is_alive():
                 raise TimeoutError("soak: the nodes never got /tf_static and the floor")
             time.sleep(0.05)
         log(f"soak: {seconds:.0f} s of {device_csv or bag} in real time (ping-pong), "
             f"{len(stamps)} poses")
-        sent_wall = np.zeros(len(stamps))
         rss = [(0.0, _rss_mb())]
+        cpu0 = (_cpu_s(), _cpu_s(threads[0].native_id))
+        pipe.send("go")
         start = time.monotonic()
-        next_sample = interval_s
-        for i, (k, s) in enumerate(zip(order, stamps)):
-            due = start + (s - stamps[0]) * 1e-9
-            delay = due - time.monotonic()
-            if delay > 0.002:
-                time.sleep(delay)
-            msg = poses[k]
-            msg.header.stamp = ns_to_stamp(int(s))
-            pose_pub.publish(msg)
-            sent_wall[i] = time.monotonic()
-            if sent_wall[i] - start >= next_sample:
-                rss.append((sent_wall[i] - start, _rss_mb()))
-                next_sample += interval_s
-        end_input = time.monotonic()
+        while not pipe.poll(interval_s):
+            rss.append((time.monotonic() - start, _rss_mb()))
+        sent_wall, start, end_input = pipe.recv()
+        cpu = {"process": _cpu_s() - cpu0[0],
+               "pose_node_thread": _cpu_s(threads[0].native_id) - cpu0[1]}
         # Drain: the last windows and the idle flush.
         deadline = end_input + 30.0 + est.idle_flush_s
         while time.monotonic() < deadline and (est._queue or est.estimator.pending_frames):
             time.sleep(0.1)
         time.sleep(0.5)
         rss.append((time.monotonic() - start, _rss_mb()))
-        with lock:
-            got = list(received)
-            skeletons = [bodies[s] for s in sorted(bodies)]
+        pipe.send("collect")
+        got, skeletons = pipe.recv()
         counts = {"pose": {"received": pose.received, "published": pose.published,
                            "resets": pose.resets, **pose.drop_counts,
                            "input_gaps": pose.loss.gaps, "input_missing": pose.loss.missing},
                   "estimator": dict(est.counts)}
         busy_s, period_s, mode = est.worker_busy_s, 1.0 / est.rate_hz, est.stream_mode
     finally:
+        world.join(timeout=10.0)
+        if world.is_alive():
+            world.terminate()
         for ex in (single, multi):
             ex.shutdown(timeout_sec=5.0)
         for node in reversed(nodes):
@@ -234,6 +218,9 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         "pose_node_input_missing": counts["pose"]["input_missing"],
         "estimator_input_missing": counts["estimator"]["input_missing"]}
     report["worker_busy_s"] = busy_s
+    # What the nodes' process used while the input ran: the 1 kHz pose node's own share.
+    report["cpu_share_of_a_core"] = {k: v / max(report["input_seconds"], 1e-9)
+                                     for k, v in cpu.items()}
     published = counts["estimator"]["frames_published"]
     report["streaming_rtf"] = published * period_s / busy_s if busy_s > 0 else None
     if len(skeletons) > 1 and all(b.shape == (52, 3) for b in skeletons):
@@ -245,6 +232,86 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
     else:
         report["foot_skate"] = report["foot_skate_per_frame"] = None
     return {"source": device_csv or bag, **report}
+
+
+def _world(pipe: Any) -> None:
+    """The soak's other process: publish the latched inputs and the poses, collect the frames.
+
+    Protocol (`run_soak`): gets the inputs, waits for "go", publishes the poses in real time,
+    sends back (send times, start, end) on the shared monotonic clock, then on "collect" the
+    received (stamp, time) pairs and the skeletons (52, 3) in stamp order.
+    """
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
+    from egoallo_ros.nodes.bag_player import message_class
+    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
+
+    job = pipe.recv()
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("egoallo_soak_world", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    received: list[tuple[int, float]] = []
+    bodies: dict[int, np.ndarray] = {}
+    lock = threading.Lock()
+
+    def on_joints(msg: JointState) -> None:
+        with lock:
+            received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
+
+    def on_markers(msg: MarkerArray) -> None:
+        spheres = [m for m in msg.markers
+                   if m.action == Marker.ADD and m.type == Marker.SPHERE_LIST]
+        if spheres:
+            joints = np.array([[p.x, p.y, p.z] for m in spheres for p in m.points])
+            with lock:
+                bodies[rc.stamp_ns(spheres[0].header.stamp)] = joints
+
+    try:
+        latched = [node.create_publisher(message_class(t), topic, TF_STATIC_QOS
+                                         if topic == bags.TF_STATIC else LATCHED_QOS)
+                   for topic, t, _ in job["latched"]]
+        for pub, (_, _, raw) in zip(latched, job["latched"]):
+            pub.publish(raw)
+        node.create_subscription(JointState, f"{job['prefix']}/joint_states", on_joints,
+                                 BURST_QOS)
+        node.create_subscription(MarkerArray, f"{job['prefix']}/markers", on_markers,
+                                 BURST_QOS)
+        pose_pub = node.create_publisher(PoseStamped, job["input_topic"], QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        stamps, T = job["stamps"], job["T"]
+        msg = PoseStamped()
+        msg.header.frame_id = bags.WORLD_FRAME
+        sent_wall = np.zeros(len(stamps))
+        if pipe.recv() != "go":
+            return
+        start = time.monotonic()
+        for i, s in enumerate(stamps.tolist()):
+            delay = start + (s - int(stamps[0])) * 1e-9 - time.monotonic()
+            if delay > 0.002:
+                time.sleep(delay)
+            msg.header.stamp = ns_to_stamp(s)
+            p, q = msg.pose.position, msg.pose.orientation
+            (p.x, p.y, p.z), (q.x, q.y, q.z, q.w) = wxyz_xyz_to_pose(T[i])
+            pose_pub.publish(msg)
+            sent_wall[i] = time.monotonic()
+        pipe.send((sent_wall, start, time.monotonic()))
+        if pipe.recv() == "collect":
+            with lock:
+                pipe.send((list(received), [bodies[s] for s in sorted(bodies)]))
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.shutdown(context=context)
 
 
 def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,
