@@ -157,6 +157,7 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
         pub.publish(pose_msg(s, T_world_device((s - BASE_NS) * 1e-9)))
     wait_for(lambda: len(joints) >= 39 - est.lookahead - 1, 120, "the frames of 40 poses")
     wait_for(lambda: est.counts["frames_published"] == 39, 30, "the idle flush")
+    wait_for(lambda: len(joints) == 39, 10, "every joint state")
     # Every window published at most hop frames, but the final flush (the lookahead).
     first = list(est.window_first_stamps)
     js = [stamp_to_ns(m.header.stamp) for m in joints]
