@@ -275,7 +275,7 @@ class EstimatorNode(Node):
         self._recent_latency: deque[tuple[float, float]] = deque()
         #: Seconds the worker spent feeding, sampling and publishing (busy fraction, RTF).
         self.worker_busy_s = 0.0
-        self._last_arrived: int | None = None  # newest CPF stamp that arrived (loss count)
+        self._last_arrived: int | None = None  # the last CPF stamp that came (loss count)
         self._stamp_latency_s = 0.0
         self._floor_z: float | None = None
 
@@ -545,9 +545,10 @@ class EstimatorNode(Node):
         """Count CPF poses lost before they reached us (a step of 1.5–30 periods: `input_*`).
 
         The pose node's grid is exact, so such a step is poses DDS (or the pose node) lost; a
-        pose-node restart after a long input gap can show here too.
+        pose-node restart after a long input gap can show here too. Steps back (a restarted
+        clock, an outlier) count nothing; each step is taken from the last stamp that came.
         """
-        last, self._last_arrived = self._last_arrived, max(stamp, self._last_arrived or stamp)
+        last, self._last_arrived = self._last_arrived, stamp
         if last is None or stamp <= last:
             return
         step = stamp - last
