@@ -600,14 +600,16 @@ def _pose_slots(pose: Any) -> list[tuple[Any, str]]:
 
 
 class FrameCdr:
-    """`to_cdr` of every `frame_outputs` message, at a fraction of the cost (the node's path).
+    """`to_cdr` of every `frame_outputs` message, at a fraction of the cost (for the node).
 
     Why: a frame's messages hold up to 159 transforms, 154 marker points and 153 joint angles;
-    built as rosbags objects and serialized field by field they cost ≈ 10 ms per frame, a third
-    of a 30 Hz period. For given names their layout never changes (the strings and sequence
-    lengths are fixed), so each is serialized once as a `_Template`, and a frame only writes
-    its stamp and its float64 values, computed with vectorised numpy, into a copy. The bytes
-    decode to the same messages as `frame_outputs` (test/test_frame_cdr.py).
+    built as rosbags objects and serialized field by field they cost ≈ 5 ms per frame on this
+    CPU, idle (`bench/bench_outputs.py`), a sixth of a 30 Hz period. For given names their
+    layout never changes (the strings and sequence lengths are fixed), so each is serialized
+    once as a `_Template`, and a frame only writes its stamp and its float64 values, computed
+    with vectorised numpy, into a copy. The bytes
+    decode to the same messages as `frame_outputs` (test/test_frame_cdr.py). Not yet on the
+    estimator's publish path (README, Performance: a live test stalls with it).
     """
 
     def __init__(self, names: OutputNames = OutputNames()) -> None:

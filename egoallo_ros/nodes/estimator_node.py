@@ -247,7 +247,6 @@ class EstimatorNode(Node):
         #: Set while the CPF stream's steady step is not one period (a rate_hz mismatch).
         self.rate_error = ""
         self._names = self._output_names(self.teleop_frames)
-        self._frame_cdr = rc.FrameCdr(self._names)
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         #: Rest offsets (51, 3) of the latched URDF: the joint transforms on /tf use them.
         self._offsets: np.ndarray | None = None
@@ -506,7 +505,6 @@ class EstimatorNode(Node):
         if teleop != self.teleop_frames:
             self.teleop_frames = teleop
             self._names = self._output_names(teleop)
-            self._frame_cdr = rc.FrameCdr(self._names)
         if "guidance" in values or "hand_guidance_mode" in values:
             self.guidance = values.get("guidance", self.guidance)
             self.hand_guidance_mode = values.get("hand_guidance_mode", self.hand_guidance_mode)
@@ -808,11 +806,11 @@ class EstimatorNode(Node):
                 self._send(key, msg)
             self._set_description(shape["urdf"].data)
         for f in frames:
-            outputs = self._frame_cdr(f, offsets=self._offsets, tf=self.publish_tf,
-                                      joint_tf=self.publish_joint_tf,
-                                      markers=self.publish_markers)
-            for key, data in outputs.items():
-                self.output_pubs[key].publish(data)
+            outputs = rc.frame_outputs(f, self._names, offsets=self._offsets,
+                                       tf=self.publish_tf, joint_tf=self.publish_joint_tf,
+                                       markers=self.publish_markers)
+            for key, msg in outputs.items():
+                self._send(key, msg)
             self.counts["frames_published"] += 1
         now = time.monotonic()
         newest = frames[-1].timestamp_ns
