@@ -20,16 +20,29 @@ device poses (the MPS `closed_loop_trajectory.csv`; without it the demo bag's ow
 are published in real time, ping-ponged (forward, then backward in time order with the
 clock still running forward) so the walk stays continuous for as long as asked, into the pose
 node and the estimator with their default parameters (the shipped prior), as `egoallo_bringup`
-runs them: the pose node on its own single-threaded executor, the estimator on a
-multi-threaded one. The bag's `/tf_static` and floor height are published latched first.
+runs them (one process): the pose node on its own single-threaded executor, the estimator on
+a multi-threaded one. The world outside the bringup runs in a second process (`_world`), as it
+does live: it publishes the bag's `/tf_static` and floor height latched, then the poses, and
+receives the outputs like any consumer, so its 1 kHz publishing and its decoding take no time
+from the nodes' interpreter. Times are on the one monotonic clock both processes share.
 
 Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
-its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max and the drops and
-degradations by cause (pose node and estimator counters).
+its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max, the drops and
+degradations by cause (pose node and estimator counters), the input lost on the way (poses
+sent but never received by the pose node, and the gaps both nodes count from the stamps), and
+how the frames came: the largest burst (frames received less than `BURST_GAP_S` apart), the
+jitter (std of the intervals between received frames), the estimator's real-time factor (the
+stream seconds it published / the seconds its worker was busy) and the foot skate of the
+received bodies (from the skeleton markers).
+
+`egoallo bench --dds-latency SECONDS` (`run_dds_latency`) soaks each streaming preset of the
+estimator (`stream_mode`: the old `windowed` defaults, then `low_latency`) one after the other
+in one run and reports these figures side by side.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Any, Callable
@@ -38,6 +51,11 @@ import numpy as np
 
 from egoallo_ros.io import bags
 from egoallo_ros.io import ros_convert as rc
+
+#: Frames received closer together than this are one burst (`max_burst_frames`).
+BURST_GAP_S = 0.005
+#: The presets `run_dds_latency` compares, in order: the old defaults, then low latency.
+DDS_LATENCY_MODES = ("windowed", "low_latency")
 
 
 def _rss_mb() -> float:
@@ -50,6 +68,17 @@ def _rss_mb() -> float:
     except OSError:
         pass
     return 0.0
+
+
+def _cpu_s(tid: int | None = None) -> float:
+    """User + system CPU seconds of this process, or of its thread `tid` (0 without /proc)."""
+    path = f"/proc/self/task/{tid}/stat" if tid is not None else "/proc/self/stat"
+    try:
+        with open(path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -76,136 +105,229 @@ def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, n
 
 
 def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s: float = 5.0,
-             log: Callable[[str], None] = print) -> dict[str, Any]:
+             log: Callable[[str], None] = print, estimator_params: dict[str, Any] | None = None,
+             warmup_s: float = 0.0) -> dict[str, Any]:
     """Soak the nodes for `seconds` of live input; the report (see the module docstring).
 
     `bag` gives `/tf_static` and the floor height (and the device poses without
-    `device_csv`, an MPS trajectory of the same recording). The DDS environment must already be
-    loopback-only (the CLI sees to it).
+    `device_csv`, an MPS trajectory of the same recording). `estimator_params` override the
+    estimator's defaults. Frames of poses sent in the first `warmup_s` (the first window's
+    one-off start-up) are left out of the overall latency and burst figures, not of the
+    intervals. The DDS environment must already be loopback-only (the CLI sees to it).
     """
+    import multiprocessing
+
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.parameter import Parameter
     from rclpy.serialization import deserialize_message
-    from sensor_msgs.msg import JointState
 
+    from egoallo_ros.geometry import pose_to_wxyz_xyz
     from egoallo_ros.nodes.bag_player import message_class
-    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
     from egoallo_ros.nodes.estimator_node import EstimatorNode
     from egoallo_ros.nodes.pose_node import PoseNode
 
     with bags.open_bag(bag) as reader:
         records = [(c.topic, c.msgtype, bytes(raw)) for c, _, raw in bags.iter_messages(
             reader, [bags.DEVICE_POSE, bags.TF_STATIC, bags.FLOOR_HEIGHT])]
-    poses = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
-             if topic == bags.DEVICE_POSE]
     if device_csv is not None:
-        from geometry_msgs.msg import PoseStamped
-
-        from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
         from egoallo_ros.io.aria import read_closed_loop_trajectory
 
         traj = read_closed_loop_trajectory(device_csv)
-        poses = []
-        for s, T in zip(traj.timestamps_ns.tolist(), traj.T_world_device):
-            msg = PoseStamped()
-            msg.header.stamp, msg.header.frame_id = ns_to_stamp(int(s)), bags.WORLD_FRAME
-            p, q = msg.pose.position, msg.pose.orientation
-            (p.x, p.y, p.z), (q.x, q.y, q.z, q.w) = wxyz_xyz_to_pose(T)
-            poses.append(msg)
-    if len(poses) < 2:
+        pose_stamps = np.asarray(traj.timestamps_ns, dtype=np.int64)
+        T_poses = np.asarray(traj.T_world_device, dtype=np.float64)
+    else:
+        msgs = [deserialize_message(raw, message_class(t)) for topic, t, raw in records
+                if topic == bags.DEVICE_POSE]
+        pose_stamps = np.array([rc.stamp_ns(m.header.stamp) for m in msgs], dtype=np.int64)
+        T_poses = np.array([pose_to_wxyz_xyz(
+            (m.pose.position.x, m.pose.position.y, m.pose.position.z),
+            (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+             m.pose.orientation.w)) for m in msgs]).reshape(-1, 7)
+    if len(pose_stamps) < 2:
         raise ValueError(f"{bag}: fewer than 2 poses on {bags.DEVICE_POSE}")
-    order, stamps = _ping_pong_stamps(
-        np.array([rc.stamp_ns(p.header.stamp) for p in poses], dtype=np.int64), seconds)
+    order, stamps = _ping_pong_stamps(pose_stamps, seconds)
 
     context = rclpy.Context()
     rclpy.init(context=context)
     single = SingleThreadedExecutor(context=context)
     multi = MultiThreadedExecutor(num_threads=3, context=context)
     nodes: list[Any] = []
+    # The world outside the bringup (the device's publisher, a consumer) is another process,
+    # as it is live: its 1 kHz publishing and its decoding do not take this process's GIL.
+    pipe, child_end = multiprocessing.get_context("spawn").Pipe()
+    world = multiprocessing.get_context("spawn").Process(
+        target=_world, args=(child_end,), daemon=True, name="egoallo_soak_world")
+    world.start()
     try:
         pose = PoseNode(context=context)
-        est = EstimatorNode(context=context)
-        driver = Node("egoallo_soak_driver", context=context)
-        nodes += [pose, est, driver]
+        est = EstimatorNode(context=context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in (estimator_params or {}).items()])
+        nodes += [pose, est]
         single.add_node(pose)
-        for node in (est, driver):
-            multi.add_node(node)
+        multi.add_node(est)
         threads = [threading.Thread(target=ex.spin, daemon=True) for ex in (single, multi)]
         for t in threads:
             t.start()
-        latched = [driver.create_publisher(message_class(t), topic,
-                                           TF_STATIC_QOS if topic == bags.TF_STATIC
-                                           else LATCHED_QOS)
-                   for topic, t, _ in records if topic != bags.DEVICE_POSE]
-        for pub, (_, _, raw) in zip(latched, [r for r in records if r[0] != bags.DEVICE_POSE]):
-            pub.publish(raw)
-        received: list[tuple[int, float]] = []
-        lock = threading.Lock()
-
-        def on_joints(msg: JointState) -> None:
-            with lock:
-                received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
-
-        driver.create_subscription(JointState, f"/humans/bodies/{est.body_id}/joint_states",
-                                   on_joints, BURST_QOS)
-        pose_pub = driver.create_publisher(type(poses[0]), pose.input_topic, QoSProfile(
-            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        pipe.send({"latched": [r for r in records if r[0] != bags.DEVICE_POSE],
+                   "T": T_poses[order], "stamps": stamps, "input_topic": pose.input_topic,
+                   "prefix": f"/humans/bodies/{est.body_id}"})
         deadline = time.monotonic() + 60.0
         while pose._T_device_cpf is None or est._floor_z is None:
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or not world.is_alive():
                 raise TimeoutError("soak: the nodes never got /tf_static and the floor")
             time.sleep(0.05)
         log(f"soak: {seconds:.0f} s of {device_csv or bag} in real time (ping-pong), "
             f"{len(stamps)} poses")
-        sent_wall = np.zeros(len(stamps))
         rss = [(0.0, _rss_mb())]
+        cpu0 = (_cpu_s(), _cpu_s(threads[0].native_id))
+        pipe.send("go")
         start = time.monotonic()
-        next_sample = interval_s
-        for i, (k, s) in enumerate(zip(order, stamps)):
-            due = start + (s - stamps[0]) * 1e-9
-            delay = due - time.monotonic()
-            if delay > 0.002:
-                time.sleep(delay)
-            msg = poses[k]
-            msg.header.stamp = ns_to_stamp(int(s))
-            pose_pub.publish(msg)
-            sent_wall[i] = time.monotonic()
-            if sent_wall[i] - start >= next_sample:
-                rss.append((sent_wall[i] - start, _rss_mb()))
-                next_sample += interval_s
-        end_input = time.monotonic()
+        while not pipe.poll(interval_s):
+            rss.append((time.monotonic() - start, _rss_mb()))
+        sent_wall, start, end_input = pipe.recv()
+        cpu = {"process": _cpu_s() - cpu0[0],
+               "pose_node_thread": _cpu_s(threads[0].native_id) - cpu0[1]}
         # Drain: the last windows and the idle flush.
         deadline = end_input + 30.0 + est.idle_flush_s
         while time.monotonic() < deadline and (est._queue or est.estimator.pending_frames):
             time.sleep(0.1)
         time.sleep(0.5)
         rss.append((time.monotonic() - start, _rss_mb()))
-        with lock:
-            got = list(received)
+        pipe.send("collect")
+        got, skeletons = pipe.recv()
         counts = {"pose": {"received": pose.received, "published": pose.published,
-                           "resets": pose.resets, **pose.drop_counts},
+                           "resets": pose.resets, **pose.drop_counts,
+                           "input_gaps": pose.loss.gaps, "input_missing": pose.loss.missing},
                   "estimator": dict(est.counts)}
+        busy_s, period_s, mode = est.worker_busy_s, 1.0 / est.rate_hz, est.stream_mode
     finally:
+        world.join(timeout=10.0)
+        if world.is_alive():
+            world.terminate()
         for ex in (single, multi):
             ex.shutdown(timeout_sec=5.0)
         for node in reversed(nodes):
             node.destroy_node()
         rclpy.shutdown(context=context)
-    report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s)
+    report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s,
+                     warmup_s)
+    report["stream_mode"] = mode
+    report["lost"] = {
+        "sent_not_received_by_pose_node": int(len(stamps) - counts["pose"]["received"]),
+        "pose_node_input_missing": counts["pose"]["input_missing"],
+        "estimator_input_missing": counts["estimator"]["input_missing"]}
+    report["worker_busy_s"] = busy_s
+    # What the nodes' process used while the input ran: the 1 kHz pose node's own share.
+    report["cpu_share_of_a_core"] = {k: v / max(report["input_seconds"], 1e-9)
+                                     for k, v in cpu.items()}
+    published = counts["estimator"]["frames_published"]
+    report["streaming_rtf"] = published * period_s / busy_s if busy_s > 0 else None
+    if len(skeletons) > 1 and all(b.shape == (52, 3) for b in skeletons):
+        from egoallo_ros.pipeline.metrics import foot_skate
+
+        joints = np.stack(skeletons)
+        report["foot_skate"] = foot_skate(joints)
+        report["foot_skate_per_frame"] = report["foot_skate"] / (len(joints) - 1)
+    else:
+        report["foot_skate"] = report["foot_skate_per_frame"] = None
     return {"source": device_csv or bag, **report}
+
+
+def _world(pipe: Any) -> None:
+    """The soak's other process: publish the latched inputs and the poses, collect the frames.
+
+    Protocol (`run_soak`): gets the inputs, waits for "go", publishes the poses in real time,
+    sends back (send times, start, end) on the shared monotonic clock, then on "collect" the
+    received (stamp, time) pairs and the skeletons (52, 3) in stamp order.
+    """
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
+    from egoallo_ros.nodes.bag_player import message_class
+    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
+
+    job = pipe.recv()
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("egoallo_soak_world", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    received: list[tuple[int, float]] = []
+    bodies: dict[int, np.ndarray] = {}
+    lock = threading.Lock()
+
+    def on_joints(msg: JointState) -> None:
+        with lock:
+            received.append((rc.stamp_ns(msg.header.stamp), time.monotonic()))
+
+    def on_markers(msg: MarkerArray) -> None:
+        spheres = [m for m in msg.markers
+                   if m.action == Marker.ADD and m.type == Marker.SPHERE_LIST]
+        if spheres:
+            joints = np.array([[p.x, p.y, p.z] for m in spheres for p in m.points])
+            with lock:
+                bodies[rc.stamp_ns(spheres[0].header.stamp)] = joints
+
+    try:
+        latched = [node.create_publisher(message_class(t), topic, TF_STATIC_QOS
+                                         if topic == bags.TF_STATIC else LATCHED_QOS)
+                   for topic, t, _ in job["latched"]]
+        for pub, (_, _, raw) in zip(latched, job["latched"]):
+            pub.publish(raw)
+        node.create_subscription(JointState, f"{job['prefix']}/joint_states", on_joints,
+                                 BURST_QOS)
+        node.create_subscription(MarkerArray, f"{job['prefix']}/markers", on_markers,
+                                 BURST_QOS)
+        pose_pub = node.create_publisher(PoseStamped, job["input_topic"], QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        stamps, T = job["stamps"], job["T"]
+        msg = PoseStamped()
+        msg.header.frame_id = bags.WORLD_FRAME
+        sent_wall = np.zeros(len(stamps))
+        if pipe.recv() != "go":
+            return
+        start = time.monotonic()
+        for i, s in enumerate(stamps.tolist()):
+            delay = start + (s - int(stamps[0])) * 1e-9 - time.monotonic()
+            if delay > 0.002:
+                time.sleep(delay)
+            msg.header.stamp = ns_to_stamp(s)
+            p, q = msg.pose.position, msg.pose.orientation
+            (p.x, p.y, p.z), (q.x, q.y, q.z, q.w) = wxyz_xyz_to_pose(T[i])
+            pose_pub.publish(msg)
+            sent_wall[i] = time.monotonic()
+        pipe.send((sent_wall, start, time.monotonic()))
+        if pipe.recv() == "collect":
+            with lock:
+                pipe.send((list(received), [bodies[s] for s in sorted(bodies)]))
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.shutdown(context=context)
 
 
 def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,
             end_input: float, got: list[tuple[int, float]], rss: list[tuple[float, float]],
-            counts: dict[str, Any], interval_s: float) -> dict[str, Any]:
-    """Rates, latencies and memory per interval and overall."""
+            counts: dict[str, Any], interval_s: float, warmup_s: float = 0.0) -> dict[str, Any]:
+    """Rates, latencies, bursts and memory per interval and overall."""
     frame_stamps = np.array([s for s, _ in got], dtype=np.int64)
     recv = np.array([w for _, w in got])
     # A grid stamp can be emitted once the first device pose at or after it was published.
     first = np.clip(np.searchsorted(stamps, frame_stamps, side="left"), 0, len(stamps) - 1)
     latency = recv - sent_wall[first] if len(got) else np.zeros(0)
+    steady = sent_wall[first] - start >= warmup_s if len(got) else np.zeros(0, bool)
+    order = np.sort(recv[steady])
+    gaps = np.diff(order)
+    # Bursts: runs of frames received less than BURST_GAP_S apart.
+    runs = np.diff(np.flatnonzero(np.r_[True, gaps >= BURST_GAP_S, True]))
 
     def stats(x: np.ndarray) -> dict[str, float | None]:
         if not len(x):
@@ -227,8 +349,58 @@ def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: fl
         "input_poses": int(len(stamps)), "input_hz": float(len(stamps) / max(input_s, 1e-9)),
         "frames": int(len(got)),
         "output_hz": float(np.sum(recv <= end_input) / max(input_s, 1e-9)) if len(got) else 0.0,
-        "latency": stats(latency), "intervals": intervals,
+        "latency": stats(latency[steady]), "warmup_s": warmup_s,
+        "max_burst_frames": int(runs.max()) if len(order) else 0,
+        "output_jitter_ms": float(np.std(gaps) * 1e3) if len(gaps) > 1 else None,
+        "intervals": intervals,
         "rss_mb": {"start": rss_mb[0], "end": rss_mb[-1], "max": max(rss_mb),
                    "samples": [(round(t, 1), round(m, 1)) for t, m in rss]},
         "drops": counts,
     }
+
+
+#: The figures `run_dds_latency` puts side by side (report key → table column).
+DDS_LATENCY_COLUMNS = {"latency_p50_s": "p50 s", "latency_p95_s": "p95 s",
+                       "latency_max_s": "max s", "max_burst_frames": "burst",
+                       "output_jitter_ms": "jitter ms", "streaming_rtf": "RTF",
+                       "output_hz": "out Hz", "foot_skate_per_frame": "skate/frame"}
+
+
+def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
+                    modes: tuple[str, ...] = DDS_LATENCY_MODES, warmup_s: float = 2.0,
+                    estimator_params: dict[str, Any] | None = None,
+                    log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Soak each `stream_mode` for `seconds`, one after the other; the figures side by side.
+
+    Latency here is what a consumer over DDS sees: a pose sent by the driver → its frame's
+    joint state received, through the real pose node and estimator (`run_soak`).
+    """
+    out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
+    for mode in modes:
+        soak = run_soak(seconds, bag, device_csv, log=log, warmup_s=warmup_s,
+                        estimator_params={**(estimator_params or {}), "stream_mode": mode})
+        lat = soak["latency"]
+        out["modes"][mode] = {
+            "latency_p50_s": lat["p50_s"], "latency_p95_s": lat["p95_s"],
+            "latency_max_s": lat["max_s"],
+            **{k: soak[k] for k in ("max_burst_frames", "output_jitter_ms", "streaming_rtf",
+                                    "output_hz", "foot_skate", "foot_skate_per_frame",
+                                    "frames", "input_hz", "lost", "worker_busy_s")},
+            "resets": soak["drops"]["estimator"]["resets"],
+            "windows_skipped": soak["drops"]["estimator"]["windows_skipped"],
+            "rss_mb": soak["rss_mb"]["max"], "soak": soak}
+        log(f"dds latency {mode}: " + format_dds_latency(out).splitlines()[-1])
+    return out
+
+
+def format_dds_latency(report: dict[str, Any]) -> str:
+    """`run_dds_latency`'s figures as a plain-text table, one row per mode."""
+    def cell(v: Any) -> str:
+        return "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+    lines = [f"{'over DDS (' + str(round(report['seconds'])) + ' s)':22s} "
+             + " ".join(f"{c:>11s}" for c in DDS_LATENCY_COLUMNS.values())]
+    for mode, r in report["modes"].items():
+        cells = " ".join(f"{cell(r[k]):>11s}" for k in DDS_LATENCY_COLUMNS)
+        lines.append(f"{mode:22s} {cells}")
+    return "\n".join(lines)
