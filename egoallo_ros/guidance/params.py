@@ -44,10 +44,15 @@ def hand_mode(images: bool, wrists: bool, image_mode: str = "hamer_wrist") -> st
 #: The post phase's skating term, (skate_weight, skate_vertical_scale) by name: the reference's
 #: (30 on all axes), and this project's default, which weighs horizontal sliding more and keeps
 #: the reference's weight (30) on vertical motion. On the val walks it brings foot skate from
-#: 0.84× to about half the unguided value, MPJPE unchanged (docs/motion_prior.md).
+#: 0.84× to about half the unguided value, MPJPE unchanged (docs/motion_prior.md). "streamed"
+#: is for guidance over a few new frames next to held published ones (`pipeline.stream`'s
+#: "live"): there each frame's feet are pulled towards frames that can no longer move, so the
+#: reference's weight froze the feet on locomotion (129 mm vs 57 unguided on a held-out walk)
+#: and 10 is what kept the motion (8 val clips: README, Performance).
 SKATING: dict[str, tuple[float, float]] = {
     "reference": (30.0, 1.0),
     "horizontal": (130.0, 30.0 / 130.0),
+    "streamed": (10.0, 1.0),
 }
 
 

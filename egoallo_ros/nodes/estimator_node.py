@@ -57,7 +57,7 @@ the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_
 
 `stream_mode` picks the streaming preset (`STREAM_PRESETS`): `windowed` (hop 16 over 128
 frames, bursts of 16, no guidance) or `low_latency` (`stream.LOW_LATENCY`: two frames every
-two poses, 4 frames of lookahead, live body guidance). The preset gives the defaults of the
+two poses, 3 frames of lookahead, live body guidance). The preset gives the defaults of the
 window parameters; any of them set explicitly wins. /diagnostics carries the latency a consumer
 sees (pose received → its frame published, in the node) as p50/p95 over the last
 `LATENCY_HORIZON_S`, `frames_behind` (poses queued or buffered without their frame yet), the
@@ -331,8 +331,8 @@ class EstimatorNode(Node):
         self.stream_mode: str = declare(
             self, "stream_mode", "windowed",
             "Streaming preset: windowed (hop 16 over 128 frames, frames in bursts of 16, no "
-            "guidance) or low_latency (hop 2 over 64 frames, 4 frames of lookahead, live body "
-            "guidance: every frame about 0.15 s plus one window after its pose). It gives the "
+            "guidance) or low_latency (hop 2 over 32 frames, 3 frames of lookahead, live body "
+            "guidance: every frame about 0.12 s plus one window after its pose). It gives the "
             "defaults of window, hop, lookahead, steps, warm_start, warm_steps, t_restart, "
             "guidance and guidance_iters; any of them set explicitly wins.",
             choices=tuple(STREAM_PRESETS))

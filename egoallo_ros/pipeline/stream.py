@@ -56,8 +56,10 @@ from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–6
 motion on a held-out walk (254–264 mm MPJPE against 146 mm for two calls from t = 1000), so
 the preset restarts from noise. Body guidance
 `"live"` runs a few LM iterations over only the frames up to the next sample, the two
-published frames before them held fixed (`guide(..., fixed_frames=...)`); the preset leaves it
-off, since holding the published feet froze them on locomotion (README, Known limits).
+published frames before them held fixed (`guide(..., fixed_frames=...)`), with a light
+skating weight (`guidance.params.SKATING["streamed"]`): at the post phase's weight each new
+frame's feet were pulled to the held ones and froze on locomotion (607 vs 57 mm on a held-out
+walk).
 """
 
 from __future__ import annotations
@@ -362,10 +364,10 @@ class StreamConfig:
 
 #: Teleoperation: two frames every two poses, each 3–4 poses late, never a burst (module
 #: docstring). One network call from t = 1000 every second window, the seam carried over
-#: (seam_decay 0.9); live guidance is off: with the published frames held it froze the feet on
-#: locomotion (README, Known limits).
+#: (seam_decay 0.9); live guidance with the "streamed" skating weight (at the post phase's
+#: weight the held published frames froze the feet on locomotion).
 LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=3, steps=10, warm_steps=1,
-                           t_restart=1000, seam_decay=0.9, sample_every=2, guidance="off",
+                           t_restart=1000, seam_decay=0.9, sample_every=2, guidance="live",
                            guidance_iters=2)
 
 
@@ -567,7 +569,7 @@ class StreamingEstimator:
         lo = max(first_new - _LIVE_CONTEXT, 0)
         hands = self._hand_observations(stamps[lo:])
         mode = "no_hands" if hands is None else self.config.hand_mode
-        params = replace(GuidanceParams.defaults(mode, "post"),
+        params = replace(GuidanceParams.defaults(mode, "post", skating="streamed"),
                          max_iters=self.config.guidance_iters)
         T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
         guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
