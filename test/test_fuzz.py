@@ -249,7 +249,8 @@ def test_hostile_cpf_poses_and_floors_over_dds(graph: Graph, body_npz: Path,
         graph.est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
             Parameter(k, value=v) for k, v in {
                 "checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
-                "idle_flush_s": 0.3, "back_pressure": False}.items()]))
+                "stream_mode": "windowed", "idle_flush_s": 0.3,
+                "back_pressure": False}.items()]))
         graph.joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
         graph.pub = graph.probe.create_publisher(PoseStamped, "egoallo/cpf_pose",
                                                  CPF_STREAM_QOS)

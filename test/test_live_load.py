@@ -58,6 +58,7 @@ from egoallo_ros.nodes.common import (  # noqa: E402
     stamp_to_ns,
 )
 from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
+from egoallo_ros.pipeline.stream import LOW_LATENCY  # noqa: E402
 
 __all__ = ["body_npz", "graph"]  # fixtures shared with test_nodes
 
@@ -93,7 +94,8 @@ def test_overload_burst_degrades_without_a_reset(graph: Graph, body_npz: Path) -
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
             "checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 20,
-            "warm_steps": 20, "max_queue": 120, "diagnostics_period_s": 0.2}.items()]))
+            "stream_mode": "windowed", "warm_steps": 20, "max_queue": 120,
+            "diagnostics_period_s": 0.2}.items()]))
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     urdfs = graph.collect(String, "/humans/bodies/wearer/urdf", LATCHED_QOS)
     diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
@@ -143,7 +145,8 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
         Parameter(k, value=v) for k, v in {
             "checkpoint": "random:tiny", "body_model": str(body_npz), "stream_mode":
             "low_latency", "back_pressure": False, "diagnostics_period_s": 0.2}.items()]))
-    assert (est.hop, est.lookahead, est.estimator.config.guidance) == (2, 4, "live")
+    assert (est.hop, est.lookahead, est.estimator.config.guidance) == (
+        LOW_LATENCY.hop, LOW_LATENCY.lookahead, "live")
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
     floor = graph.probe.create_publisher(Float64, "/aria/floor_height", LATCHED_QOS)

@@ -76,6 +76,7 @@ from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
 from egoallo_ros.nodes.pose_node import GapCounter, PoseNode, Resampler  # noqa: E402
+from egoallo_ros.pipeline.stream import LOW_LATENCY, StreamConfig  # noqa: E402
 
 TFMessage = tf2_msgs_msg.TFMessage
 REPO = Path(__file__).resolve().parents[1]
@@ -233,8 +234,10 @@ def make_pipeline(graph: Graph, body_npz: Path, pose_params: dict[str, Any] | No
         Parameter(k, value=v) for k, v in pose_params.items()]), single=True)
     # No back-pressure: these tests count windows and idle flushes, which deferred windows
     # would make depend on the machine's load (back-pressure has its own test_live_load.py).
+    # Windowed: these tests count hop-16 windows (the low-latency default has its own tests).
     params = {"checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
-              "diagnostics_period_s": 0.2, "back_pressure": False, **estimator}
+              "stream_mode": "windowed", "diagnostics_period_s": 0.2, "back_pressure": False,
+              **estimator}
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
     return pose, est
@@ -295,17 +298,19 @@ def test_stream_mode_presets_and_explicit_overrides(ros_context: Any) -> None:
                              parameter_overrides=[Parameter(k, value=v)
                                                   for k, v in params.items()])
 
-    windowed, low = node(), node(stream_mode="low_latency")
-    tuned = node(stream_mode="low_latency", hop=4, guidance="post")
+    default, windowed = node(), node(stream_mode="windowed")
+    tuned = node(stream_mode="low_latency", lookahead=5, guidance="post")
     try:
-        assert windowed.stream_mode == "windowed"
-        assert (windowed.window, windowed.hop, windowed.lookahead, windowed.guidance) == (
-            128, 16, 0, "off")
-        assert (low.window, low.hop, low.lookahead, low.warm_steps, low.t_restart,
-                low.guidance, low.guidance_iters) == (64, 2, 4, 2, 1000, "live", 2)
-        assert (tuned.window, tuned.hop, tuned.guidance) == (64, 4, "post")
+        assert default.stream_mode == "low_latency"
+        for n, preset in ((default, LOW_LATENCY), (windowed, StreamConfig())):
+            assert (n.window, n.hop, n.lookahead, n.steps, n.warm_steps, n.t_restart,
+                    n.guidance, n.guidance_iters) == (
+                preset.window, preset.hop, preset.lookahead, preset.steps, preset.warm_steps,
+                preset.t_restart, preset.guidance, preset.guidance_iters)
+        assert (tuned.window, tuned.hop, tuned.lookahead, tuned.guidance) == (
+            LOW_LATENCY.window, LOW_LATENCY.hop, 5, "post")
     finally:
-        for n in (windowed, low, tuned):
+        for n in (default, windowed, tuned):
             n.destroy_node()
 
 
@@ -570,7 +575,7 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
     est = EstimatorNode(context=ros_context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
             "checkpoint": "random:tiny", "body_model": str(body_npz), "max_queue": 4,
-            "guidance": "post", "use_hands": True}.items()])
+            "stream_mode": "windowed", "guidance": "post", "use_hands": True}.items()])
     try:
         est._on_floor(Float64(data=0.0))
         est._on_tf_static(TFMessage(transforms=[TransformStamped(child_frame_id="aria_cpf")]))
@@ -809,10 +814,12 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
     (EstimatorNode, {"body_id": "we-arer"}, r"'body_id'.*letters, digits and underscores"),
     (EstimatorNode, {"hop": 200}, r"'hop' = 200 must not exceed window"),
     (EstimatorNode, {"stream_mode": "fast"}, r"'stream_mode' must be one of \['windowed'"),
-    (EstimatorNode, {"stream_mode": "low_latency", "lookahead": 63},
-     r"'lookahead' = 63 must not exceed window - hop \(62\)"),
+    (EstimatorNode, {"lookahead": LOW_LATENCY.window - LOW_LATENCY.hop + 1},
+     rf"'lookahead' = {LOW_LATENCY.window - LOW_LATENCY.hop + 1} must not exceed window - hop "
+     rf"\({LOW_LATENCY.window - LOW_LATENCY.hop}\)"),
     (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
-    (EstimatorNode, {"use_hands": True}, r"'use_hands'.*needs guidance post, inner or live"),
+    (EstimatorNode, {"stream_mode": "windowed", "use_hands": True},
+     r"'use_hands'.*needs guidance post, inner or live"),
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
      r"'hand_guidance_mode'.*hamer_wrist.*hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
@@ -834,7 +841,8 @@ def test_params_file_loads_and_parameters_are_read_only(ros_context: Any) -> Non
     est = EstimatorNode(context=ros_context, cli_args=args, estimator_factory=lambda n: None)
     img = ImageNode(context=ros_context, cli_args=args, detector=lambda rgb, K: [])
     assert pose.rate_hz == 30.0 and pose.input_topic == "/aria/device_pose"
-    assert est.body_id == "wearer" and est.guidance == "off" and est.window == 128
+    assert est.body_id == "wearer" and est.stream_mode == "low_latency"
+    assert (est.guidance, est.window) == (LOW_LATENCY.guidance, LOW_LATENCY.window)
     assert img.image_topic == "/aria/camera_rgb/image/compressed"
     result = pose.set_parameters([Parameter("rate_hz", value=10.0)])[0]
     assert not result.successful and "read-only" in result.reason

@@ -329,7 +329,7 @@ class EstimatorNode(Node):
             self, "rate_hz", 30.0, "Rate of the CPF stream; any other stamp step resets.",
             float_range=(1.0, 1000.0))
         self.stream_mode: str = declare(
-            self, "stream_mode", "windowed",
+            self, "stream_mode", "low_latency",
             "Streaming preset: windowed (hop 16 over 128 frames, frames in bursts of 16, no "
             "guidance) or low_latency (hop 2 over 32 frames, 3 frames of lookahead, live body "
             "guidance: every frame about 0.12 s plus one window after its pose). It gives the "

@@ -165,7 +165,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
                log: Callable[[str], None] = lambda s: None) -> ReplayResult:
     """Play `bag` → pose node → estimator → recorder over DDS, in a context of its own.
 
-    `record`: the MCAP bag the recorder logs into as messages arrive (`nodes/recorder.py`;
+    The estimator runs `stream_mode` windowed with the given `window` and `hop` (a replay
+    renders a recording; it needs no low latency). `record`: the MCAP bag the recorder logs into as messages arrive (`nodes/recorder.py`;
     closed when the replay ends, its counts in `ReplayResult.recorded`), or None.
     `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
     (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
@@ -227,6 +228,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
         est = EstimatorNode(context=context, estimator_factory=factory, parameter_overrides=[
             Parameter("checkpoint", value=checkpoint), Parameter("body_model", value=body_model),
             Parameter("steps", value=steps), Parameter("seed", value=seed),
+            Parameter("stream_mode", value="windowed"),  # a replay takes its window and hop
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
             Parameter("back_pressure", value=False),  # same windows in every run, any load
