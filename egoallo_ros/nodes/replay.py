@@ -168,8 +168,9 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
     The estimator runs `stream_mode` windowed with the given `window` and `hop` (a replay
     renders a recording; it needs no low latency). `record`: the MCAP bag the recorder logs
     into as messages arrive (`nodes/recorder.py`; closed when the replay ends, its counts in
-    `ReplayResult.recorded`), or None. `guidance`: the estimator's (off, post, inner). `hands`: also run the image node
-    (MediaPipe on the bag's RGB frames) and let the estimator guide with its hands
+    `ReplayResult.recorded`), or None. `guidance`: the estimator's (off, post, inner).
+    `hands`: also run the image node (MediaPipe on the bag's RGB frames) and let the
+    estimator guide with its hands
     (`use_hands`; guidance "off" then means "post"). `mps_hands`: the estimator guides with the
     bag's Aria MPS wrists too (`hand_source` mps, or both with `hands`; the bag must have the
     topic, as aria-to-bag writes it). The DDS environment must already be
