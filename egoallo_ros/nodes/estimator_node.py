@@ -330,9 +330,10 @@ class EstimatorNode(Node):
             float_range=(1.0, 1000.0))
         self.stream_mode: str = declare(
             self, "stream_mode", "low_latency",
-            "Streaming preset: windowed (hop 16 over 128 frames, frames in bursts of 16, no "
-            "guidance) or low_latency (hop 2 over 32 frames, 3 frames of lookahead, live body "
-            "guidance: every frame about 0.12 s plus one window after its pose). It gives the "
+            "Streaming preset: " + "; ".join(
+                f"{name} (hop {c.hop} over {c.window} frames, {c.lookahead} frames of "
+                f"lookahead, guidance {c.guidance})" for name, c in STREAM_PRESETS.items())
+            + ". It gives the "
             "defaults of window, hop, lookahead, steps, warm_start, warm_steps, t_restart, "
             "guidance and guidance_iters; any of them set explicitly wins.",
             choices=tuple(STREAM_PRESETS))
