@@ -268,6 +268,8 @@ def test_hostile_cpf_poses_and_floors_over_dds(graph: Graph, body_npz: Path,
     start = BASE_NS + graph.segment * 4 * 10**9
     graph.segment += 1
     stamps = [start + round(k * PERIOD_NS) for k in range(40)]
+    # Before the first pose: on a busy CPU the estimator emits frames while poses still go out.
+    seen = len(graph.joints)
     by_index: dict[int, list[Any]] = {}
     for i, attack in attacks:
         by_index.setdefault(i, []).append(attack)
@@ -278,7 +280,6 @@ def test_hostile_cpf_poses_and_floors_over_dds(graph: Graph, body_npz: Path,
             graph.pub.publish(_attack_msg(kind, fields, s))
         time.sleep(0.002)
     n_msgs = len(stamps) + len(attacks)
-    seen = len(graph.joints)
     wait_for(lambda: est.counts["received"] - before["received"] == n_msgs
              and len(graph.joints) - seen >= len(stamps) - 1, 120,
              f"the segment's frames ({est.counts})")
