@@ -75,7 +75,7 @@ from egoallo_ros.nodes.common import (  # noqa: E402
 from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
-from egoallo_ros.nodes.pose_node import GapCounter, PoseNode, Resampler  # noqa: E402
+from egoallo_ros.nodes.pose_node import PoseNode, Resampler  # noqa: E402
 from egoallo_ros.pipeline.stream import LOW_LATENCY, StreamConfig  # noqa: E402
 
 TFMessage = tf2_msgs_msg.TFMessage
@@ -271,24 +271,6 @@ def test_resampler_grid_interpolation_and_restart() -> None:
     assert np.allclose([T[4] for _, T in out], [(s - BASE_NS) * 1e-9 for s in stamps])
     samples, restarted = r.add(BASE_NS + 2_000_000_000, np.array([1.0, 0, 0, 0, 2, 0, 0]))
     assert restarted and [s for s, _ in samples] == [BASE_NS + 2_000_000_000]
-
-
-def test_gap_counter_counts_missing_poses_at_any_rate() -> None:
-    """Gaps beyond 1.5 median steps are counted as missing poses; breaks and jitter are not."""
-    for step in (1_000_000, 33_333_333):  # 1 kHz device poses, a 30 Hz VIO
-        gaps = GapCounter(max_step_ns=500_000_000)
-        rng = np.random.default_rng(0)
-        t = 0
-        for k in range(400):
-            t += int(step * rng.uniform(0.9, 1.1))  # clock jitter: no loss
-            if k == 100:
-                t += 3 * step  # 3 poses lost
-            if k == 200:
-                t += step  # 1 pose lost
-            gaps.add(t)
-        assert (gaps.gaps, gaps.missing) == (2, 4), step
-        gaps.add(t + 10**9)  # beyond max_step_ns: a stream break, not a loss
-        assert (gaps.gaps, gaps.missing) == (2, 4)
 
 
 def test_stream_mode_presets_and_explicit_overrides(ros_context: Any) -> None:

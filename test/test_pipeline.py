@@ -27,7 +27,7 @@ from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.pipeline.estimate import estimate, local_quats_of
-from egoallo_ros.pipeline.stream import ShapeHold, StreamConfig, StreamingEstimator
+from egoallo_ros.pipeline.stream import GapCounter, ShapeHold, StreamConfig, StreamingEstimator
 
 
 @pytest.fixture(scope="module")
@@ -206,3 +206,28 @@ def test_streaming_hand_observations_pull_the_wrist(body_model: BodyModel,
                                    np.zeros((21, 3)), 1.0))
     with pytest.raises(ValueError, match="hand_mode"):
         StreamConfig(hand_mode="no_hands")
+
+
+def test_gap_counter_counts_missing_poses_at_any_rate() -> None:
+    """Gaps beyond 1.5 periods (measured or known) are missing poses; breaks, jitter are not."""
+    for step in (1_000_000, 33_333_333):  # 1 kHz device poses, a 30 Hz VIO
+        for period in (None, float(step)):
+            gaps = GapCounter(max_step_ns=500_000_000, period_ns=period)
+            rng = np.random.default_rng(0)
+            t = 0
+            for k in range(400):
+                t += int(step * rng.uniform(0.9, 1.1))  # clock jitter: no loss
+                if k == 100:
+                    t += 3 * step  # 3 poses lost
+                if k == 200:
+                    t += step  # 1 pose lost
+                gaps.add(t)
+            assert (gaps.gaps, gaps.missing) == (2, 4), (step, period)
+            gaps.add(t + 10**9)  # beyond max_step_ns: a stream break, not a loss
+            assert (gaps.gaps, gaps.missing) == (2, 4)
+            # A clock stepped back: steps are taken from the new stamps at once, no loss.
+            t -= 5 * 10**8
+            for _ in range(5):
+                t += step
+                gaps.add(t)
+            assert (gaps.gaps, gaps.missing) == (2, 4)

@@ -123,6 +123,7 @@ from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
 from egoallo_ros.pipeline.stream import (
     ContinuityGate,
     float32_safe,
+    GapCounter,
     GUIDANCE_MODES,
     HAND_SOURCES,
     LOW_LATENCY,
@@ -140,10 +141,9 @@ STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(),
                                            "low_latency": LOW_LATENCY}
 #: Seconds of recent frames the latency percentiles on /diagnostics cover.
 LATENCY_HORIZON_S = 5.0
-#: A CPF stamp step beyond this many periods (and at most `_MAX_LOSS_S`) is counted as lost
-#: input (`input_gaps`, `input_missing`); longer breaks are stream restarts, not losses.
-GAP_FACTOR = 1.5
-_MAX_LOSS_S = 1.0
+#: A CPF stamp step of at most this is counted as lost input (`input_gaps`, `input_missing`,
+#: `GapCounter`); longer breaks are stream restarts, not losses.
+_MAX_LOSS_NS = 1_000_000_000
 
 #: Why `ContinuityGate` drops a pose (each a counter on /diagnostics).
 GATE_REASONS = ("stamp_backwards", "duplicate_stamp", "stamp_step", "implausible_speed")
@@ -274,7 +274,8 @@ class EstimatorNode(Node):
         self._recent_latency: deque[tuple[float, float]] = deque()
         #: Seconds the worker spent feeding, sampling and publishing (busy fraction, RTF).
         self.worker_busy_s = 0.0
-        self._last_arrived: int | None = None  # the last CPF stamp that came (loss count)
+        #: CPF poses lost before they arrived (the pose node's grid: a known period).
+        self._loss = GapCounter(_MAX_LOSS_NS, period_ns=self._period_ns)
         self._stamp_latency_s = 0.0
         self._floor_z: float | None = None
 
@@ -534,26 +535,13 @@ class EstimatorNode(Node):
                 return
             T[:4] /= np.linalg.norm(T[:4])
             stamp = stamp_to_ns(msg.header.stamp)
-            self._count_loss(stamp)
+            self._loss.add(stamp)
+            self.counts["input_gaps"] = self._loss.gaps
+            self.counts["input_missing"] = self._loss.missing
             self._make_room()
             self._last_recv = time.monotonic()
             self._queue.append(("pose", (stamp, T, self._last_recv)))
         self._wake.trigger()
-
-    def _count_loss(self, stamp: int) -> None:
-        """Count CPF poses lost before they reached us (a step of 1.5–30 periods: `input_*`).
-
-        The pose node's grid is exact, so such a step is poses DDS (or the pose node) lost; a
-        pose-node restart after a long input gap can show here too. Steps back (a restarted
-        clock, an outlier) count nothing; each step is taken from the last stamp that came.
-        """
-        last, self._last_arrived = self._last_arrived, stamp
-        if last is None or stamp <= last:
-            return
-        step = stamp - last
-        if GAP_FACTOR * self._period_ns < step <= _MAX_LOSS_S * 1e9:
-            self.counts["input_gaps"] += 1
-            self.counts["input_missing"] += max(1, round(step / self._period_ns) - 1)
 
     def _make_room(self) -> None:
         """At `max_queue`, drop the oldest pose or hand (counted); floor and /tf_static stay."""

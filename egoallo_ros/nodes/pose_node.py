@@ -37,7 +37,6 @@ Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 import threading
 from typing import Callable
@@ -68,7 +67,7 @@ from egoallo_ros.nodes.common import (
     stamp_to_ns,
     TF_STATIC_QOS,
 )
-from egoallo_ros.pipeline.stream import ContinuityGate
+from egoallo_ros.pipeline.stream import ContinuityGate, GapCounter
 
 try:  # generated into the venv by tools/gen_tf2_msgs.py; part of every real ROS install
     from tf2_msgs.msg import TFMessage
@@ -81,48 +80,6 @@ CPF_SOURCES = ("tf_static", "parameter", "identity")
 DROP_REASONS = ("non_finite", "implausible_position", "non_unit_quaternion", "stamp_backwards",
                 "duplicate_stamp", "stamp_step", "implausible_speed", "wrong_frame",
                 "waiting_for_tf_static")
-
-
-class GapCounter:
-    """Count poses missing from a stream of increasing stamps, at whatever rate it runs.
-
-    A step beyond `factor` × the median of the last `history` steps (and at most `max_step_ns`,
-    beyond which it is a break, not a loss) is one gap of round(step / median) − 1 poses. The
-    median is refreshed every `history // 4` steps, so the count costs almost nothing at 1 kHz.
-    """
-
-    def __init__(self, max_step_ns: int, factor: float = 1.5, history: int = 128) -> None:
-        """Count gaps up to `max_step_ns`."""
-        self.max_step_ns, self.factor = max_step_ns, factor
-        self._steps: deque[int] = deque(maxlen=history)
-        self._refresh = max(history // 4, 1)
-        self._since = 0
-        self._median: float | None = None
-        self._last: int | None = None
-        self.gaps = 0
-        self.missing = 0
-
-    def add(self, stamp_ns: int) -> None:
-        """Take the next stamp of the stream (the continuity gate's accepted ones: increasing)."""
-        last = self._last
-        if last is not None and stamp_ns <= last:
-            return
-        self._last = stamp_ns
-        if last is None:
-            return
-        step = stamp_ns - last
-        if (self._median is not None and self.factor * self._median < step
-                <= self.max_step_ns):
-            self.gaps += 1
-            self.missing += max(1, round(step / self._median) - 1)
-        self._steps.append(step)
-        self._since += 1
-        if self._median is None or self._since >= self._refresh:
-            self._median, self._since = float(np.median(self._steps)), 0
-
-    def reset(self) -> None:
-        """Forget the last stamp (a stream restart: the step across it is no loss)."""
-        self._last = None
 
 
 @dataclass

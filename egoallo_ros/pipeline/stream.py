@@ -142,6 +142,51 @@ class GateResult:
     dropped: list[str]
 
 
+class GapCounter:
+    """Count poses lost from a stream of stamps (the pose node's input, the estimator's).
+
+    Each step is taken from the last stamp that came; a step back counts nothing. A step beyond
+    `factor` periods and at most `max_step_ns` (beyond, it is a break, not a loss) is one gap
+    of round(step / period) − 1 missing poses, at least one. The period is `period_ns` where
+    the rate is known (the estimator's input: the pose node's exact grid), else the median of
+    the last `history` steps (a device runs at any rate), refreshed every `history // 4` steps
+    so the count costs almost nothing at 1 kHz.
+    """
+
+    def __init__(self, max_step_ns: int, period_ns: float | None = None, factor: float = 1.5,
+                 history: int = 128) -> None:
+        """Count gaps up to `max_step_ns`, against `period_ns` or the measured one."""
+        self.max_step_ns, self.factor = max_step_ns, factor
+        self._period_ns = period_ns
+        self._median: float | None = period_ns
+        self._steps: deque[int] = deque(maxlen=history)
+        self._refresh = max(history // 4, 1)
+        self._since = 0
+        self._last: int | None = None
+        self.gaps = 0
+        self.missing = 0
+
+    def add(self, stamp_ns: int) -> None:
+        """Take the next stamp of the stream."""
+        last, self._last = self._last, stamp_ns
+        if last is None or stamp_ns <= last:
+            return
+        step = stamp_ns - last
+        if self._median is not None and self.factor * self._median < step <= self.max_step_ns:
+            self.gaps += 1
+            self.missing += max(1, round(step / self._median) - 1)
+        if self._period_ns is not None:
+            return
+        self._steps.append(step)
+        self._since += 1
+        if self._median is None or self._since >= self._refresh:
+            self._median, self._since = float(np.median(self._steps)), 0
+
+    def reset(self) -> None:
+        """Forget the last stamp (a stream restart: the step across it is no loss)."""
+        self._last = None
+
+
 class ContinuityGate:
     """Pass a pose stream that is continuous in time and space; adopt a break only once confirmed.
 
