@@ -34,7 +34,7 @@
     stream_mode: low_latency         # low_latency (hop 2, frames two at a time) | windowed (hop 16)
     # The preset gives the defaults of window, hop, lookahead, steps, warm_start, warm_steps,
     # t_restart, guidance and guidance_iters; set one here and it wins over the preset, e.g.
-    #   windowed: window 128, hop 16, lookahead 0, steps 10, warm_steps 4, t_restart 400,
+    #   windowed: window 128, hop 16, lookahead 0, steps 10, warm_steps 4, t_restart 1000,
     #             guidance "off"
     #   low_latency: window 32, hop 2, lookahead 3, steps 10, warm_steps 1, t_restart 1000,
     #             guidance live, guidance_iters 2 (and seam_decay 0.9, sample_every 2)

@@ -91,7 +91,7 @@ def device_streaming_report(base: EgoDenoiser, source: str, traj: CpfTrajectory,
     report["bf16_vs_fp32_max_abs_diff"] = diff
     variants = {
         "bf16_cold10": (bf16, StreamConfig(hop=hop, steps=10, warm_start=False)),
-        "bf16_warm4": (bf16, StreamConfig(hop=hop, steps=10, warm_steps=4, t_restart=400)),
+        "bf16_warm4": (bf16, StreamConfig(hop=hop, steps=10, warm_steps=4)),
         "fp32_cold10": (fp32, StreamConfig(hop=hop, steps=10, warm_start=False)),
     }
     report["streaming"] = {}

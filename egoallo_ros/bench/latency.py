@@ -161,7 +161,7 @@ def streamed_joints(estimator: StreamingEstimator, traj: CpfTrajectory) -> np.nd
 def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | Path,
                     variants: tuple[LatencyVariant, ...], length: int = 256,
                     max_windows: int = 4, seed: int = 0) -> dict[str, Any]:
-    """MPJPE (mm) vs the mocap and foot skate per setting, on held-out (val) slices.
+    """MPJPE (mm, all 22 points and per body part) and foot skate per setting, on val slices.
 
     Beside the streamed settings: the offline 30-step sampler without guidance (the accuracy
     reference) and with the reference's post guidance (the foot-skate reference). Slices of
@@ -173,7 +173,7 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
     from egoallo_ros.pipeline.baseline import window_joints
     from egoallo_ros.pipeline.estimate import pose_bodies
     from egoallo_ros.pipeline.evaluate import deterministic_slices
-    from egoallo_ros.pipeline.metrics import foot_skate, mpjpe_mm
+    from egoallo_ros.pipeline.metrics import foot_skate, mpjpe_mm, part_mpjpe_mm
 
     data = TrainingSet(data_path, split="val")
     slices = deterministic_slices(data.sequence_lengths, length, max_windows)
@@ -198,11 +198,12 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
             preds[v.name] = streamed_joints(StreamingEstimator(denoiser, body_model, v.stream),
                                             traj)
         for name, pred in preds.items():
-            row[name] = {"mpjpe_mm": mpjpe_mm(pred, gt), "foot_skate": foot_skate(pred)}
+            row[name] = {"mpjpe_mm": mpjpe_mm(pred, gt), "foot_skate": foot_skate(pred),
+                         **part_mpjpe_mm(pred, gt)}
         row["mocap_foot_skate"] = foot_skate(gt)
         rows.append(row)
     names = ["offline_30", "offline_30_post", *(v.name for v in variants)]
-    mean = {n: {k: float(np.mean([r[n][k] for r in rows])) for k in ("mpjpe_mm", "foot_skate")}
+    mean = {n: {k: float(np.mean([r[n][k] for r in rows])) for k in rows[0][n]}
             for n in names}
     ref = mean["offline_30"]["mpjpe_mm"]
 

@@ -43,11 +43,11 @@ class StreamVariant:
 
 
 #: The recommended real-time setting on a 2-core CPU (what `streaming_rtf` etc. report): one
-#: intra-op thread (two OpenMP threads collapse when the cores are shared), ONNX Runtime, warm
-#: starts with 4 network calls per window.
-FAST_VARIANT = StreamVariant("fast", StreamConfig(hop=16, steps=10, warm_steps=4,
-                                                  t_restart=400), backend="onnx", threads=1)
-#: The same without ONNX Runtime (what the warm start alone gives).
+#: intra-op thread (two OpenMP threads collapse when the cores are shared), ONNX Runtime, 4
+#: network calls per window after the first (the windowed defaults).
+FAST_VARIANT = StreamVariant("fast", StreamConfig(hop=16, steps=10, warm_steps=4),
+                             backend="onnx", threads=1)
+#: The same without ONNX Runtime (what the short schedule alone gives).
 FAST_EAGER_VARIANT = replace(FAST_VARIANT, name="fast_eager", backend="eager")
 #: 10 cold steps, hop 16, eager (no warm start) on one thread.
 COLD_1T_VARIANT = StreamVariant("cold10_1t", StreamConfig(hop=16, steps=10, warm_start=False),

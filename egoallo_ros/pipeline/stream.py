@@ -356,10 +356,13 @@ class StreamConfig:
     #: LM iterations of "live" guidance.
     guidance_iters: int = 4
     #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
-    #: noised to `t_restart`, with `warm_steps` network calls.
+    #: noised to `t_restart`, with `warm_steps` network calls. At t = 1000 (pure noise) only the
+    #: short schedule is kept: a restart at t = 400 or 700 carried the first window's arms
+    #: through the stream (held-out L = 256: 175 mm, arms 236, against 157 mm, arms 187, at
+    #: t = 1000, the offline sampler's 157 / 169).
     warm_start: bool = True
     warm_steps: int = 4
-    t_restart: int = 400
+    t_restart: int = 1000
     #: Seam correction (`sampler.sample`'s seam_decay): 0 is plain inpainting.
     seam_decay: float = 0.0
     #: Windows per network sample: the windows between emit the next frames of the last
