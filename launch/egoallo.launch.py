@@ -16,7 +16,8 @@
 
 `ros2 launch egoallo_ros egoallo.launch.py [params_file:=...] [namespace:=...] [body_id:=...]
 [world_frame:=...] [use_sim_time:=true] [one_process:=true]`
-With one_process:=true it starts `egoallo_bringup` instead (all nodes, one executor).
+With one_process:=true it starts `egoallo_bringup` instead (two processes: the pose node in
+its own, the estimator and image nodes on one executor).
 
 The arguments reach the nodes as `/**` parameters (launch_ros writes them so, and the bringup
 gets them as plain `-p name:=value`), so they apply under any namespace: a node-name prefix
@@ -80,6 +81,6 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("use_sim_time", default_value="false",
                               description="Follow /clock (a replayed bag) instead of wall time."),
         DeclareLaunchArgument("one_process", default_value="false",
-                              description="Run egoallo_bringup instead of three processes."),
+                              description="Run egoallo_bringup (two processes) instead of three."),
         *nodes,
     ])

@@ -39,6 +39,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, String  # noqa: E402
 
 from test_nodes import (  # noqa: E402
+    child_pids,
     BASE_NS,
     body_npz,
     diag_values,
@@ -71,13 +72,16 @@ def _cpu_s(pid: int) -> float:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
 def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
-    """No busy polling: with no input, the bringup's workers sleep (< 10 % of a core)."""
+    """No busy polling: with no input, the bringup's processes sleep (< 10 % of a core)."""
     proc, _, _ = start_bringup(body_npz)
     try:
         time.sleep(1.0)  # discovery settles
-        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        # The pose node's process too (and multiprocessing's resource tracker).
+        pids = [proc.pid, *child_pids(proc.pid)]
+        assert len(pids) >= 2, pids
+        cpu0, wall0 = sum(map(_cpu_s, pids)), time.monotonic()
         time.sleep(4.0)
-        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        cpu1, wall1 = sum(map(_cpu_s, pids)), time.monotonic()
     finally:
         proc.terminate()
         proc.wait(timeout=20)

@@ -1011,7 +1011,7 @@ def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:
 # -- bringup ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
-    """`egoallo_bringup` (all nodes, one process) exits 0 without a traceback on SIGINT/SIGTERM."""
+    """`egoallo_bringup` (and its pose node process) exits 0, no traceback, on SIGINT/SIGTERM."""
     proc, lines, reader = start_bringup(body_npz)
     try:
         time.sleep(0.5)
@@ -1025,6 +1025,68 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     out = "".join(lines)
     assert rc == 0, out
     assert "Traceback" not in out, out
+
+
+def test_bringup_runs_the_pose_node_in_its_own_process(body_npz: Path,
+                                                        ros_context: Any) -> None:
+    """The pose node is a child process in the same DDS environment; SIGINT ends both, rc 0."""
+    proc, lines, reader = start_bringup(body_npz)
+    try:
+        up = re.search(r"egoallo_pose in process (\d+)", "".join(lines))
+        assert up, "".join(lines)
+        child = int(up.group(1))
+        assert child != proc.pid and child in child_pids(proc.pid)
+        env = dict(kv.split("=", 1) for kv in Path(f"/proc/{child}/environ").read_bytes()
+                   .decode().split("\0") if "=" in kv)
+        for key in ("ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE", "RMW_IMPLEMENTATION"):
+            assert env.get(key) == os.environ.get(key), key
+        probe = rclpy.create_node("bringup_probe", context=ros_context)
+        try:  # both processes' nodes are on this domain's graph
+            wait_for(lambda: {"egoallo_pose", "egoallo_estimator"} <= set(probe.get_node_names()),
+                     20, "the bringup's nodes on the graph")
+        finally:
+            probe.destroy_node()
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=5)
+    out = "".join(lines)
+    assert rc == 0 and "Traceback" not in out, out
+    assert not Path(f"/proc/{child}").exists(), "the pose node's process outlived the bringup"
+
+
+def test_bringup_reports_a_pose_process_that_dies(body_npz: Path) -> None:
+    """A killed pose node process: one line naming it, and the bringup ends with exit 1."""
+    proc, lines, reader = start_bringup(body_npz)
+    try:
+        child = int(re.search(r"egoallo_pose in process (\d+)", "".join(lines)).group(1))
+        os.kill(child, signal.SIGKILL)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=5)
+    out = "".join(lines)
+    died = [ln for ln in out.splitlines() if "pose node's process" in ln]
+    assert rc == 1 and "Traceback" not in out, out
+    assert len(died) == 1 and f"pid {child}" in died[0] and "exit code -9" in died[0], out
+
+
+def child_pids(pid: int) -> set[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
 
 
 def start_bringup(body_npz: Path) -> tuple[subprocess.Popen, list[str], threading.Thread]:
@@ -1073,7 +1135,8 @@ def _bringup_startup(body_npz: Path, *params: str) -> tuple[int, str]:
     (["egoallo_estimator:rate_hz:=25.0"],
      r"'rate_hz' = 25.0 differs from egoallo_pose's rate_hz = 30.0"),
     (["egoallo_estimator:checkpoint:=/nonexistent/ckpt"], r"FileNotFoundError: .*nonexistent"),
-], ids=["rate_mismatch", "missing_checkpoint"])
+    (["egoallo_pose:max_gap_s:=0.001"], r"egoallo_pose: parameter 'max_gap_s' = 0.001 must be"),
+], ids=["rate_mismatch", "missing_checkpoint", "pose_node_parameter"])
 def test_bringup_startup_errors_are_one_line(body_npz: Path, params: list[str],
                                              match: str) -> None:
     """What keeps the bringup from starting is one line on stderr and exit 2, no traceback."""

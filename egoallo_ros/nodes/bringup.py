@@ -12,16 +12,23 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""`egoallo_bringup`: the pose, estimator and image nodes in one process.
+"""`egoallo_bringup`: the pose node in a child process, the estimator and image nodes in this one.
 
-Why: launch and ros2cli are not on PyPI, so this is how the graph runs from a venv; on a real
-install it also saves two processes. The nodes talk over their ordinary topics (same graph as
-under launch). The estimator and image nodes share a MultiThreadedExecutor (their callback
-groups keep a diffusion window from blocking inputs and diagnostics). The pose node, whose
-input may be 1 kHz, spins on its own SingleThreadedExecutor thread: rclpy 7's
-MultiThreadedExecutor loses 15–30 % of a 1 kHz stream here (measured; ros2/rclpy#1452), a
-single-threaded one none. SIGINT and SIGTERM end both spins (rclpy's signal handlers shut the
-context down); every node is then destroyed and the process exits 0.
+Why: launch and ros2cli are not on PyPI, so this is how the graph runs from a venv. The nodes
+talk over their ordinary topics (same graph as under launch). The pose node, whose input may
+be 1 kHz, runs in a process of its own (`pose_process`, multiprocessing's spawn context): in
+this interpreter its executor took about 0.4 of a core and held the GIL the estimator's torch
+calls wait for (README, Performance, "Over DDS"). The estimator and image nodes share a
+MultiThreadedExecutor (their callback groups keep a diffusion window from blocking inputs and
+diagnostics); they publish 30 Hz or less, which one interpreter carries.
+
+Lifetime: the child is started first (its imports overlap the estimator's start-up) and
+reports its node's `rate_hz`, which must equal the estimator's. SIGINT and SIGTERM end this
+process's spin (rclpy's signal handlers); the child ignores SIGINT (a Ctrl-C reaches the whole
+process group) and is ended by the parent in order, then every node here is destroyed and the
+bringup exits 0. A child that ends by itself (a crash, a kill) is one line on stderr, and the
+bringup shuts down with exit 1. The child inherits this process's environment (the loopback
+DDS profile, the domain id) and the same ROS arguments.
 
 Parameters go to each node as usual: `--ros-args --params-file config/egoallo.yaml` (the
 file's `/**/<node>:` keys reach that node under any namespace), `-p name:=value` (every node
@@ -35,27 +42,24 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from typing import Sequence
 
 import rclpy
-from rclpy.executors import (
-    ExternalShutdownException,
-    MultiThreadedExecutor,
-    SingleThreadedExecutor,
-)
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 import yaml
 
 from egoallo_ros.nodes.common import reject, shutdown_quietly, startup_error
-from egoallo_ros.nodes.estimator_node import EstimatorNode
-from egoallo_ros.nodes.image_node import ImageNode
-from egoallo_ros.nodes.pose_node import PoseNode
+from egoallo_ros.nodes.pose_process import PoseProcess, PoseProcessError
 
-
+PROGRAM = "egoallo_bringup"
 #: The bringup's nodes, by name (the prefix of a per-node `-p node:name:=value`).
-NODES = {"egoallo_pose": PoseNode, "egoallo_estimator": EstimatorNode,
-         "egoallo_image": ImageNode}
+NODES = ("egoallo_pose", "egoallo_estimator", "egoallo_image")
+#: Seconds a child that ended is given before it counts as dead: a signal to the whole
+#: process group (systemd, a terminal) may end it just before it ends us.
+CHILD_GRACE_S = 1.0
 
 
 def node_overrides(args: Sequence[str]) -> dict[str, list[Parameter]]:
@@ -84,34 +88,49 @@ def main(args: list[str] | None = None) -> int:
     """Run all nodes until SIGINT/SIGTERM; 0 on a clean shutdown, 2 when it cannot start.
 
     What cannot start (a bad parameter, a missing or corrupt checkpoint or body model, the pose
-    node's and the estimator's rate_hz differing) is one line on stderr, no traceback.
+    node's and the estimator's rate_hz differing) is one line on stderr, no traceback. A pose
+    node process that ends while the bringup runs is one line on stderr and exit 1.
     """
+    from egoallo_ros.nodes.estimator_node import EstimatorNode
+    from egoallo_ros.nodes.image_node import ImageNode
+
+    argv = list(sys.argv if args is None else args)
     rclpy.init(args=args)
-    overrides = node_overrides(sys.argv if args is None else args)
+    overrides = node_overrides(argv)
+    pose = PoseProcess(argv, [(p.name, p.value) for p in overrides["egoallo_pose"]],
+                       PROGRAM)
     nodes: list[Node] = []
-    pose_executor = SingleThreadedExecutor()
     executor = MultiThreadedExecutor(num_threads=3)
-    pose_thread = threading.Thread(target=_spin_quietly, args=(pose_executor,), daemon=True,
-                                   name="egoallo_pose_executor")
+    stopping = threading.Event()
+    died: list[str] = []
+    up = False
+    code = 0
     try:
         try:
-            pose = PoseNode(parameter_overrides=overrides["egoallo_pose"])
-            nodes.append(pose)
             est = EstimatorNode(parameter_overrides=overrides["egoallo_estimator"])
             nodes.append(est)
             nodes.append(ImageNode(parameter_overrides=overrides["egoallo_image"]))
-            if pose.rate_hz != est.rate_hz:
+            info = pose.wait_up(rclpy.ok)
+            if info is None:  # a signal while the child started
+                return 0
+            if info["rate_hz"] != est.rate_hz:
                 reject(est, "rate_hz", est.rate_hz,
-                       f"differs from {pose.get_name()}'s rate_hz = {pose.rate_hz}: the "
+                       f"differs from {info['name']}'s rate_hz = {info['rate_hz']}: the "
                        "estimator takes the pose node's stream, so both must be equal")
-        except Exception as exc:  # noqa: B902 - see startup_error
-            print(startup_error("egoallo_bringup", exc), file=sys.stderr)
+        except PoseProcessError as exc:
+            print(str(exc) if str(exc).startswith(f"{PROGRAM}:")
+                  else f"{PROGRAM}: cannot start: {exc}", file=sys.stderr)
             return 2
-        pose_executor.add_node(nodes[0])
-        for node in nodes[1:]:
+        except Exception as exc:  # noqa: B902 - see startup_error
+            print(startup_error(PROGRAM, exc), file=sys.stderr)
+            return 2
+        up = True
+        for node in nodes:
             executor.add_node(node)
-        pose_thread.start()
-        nodes[0].get_logger().info("egoallo_bringup: all nodes up, spinning")
+        threading.Thread(target=_watch, args=(pose, stopping, died), daemon=True,
+                         name="egoallo_pose_watch").start()
+        nodes[0].get_logger().info(f"{PROGRAM}: all nodes up ({info['name']} in process "
+                                   f"{pose.pid}), spinning")
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -119,25 +138,33 @@ def main(args: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
-        shutdown_quietly()  # ends the pose thread's spin too
-        if pose_thread.is_alive():
-            pose_thread.join(timeout=5.0)
+        stopping.set()
+        shutdown_quietly()
+        rc = pose.stop(10.0 if up else 1.0)
         executor.shutdown()
-        pose_executor.shutdown()
         for node in reversed(nodes):
             node.destroy_node()
-    return 0
+    if died:
+        print(died[0], file=sys.stderr)
+        code = 1
+    elif rc not in (0, None):
+        print(f"{PROGRAM}: the pose node's process (pid {pose.pid}) exited with code {rc} "
+              "on shutdown", file=sys.stderr)
+        code = 1
+    return code
 
 
-def _spin_quietly(executor: SingleThreadedExecutor) -> None:
-    """Spin until the context shuts down (the shutdown exception is the normal end)."""
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # the same shutdown race as in main()
-        if rclpy.ok():
-            raise
+def _watch(pose: PoseProcess, stopping: threading.Event, died: list[str]) -> None:
+    """Shut the bringup down when the pose node's process ends before we asked it to."""
+    rc = pose.wait_exit()
+    deadline = time.monotonic() + CHILD_GRACE_S
+    while not stopping.is_set() and rclpy.ok() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if stopping.is_set() or not rclpy.ok():
+        return
+    died.append(f"{PROGRAM}: the pose node's process (pid {pose.pid}) ended with exit code "
+                f"{rc}: shutting down")
+    shutdown_quietly()
 
 
 if __name__ == "__main__":
