@@ -20,11 +20,14 @@ device poses (the MPS `closed_loop_trajectory.csv`; without it the demo bag's ow
 are published in real time, ping-ponged (forward, then backward in time order with the
 clock still running forward) so the walk stays continuous for as long as asked, into the pose
 node and the estimator with their default parameters (the shipped prior), as `egoallo_bringup`
-runs them (one process): the pose node on its own single-threaded executor, the estimator on
-a multi-threaded one. The world outside the bringup runs in a second process (`_world`), as it
-does live: it publishes the bag's `/tf_static` and floor height latched, then the poses, and
-receives the outputs like any consumer, so its 1 kHz publishing and its decoding take no time
-from the nodes' interpreter. Times are on the one monotonic clock both processes share.
+runs them (`pose_layout="process"`): the pose node in a process of its own
+(`nodes.pose_process`), the estimator on a multi-threaded executor in this one. The layout
+before it (`"thread"`: the pose node on a single-threaded executor thread of the estimator's
+interpreter) is kept to measure the two side by side. The world outside the bringup runs in
+another process (`_world`), as it does live: it publishes the bag's `/tf_static` and floor
+height latched, then the poses, and receives the outputs like any consumer, so its 1 kHz
+publishing and its decoding take no time from the nodes' interpreters. Times are on the one
+monotonic clock the processes share.
 
 Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
 its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max, the drops and
@@ -36,8 +39,8 @@ stream seconds it published / the seconds its worker was busy) and the foot skat
 received bodies (from the skeleton markers).
 
 `egoallo bench --dds-latency SECONDS` (`run_dds_latency`) soaks each streaming preset of the
-estimator (`stream_mode`: the old `windowed` defaults, then `low_latency`) one after the other
-in one run and reports these figures side by side.
+estimator (`stream_mode`: the old `windowed` defaults, then `low_latency`), in each asked
+layout, one after the other in one run and reports these figures side by side.
 """
 
 from __future__ import annotations
@@ -56,6 +59,8 @@ from egoallo_ros.io import ros_convert as rc
 BURST_GAP_S = 0.005
 #: The presets `run_dds_latency` compares, in order: the old defaults, then low latency.
 DDS_LATENCY_MODES = ("windowed", "low_latency")
+#: Where the pose node runs (`run_soak`): its own process (the bringup's), or a thread here.
+POSE_LAYOUTS = ("process", "thread")
 
 
 def _rss_mb() -> float:
@@ -106,14 +111,15 @@ def _ping_pong_stamps(stamps: np.ndarray, seconds: float) -> tuple[np.ndarray, n
 
 def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s: float = 5.0,
              log: Callable[[str], None] = print, estimator_params: dict[str, Any] | None = None,
-             warmup_s: float = 0.0) -> dict[str, Any]:
+             warmup_s: float = 0.0, pose_layout: str = "process") -> dict[str, Any]:
     """Soak the nodes for `seconds` of live input; the report (see the module docstring).
 
     `bag` gives `/tf_static` and the floor height (and the device poses without
     `device_csv`, an MPS trajectory of the same recording). `estimator_params` override the
-    estimator's defaults. Frames of poses sent in the first `warmup_s` (the first window's
-    one-off start-up) are left out of the overall latency and burst figures, not of the
-    intervals. The DDS environment must already be loopback-only (the CLI sees to it).
+    estimator's defaults; `pose_layout` is one of `POSE_LAYOUTS`. Frames of poses sent in the
+    first `warmup_s` (the first window's one-off start-up) are left out of the overall latency
+    and burst figures, not of the intervals. The DDS environment must already be loopback-only
+    (the CLI sees to it); the pose node's process inherits it.
     """
     import multiprocessing
 
@@ -126,7 +132,10 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
     from egoallo_ros.nodes.bag_player import message_class
     from egoallo_ros.nodes.estimator_node import EstimatorNode
     from egoallo_ros.nodes.pose_node import PoseNode
+    from egoallo_ros.nodes.pose_process import node_status, PoseProcess
 
+    if pose_layout not in POSE_LAYOUTS:
+        raise ValueError(f"pose_layout must be one of {POSE_LAYOUTS}, got {pose_layout!r}")
     with bags.open_bag(bag) as reader:
         records = [(c.topic, c.msgtype, bytes(raw)) for c, _, raw in bags.iter_messages(
             reader, [bags.DEVICE_POSE, bags.TF_STATIC, bags.FLOOR_HEIGHT])]
@@ -159,35 +168,48 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
     world = multiprocessing.get_context("spawn").Process(
         target=_world, args=(child_end,), daemon=True, name="egoallo_soak_world")
     world.start()
+    pose_process = PoseProcess(["egoallo_soak"], program="egoallo bench --soak") if (
+        pose_layout == "process") else None
+    threads: list[threading.Thread] = []
     try:
-        pose = PoseNode(context=context)
+        if pose_process is None:
+            pose = PoseNode(context=context)
+            nodes.append(pose)
+            single.add_node(pose)
+            threads.append(threading.Thread(target=single.spin, daemon=True))
+            input_topic = pose.input_topic
+
+            def pose_status() -> dict[str, Any]:
+                return {**node_status(pose), "cpu_s": _cpu_s(threads[0].native_id)}
+        else:
+            pose_status = pose_process.status
         est = EstimatorNode(context=context, parameter_overrides=[
             Parameter(k, value=v) for k, v in (estimator_params or {}).items()])
-        nodes += [pose, est]
-        single.add_node(pose)
+        nodes.append(est)
         multi.add_node(est)
-        threads = [threading.Thread(target=ex.spin, daemon=True) for ex in (single, multi)]
+        threads.append(threading.Thread(target=multi.spin, daemon=True))
         for t in threads:
             t.start()
+        if pose_process is not None:
+            input_topic = (pose_process.wait_up() or {})["input_topic"]
         pipe.send({"latched": [r for r in records if r[0] != bags.DEVICE_POSE],
-                   "T": T_poses[order], "stamps": stamps, "input_topic": pose.input_topic,
+                   "T": T_poses[order], "stamps": stamps, "input_topic": input_topic,
                    "prefix": f"/humans/bodies/{est.body_id}"})
         deadline = time.monotonic() + 60.0
-        while pose._T_device_cpf is None or est._floor_z is None:
+        while not pose_status()["cpf_ready"] or est._floor_z is None:
             if time.monotonic() > deadline or not world.is_alive():
                 raise TimeoutError("soak: the nodes never got /tf_static and the floor")
             time.sleep(0.05)
         log(f"soak: {seconds:.0f} s of {device_csv or bag} in real time (ping-pong), "
-            f"{len(stamps)} poses")
+            f"{len(stamps)} poses, the pose node in a {pose_layout}")
         rss = [(0.0, _rss_mb())]
-        cpu0 = (_cpu_s(), _cpu_s(threads[0].native_id))
+        cpu0 = (_cpu_s(), pose_status()["cpu_s"])
         pipe.send("go")
         start = time.monotonic()
         while not pipe.poll(interval_s):
             rss.append((time.monotonic() - start, _rss_mb()))
         sent_wall, start, end_input = pipe.recv()
-        cpu = {"process": _cpu_s() - cpu0[0],
-               "pose_node_thread": _cpu_s(threads[0].native_id) - cpu0[1]}
+        cpu = {"process": _cpu_s() - cpu0[0], "pose_node": pose_status()["cpu_s"] - cpu0[1]}
         # Drain: the last windows and the idle flush.
         deadline = end_input + 30.0 + est.idle_flush_s
         while time.monotonic() < deadline and (est._queue or est.estimator.pending_frames):
@@ -196,15 +218,17 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         rss.append((time.monotonic() - start, _rss_mb()))
         pipe.send("collect")
         got, skeletons = pipe.recv()
-        counts = {"pose": {"received": pose.received, "published": pose.published,
-                           "resets": pose.resets, **pose.drop_counts,
-                           "input_gaps": pose.loss.gaps, "input_missing": pose.loss.missing},
+        ps = pose_status()
+        counts = {"pose": {k: ps[k] for k in ("received", "published", "resets")}
+                  | ps["drops"] | {k: ps[k] for k in ("input_gaps", "input_missing")},
                   "estimator": dict(est.counts)}
         busy_s, period_s, mode = est.worker_busy_s, 1.0 / est.rate_hz, est.stream_mode
     finally:
         world.join(timeout=10.0)
         if world.is_alive():
             world.terminate()
+        if pose_process is not None:
+            pose_process.stop()
         for ex in (single, multi):
             ex.shutdown(timeout_sec=5.0)
         for node in reversed(nodes):
@@ -212,15 +236,18 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         rclpy.shutdown(context=context)
     report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s,
                      warmup_s)
-    report["stream_mode"] = mode
+    report["stream_mode"], report["pose_layout"] = mode, pose_layout
     report["lost"] = {
         "sent_not_received_by_pose_node": int(len(stamps) - counts["pose"]["received"]),
         "pose_node_input_missing": counts["pose"]["input_missing"],
         "estimator_input_missing": counts["estimator"]["input_missing"]}
     report["worker_busy_s"] = busy_s
-    # What the nodes' process used while the input ran: the 1 kHz pose node's own share.
+    # What this process (the estimator; with the "thread" layout the pose node too) and the
+    # 1 kHz pose node used while the input ran.
     report["cpu_share_of_a_core"] = {k: v / max(report["input_seconds"], 1e-9)
                                      for k, v in cpu.items()}
+    # Near 1: the estimator's worker never waited for input, so it was the bottleneck.
+    report["worker_busy_share"] = busy_s / max(report["input_seconds"], 1e-9)
     published = counts["estimator"]["frames_published"]
     report["streaming_rtf"] = published * period_s / busy_s if busy_s > 0 else None
     if len(skeletons) > 1 and all(b.shape == (52, 3) for b in skeletons):
@@ -363,34 +390,45 @@ def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: fl
 DDS_LATENCY_COLUMNS = {"latency_p50_s": "p50 s", "latency_p95_s": "p95 s",
                        "latency_max_s": "max s", "max_burst_frames": "burst",
                        "output_jitter_ms": "jitter ms", "streaming_rtf": "RTF",
+                       "worker_busy_share": "busy",
                        "output_hz": "out Hz", "foot_skate_per_frame": "skate/frame"}
 
 
 def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
                     modes: tuple[str, ...] = DDS_LATENCY_MODES, warmup_s: float = 2.0,
                     estimator_params: dict[str, Any] | None = None,
-                    log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Soak each `stream_mode` for `seconds`, one after the other; the figures side by side.
+                    log: Callable[[str], None] = print,
+                    layouts: tuple[str, ...] = POSE_LAYOUTS[:1]) -> dict[str, Any]:
+    """Soak each `stream_mode` in each pose layout for `seconds`, one after the other.
 
     Latency here is what a consumer over DDS sees: a pose sent by the driver → its frame's
-    joint state received, through the real pose node and estimator (`run_soak`).
+    joint state received, through the real pose node and estimator (`run_soak`). A row is
+    named by its mode, and with more than one layout `mode/layout`.
     """
     out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
     for mode in modes:
-        soak = run_soak(seconds, bag, device_csv, log=log, warmup_s=warmup_s,
-                        estimator_params={**(estimator_params or {}), "stream_mode": mode})
-        lat = soak["latency"]
-        out["modes"][mode] = {
-            "latency_p50_s": lat["p50_s"], "latency_p95_s": lat["p95_s"],
+        for layout in layouts:
+            row = mode if len(layouts) == 1 else f"{mode}/{layout}"
+            out["modes"][row] = _dds_row(run_soak(
+                seconds, bag, device_csv, log=log, warmup_s=warmup_s, pose_layout=layout,
+                estimator_params={**(estimator_params or {}), "stream_mode": mode}))
+            log(f"dds latency {row}: " + format_dds_latency(out).splitlines()[-1])
+    return out
+
+
+def _dds_row(soak: dict[str, Any]) -> dict[str, Any]:
+    """One soak's figures as a `run_dds_latency` row."""
+    lat = soak["latency"]
+    return {"latency_p50_s": lat["p50_s"], "latency_p95_s": lat["p95_s"],
             "latency_max_s": lat["max_s"],
             **{k: soak[k] for k in ("max_burst_frames", "output_jitter_ms", "streaming_rtf",
                                     "output_hz", "foot_skate", "foot_skate_per_frame",
-                                    "frames", "input_hz", "lost", "worker_busy_s")},
+                                    "frames", "input_hz", "lost", "worker_busy_s",
+                                    "worker_busy_share", "pose_layout",
+                                    "cpu_share_of_a_core")},
             "resets": soak["drops"]["estimator"]["resets"],
             "windows_skipped": soak["drops"]["estimator"]["windows_skipped"],
             "rss_mb": soak["rss_mb"]["max"], "soak": soak}
-        log(f"dds latency {mode}: " + format_dds_latency(out).splitlines()[-1])
-    return out
 
 
 def format_dds_latency(report: dict[str, Any]) -> str:

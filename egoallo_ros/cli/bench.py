@@ -36,6 +36,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "windowed, then low_latency) in one run: latency p50/p95/max (pose "
                         "sent -> its joint state received), bursts, jitter, RTF, output rate, "
                         "foot skate, side by side")
+    p.add_argument("--stream-modes", nargs="+", default=None, metavar="MODE",
+                   choices=("windowed", "low_latency"),  # soak.DDS_LATENCY_MODES (no import)
+                   help="with --dds-latency: these stream_modes only (default: both)")
+    p.add_argument("--pose-layout", default="process",
+                   choices=("process", "thread", "both"),  # soak.POSE_LAYOUTS, and both
+                   help="with --soak/--dds-latency: the pose node in its own process (as "
+                        "egoallo_bringup runs it), or on a thread of the estimator's process "
+                        "(the earlier layout); 'both' (--dds-latency only): side by side")
     p.set_defaults(func=_bench)
 
 
@@ -132,20 +140,34 @@ def _soak(args: argparse.Namespace) -> int:
 
     from egoallo_ros.io.demo_data import demo_bag
     from egoallo_ros.nodes import dds_env
-    from egoallo_ros.soak import format_dds_latency, run_dds_latency, run_soak
+    from egoallo_ros.soak import (
+        DDS_LATENCY_MODES,
+        format_dds_latency,
+        POSE_LAYOUTS,
+        run_dds_latency,
+        run_soak,
+    )
 
     soak = args.soak is not None
     seconds = args.soak if soak else args.dds_latency
     if not seconds > 0:
         raise ValueError(f"{'--soak' if soak else '--dds-latency'} needs a positive number of "
                          f"seconds, got {seconds}")
+    if soak and args.pose_layout == "both":
+        raise ValueError("--pose-layout both is for --dds-latency (--soak runs one layout)")
     dds_env.apply(os.environ, os.getpid(), force=False)  # the caller's own settings win
     # The real 1 kHz walk of the same recording when the shared Aria sample is there.
     csv = (Path(__file__).resolve().parents[3] / "shared" / "data" / "aria" / "mps_sample"
            / "trajectory" / "closed_loop_trajectory.csv")
     source = str(csv) if csv.is_file() else None
-    run = run_soak if soak else run_dds_latency
-    report = run(seconds, str(demo_bag()), source, log=lambda s: print(s, flush=True))
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    if soak:
+        report = run_soak(seconds, str(demo_bag()), source, log=log,
+                          pose_layout=args.pose_layout)
+    else:
+        layouts = POSE_LAYOUTS if args.pose_layout == "both" else (args.pose_layout,)
+        report = run_dds_latency(seconds, str(demo_bag()), source, log=log, layouts=layouts,
+                                 modes=tuple(args.stream_modes or DDS_LATENCY_MODES))
     text = json.dumps(report, indent=1)
     print(text if soak else format_dds_latency(report))
     if args.json:
