@@ -88,3 +88,33 @@ def test_fast_frame_bytes_decode_to_the_builders_messages(names: rc.OutputNames)
                 msgtype = rc.OUTPUT_KEYS[key][1]
                 assert_same(rc.TYPESTORE.deserialize_cdr(data, msgtype),
                             rc.TYPESTORE.deserialize_cdr(want[key], msgtype), key)
+
+
+def test_fast_frame_bytes_are_the_builders_bytes_and_rclpy_reads_the_same_tf() -> None:
+    """What the estimator publishes now: the very bytes it published before, and a ROS
+    subscriber (rclpy) decodes /tf into the TFMessage the builders made."""
+    from rclpy.serialization import deserialize_message
+
+    TFMessage = pytest.importorskip(
+        "tf2_msgs.msg", reason="tf2_msgs not generated: run tools/gen_tf2_msgs.py").TFMessage
+    names = rc.OutputNames()
+    fast = rc.FrameCdr(names)
+    for seed in range(20):
+        frame = random_frame(100 + seed)
+        for flags in ({}, {"joint_tf": False}):
+            built = rc.frame_outputs(frame, names, **flags)
+            got = fast(frame, **flags)
+            assert got == {k: rc.to_cdr(m) for k, m in built.items()}, flags
+            msg = deserialize_message(got["tf"], TFMessage)
+            ref = built["tf"].transforms
+            assert len(msg.transforms) == len(ref) > 0
+            for t, r in zip(msg.transforms, ref):
+                assert (t.header.frame_id, t.child_frame_id) == (r.header.frame_id,
+                                                                 r.child_frame_id)
+                assert (t.header.stamp.sec, t.header.stamp.nanosec) == (
+                    r.header.stamp.sec, r.header.stamp.nanosec)
+                a, b = t.transform, r.transform
+                assert [getattr(a.translation, k) for k in "xyz"] + [
+                    getattr(a.rotation, k) for k in "xyzw"] == [
+                    getattr(b.translation, k) for k in "xyz"] + [
+                    getattr(b.rotation, k) for k in "xyzw"]

@@ -608,8 +608,8 @@ class FrameCdr:
     layout never changes (the strings and sequence lengths are fixed), so each is serialized
     once as a `_Template`, and a frame only writes its stamp and its float64 values, computed
     with vectorised numpy, into a copy. The bytes
-    decode to the same messages as `frame_outputs` (test/test_frame_cdr.py). Not yet on the
-    estimator's publish path (README, Performance: a live test stalls with it).
+    decode to the same messages as `frame_outputs` (test/test_frame_cdr.py); the estimator
+    node publishes them.
     """
 
     def __init__(self, names: OutputNames = OutputNames()) -> None:

@@ -40,8 +40,10 @@ contacts, `/humans/bodies/tracked`; URDF, β and height are latched (and the URD
 `human_description_<id>` parameter). The publishers are made from `ros_convert.OUTPUT_KEYS`
 and the messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes
 into bags), published as their CDR bytes, so a live run and a processed bag carry the same
-messages. The body keeps the stream's held shape (`pipeline.stream.ShapeHold`): URDF, β
-and height are latched once per body.
+messages; a frame's messages are serialized by `ros_convert.FrameCdr` (templates patched per
+frame, 6× cheaper for /tf with every joint, the same bytes as the builders'). The body keeps
+the stream's held shape (`pipeline.stream.ShapeHold`): URDF, β and height are latched once
+per body.
 
 `LIVE_PARAMETERS` can be changed while the node runs (`ros2 param set`); each new value passes
 the start-up checks and takes effect at the worker's next poll; the others are read-only.
@@ -247,6 +249,7 @@ class EstimatorNode(Node):
         #: Set while the CPF stream's steady step is not one period (a rate_hz mismatch).
         self.rate_error = ""
         self._names = self._output_names(self.teleop_frames)
+        self._frame_cdr = rc.FrameCdr(self._names)
         self._shape_latch = rc.ShapeLatch(self.urdf_beta_tolerance)
         #: Rest offsets (51, 3) of the latched URDF: the joint transforms on /tf use them.
         self._offsets: np.ndarray | None = None
@@ -506,6 +509,7 @@ class EstimatorNode(Node):
         if teleop != self.teleop_frames:
             self.teleop_frames = teleop
             self._names = self._output_names(teleop)
+            self._frame_cdr = rc.FrameCdr(self._names)
         if "guidance" in values or "hand_guidance_mode" in values:
             self.guidance = values.get("guidance", self.guidance)
             self.hand_guidance_mode = values.get("hand_guidance_mode", self.hand_guidance_mode)
@@ -807,11 +811,11 @@ class EstimatorNode(Node):
                 self._send(key, msg)
             self._set_description(shape["urdf"].data)
         for f in frames:
-            outputs = rc.frame_outputs(f, self._names, offsets=self._offsets,
-                                       tf=self.publish_tf, joint_tf=self.publish_joint_tf,
-                                       markers=self.publish_markers)
-            for key, msg in outputs.items():
-                self._send(key, msg)
+            outputs = self._frame_cdr(f, offsets=self._offsets, tf=self.publish_tf,
+                                      joint_tf=self.publish_joint_tf,
+                                      markers=self.publish_markers)
+            for key, data in outputs.items():
+                self.output_pubs[key].publish(data)
             self.counts["frames_published"] += 1
         now = time.monotonic()
         newest = frames[-1].timestamp_ns
