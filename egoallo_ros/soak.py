@@ -30,13 +30,14 @@ publishing and its decoding take no time from the nodes' interpreters. Times are
 monotonic clock the processes share.
 
 Reported per interval: output rate, latency (a CPF grid stamp's first device pose published →
-its joint state received) p50/p95/max, RSS; over the run: RSS start/end/max, the drops and
-degradations by cause (pose node and estimator counters), the input lost on the way (poses
-sent but never received by the pose node, and the gaps both nodes count from the stamps), and
-how the frames came: the largest burst (frames received less than `BURST_GAP_S` apart), the
-jitter (std of the intervals between received frames), the estimator's real-time factor (the
-stream seconds it published / the seconds its worker was busy) and the foot skate of the
-received bodies (from the skeleton markers).
+its joint state received) p50/p95/max, the estimator's load (the most `frames_behind`, as on
+its /diagnostics, the worker's busy share, windows run); RSS every interval; over the run:
+RSS start/end/max, the drops and degradations by cause (pose node and estimator counters),
+the input lost on the way (poses sent but never received by the pose node, and the gaps both
+nodes count from the stamps), and how the frames came: the largest burst (frames received
+less than `BURST_GAP_S` apart), the jitter (std of the intervals between received frames),
+the estimator's real-time factor (the stream seconds it published / the seconds its worker was
+busy) and the foot skate of the received bodies (from the skeleton markers).
 
 `egoallo bench --dds-latency SECONDS` (`run_dds_latency`) soaks each streaming preset of the
 estimator (`stream_mode`: the old `windowed` defaults, then `low_latency`), in each asked
@@ -61,6 +62,8 @@ BURST_GAP_S = 0.005
 DDS_LATENCY_MODES = ("windowed", "low_latency")
 #: Where the pose node runs (`run_soak`): its own process (the bringup's), or a thread here.
 POSE_LAYOUTS = ("process", "thread")
+#: Seconds between the samples of the estimator's load (frames behind, busy time, windows).
+LOAD_SAMPLE_S = 0.1
 
 
 def _rss_mb() -> float:
@@ -206,8 +209,15 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         cpu0 = (_cpu_s(), pose_status()["cpu_s"])
         pipe.send("go")
         start = time.monotonic()
-        while not pipe.poll(interval_s):
-            rss.append((time.monotonic() - start, _rss_mb()))
+        load: list[tuple[float, int, float, int]] = []
+        while not pipe.poll(LOAD_SAMPLE_S):
+            now = time.monotonic() - start
+            with est._lock:
+                queued = sum(kind == "pose" for kind, _ in est._queue)
+            load.append((now, queued + est.estimator.pending_frames, est.worker_busy_s,
+                         est.counts["windows"]))
+            if now >= rss[-1][0] + interval_s:
+                rss.append((now, _rss_mb()))
         sent_wall, start, end_input = pipe.recv()
         cpu = {"process": _cpu_s() - cpu0[0], "pose_node": pose_status()["cpu_s"] - cpu0[1]}
         # Drain: the last windows and the idle flush.
@@ -235,7 +245,7 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
             node.destroy_node()
         rclpy.shutdown(context=context)
     report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s,
-                     warmup_s)
+                     warmup_s, load)
     report["stream_mode"], report["pose_layout"] = mode, pose_layout
     report["lost"] = {
         "sent_not_received_by_pose_node": int(len(stamps) - counts["pose"]["received"]),
@@ -343,8 +353,14 @@ def _world(pipe: Any) -> None:
 
 def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: float,
             end_input: float, got: list[tuple[int, float]], rss: list[tuple[float, float]],
-            counts: dict[str, Any], interval_s: float, warmup_s: float = 0.0) -> dict[str, Any]:
-    """Rates, latencies, bursts and memory per interval and overall."""
+            counts: dict[str, Any], interval_s: float, warmup_s: float = 0.0,
+            load: list[tuple[float, int, float, int]] | None = None) -> dict[str, Any]:
+    """Rates, latencies, bursts and memory per interval and overall.
+
+    `load`: (t, frames_behind, worker_busy_s, windows) samples of the estimator, every
+    `LOAD_SAMPLE_S`: per interval the most frames behind, the worker's busy share, windows.
+    """
+    samples = np.array(load or [], dtype=np.float64).reshape(-1, 4)
     frame_stamps = np.array([s for s, _ in got], dtype=np.int64)
     recv = np.array([w for _, w in got])
     # A grid stamp can be emitted once the first device pose at or after it was published.
@@ -366,8 +382,13 @@ def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: fl
     t = 0.0
     while t < end_input - start:
         sel = (recv - start >= t) & (recv - start < t + interval_s)
+        here = samples[(samples[:, 0] >= t) & (samples[:, 0] < t + interval_s)]
+        busy = ({"frames_behind_max": int(here[:, 1].max()),
+                 "worker_busy_share": float((here[-1, 2] - here[0, 2])
+                                            / max(here[-1, 0] - here[0, 0], 1e-9)),
+                 "windows": int(here[-1, 3] - here[0, 3])} if len(here) > 1 else {})
         intervals.append({"t_s": t, "output_hz": float(sel.sum()) / interval_s,
-                          **stats(latency[sel])})
+                          **stats(latency[sel]), **busy})
         t += interval_s
     rss_mb = [m for _, m in rss]
     input_s = end_input - start

@@ -186,7 +186,8 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
 
 
 def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
-    """A short `egoallo bench --soak` (tiny random model): the figures #19 asks for are there."""
+    """A short `egoallo bench --soak` (tiny random model, the pose node in its own process, as
+    the bringup runs it): the figures #19 asks for are there."""
     from egoallo_ros.io.demo_data import demo_bag
     from egoallo_ros.soak import run_soak
 
@@ -194,7 +195,9 @@ def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
                       estimator_params={"checkpoint": "random:tiny",
                                         "body_model": str(body_npz), "steps": 2})
     assert report["frames"] > 0 and report["input_hz"] > 20  # the bag's own device poses
-    assert report["intervals"] and {"output_hz", "p95_s"} <= set(report["intervals"][0])
+    assert report["intervals"] and {"output_hz", "p95_s", "frames_behind_max",
+                                    "worker_busy_share"} <= set(report["intervals"][0])
+    assert report["pose_layout"] == "process" and report["cpu_share_of_a_core"]["pose_node"] > 0
     assert {"start", "end", "max"} <= set(report["rss_mb"])
     assert report["latency"]["p95_s"] is not None and report["max_burst_frames"] >= 1
     lost = report["lost"]
