@@ -681,11 +681,12 @@ class EstimatorNode(Node):
                         f" s step, confirmed by {len(result.accepted)} poses)")
         for s, T_s in result.accepted:
             self._recv_wall[s] = recv
-            pending = self.estimator.pending_frames
             frames = self._guarded(lambda: self.estimator.feed(
                 s, T_s, defer=behind and self.back_pressure))
             if frames:
-                self.counts["windows_skipped"] += max(0, (pending + 1) // self.hop - 1)
+                # The hops this window emitted beyond its own (the pending frames would also
+                # count the lookahead's, which wait for the next window).
+                self.counts["windows_skipped"] += max(0, len(frames) // self.hop - 1)
                 self._publish_frames(frames)
 
     def _guarded(self, run: Callable[[], Any]) -> Any:
