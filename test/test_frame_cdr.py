@@ -91,8 +91,10 @@ def test_fast_frame_bytes_decode_to_the_builders_messages(names: rc.OutputNames)
 
 
 def test_fast_frame_bytes_are_the_builders_bytes_and_rclpy_reads_the_same_tf() -> None:
-    """What the estimator publishes now: the very bytes it published before, and a ROS
-    subscriber (rclpy) decodes /tf into the TFMessage the builders made."""
+    """What the estimator publishes now: the very bytes it published before.
+
+    And a ROS subscriber (rclpy) decodes /tf into the TFMessage the builders made.
+    """
     from rclpy.serialization import deserialize_message
 
     TFMessage = pytest.importorskip(

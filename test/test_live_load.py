@@ -39,9 +39,9 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, String  # noqa: E402
 
 from test_nodes import (  # noqa: E402
-    child_pids,
     BASE_NS,
     body_npz,
+    child_pids,
     diag_values,
     Graph,
     graph,
@@ -186,8 +186,10 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
 
 
 def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
-    """A short `egoallo bench --soak` (tiny random model, the pose node in its own process, as
-    the bringup runs it): the figures #19 asks for are there."""
+    """A short `egoallo bench --soak` (tiny random model): the figures #19 asks for are there.
+
+    The pose node runs in its own process, as the bringup runs it.
+    """
     from egoallo_ros.io.demo_data import demo_bag
     from egoallo_ros.soak import run_soak
 

@@ -1028,7 +1028,7 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
 
 
 def test_bringup_runs_the_pose_node_in_its_own_process(body_npz: Path,
-                                                        ros_context: Any) -> None:
+                                                       ros_context: Any) -> None:
     """The pose node is a child process in the same DDS environment; SIGINT ends both, rc 0."""
     proc, lines, reader = start_bringup(body_npz)
     try:

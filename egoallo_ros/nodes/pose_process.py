@@ -51,10 +51,9 @@ class PoseProcess:
 
     def __init__(self, args: Sequence[str], overrides: Sequence[tuple[str, Any]] = (),
                  program: str = "egoallo_bringup") -> None:
-        """Start the child: rclpy gets `args` (a command line, program first), the node
-        `overrides`.
+        """Start the child, which hands `args` (a command line, program first) to rclpy.
 
-        The overrides are (name, value) pairs, the node's own `parameter_overrides`;
+        The `overrides` are (name, value) pairs, the node's own `parameter_overrides`;
         `program` names the one line a startup error becomes.
         """
         ctx = multiprocessing.get_context("spawn")
