@@ -378,15 +378,17 @@ def _report(seconds: float, stamps: np.ndarray, sent_wall: np.ndarray, start: fl
         return {"p50_s": float(np.percentile(x, 50)), "p95_s": float(np.percentile(x, 95)),
                 "max_s": float(np.max(x))}
 
-    intervals = []
+    intervals: list[dict[str, Any]] = []
     t = 0.0
     while t < end_input - start:
         sel = (recv - start >= t) & (recv - start < t + interval_s)
         here = samples[(samples[:, 0] >= t) & (samples[:, 0] < t + interval_s)]
-        busy = ({"frames_behind_max": int(here[:, 1].max()),
-                 "worker_busy_share": float((here[-1, 2] - here[0, 2])
-                                            / max(here[-1, 0] - here[0, 0], 1e-9)),
-                 "windows": int(here[-1, 3] - here[0, 3])} if len(here) > 1 else {})
+        busy: dict[str, float] = {}
+        if len(here) > 1:
+            busy = {"frames_behind_max": int(here[:, 1].max()),
+                    "worker_busy_share": float((here[-1, 2] - here[0, 2])
+                                               / max(here[-1, 0] - here[0, 0], 1e-9)),
+                    "windows": int(here[-1, 3] - here[0, 3])}
         intervals.append({"t_s": t, "output_hz": float(sel.sum()) / interval_s,
                           **stats(latency[sel]), **busy})
         t += interval_s
