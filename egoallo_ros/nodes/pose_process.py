@@ -19,7 +19,9 @@ In the estimator's interpreter it held the GIL that the estimator's many small t
 wait for (README, Performance, "Over DDS"). A child process (multiprocessing's spawn context:
 a fresh interpreter, no forked rclpy or DDS state) has an interpreter of its own; the nodes
 still talk over their ordinary topics, in the environment the child inherits (the loopback
-DDS profile, the domain id).
+DDS profile, the domain id). The node spins on a SingleThreadedExecutor: rclpy 7's
+MultiThreadedExecutor loses 15–30 % of a 1 kHz stream here (measured; ros2/rclpy#1452), and
+its EventsExecutor received nothing.
 
 Protocol over the pipe: the child builds its node and sends `("up", info)` (name, rate_hz,
 input_topic), or `("error", line)` when the node cannot be built (`startup_error`); then it
