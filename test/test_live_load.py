@@ -41,6 +41,7 @@ from std_msgs.msg import Float64, String  # noqa: E402
 from test_nodes import (  # noqa: E402
     BASE_NS,
     body_npz,
+    child_pids,
     diag_values,
     Graph,
     graph,
@@ -71,13 +72,16 @@ def _cpu_s(pid: int) -> float:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
 def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
-    """No busy polling: with no input, the bringup's workers sleep (< 10 % of a core)."""
+    """No busy polling: with no input, the bringup's processes sleep (< 10 % of a core)."""
     proc, _, _ = start_bringup(body_npz)
     try:
         time.sleep(1.0)  # discovery settles
-        cpu0, wall0 = _cpu_s(proc.pid), time.monotonic()
+        # The pose node's process too (and multiprocessing's resource tracker).
+        pids = [proc.pid, *child_pids(proc.pid)]
+        assert len(pids) >= 2, pids
+        cpu0, wall0 = sum(map(_cpu_s, pids)), time.monotonic()
         time.sleep(4.0)
-        cpu1, wall1 = _cpu_s(proc.pid), time.monotonic()
+        cpu1, wall1 = sum(map(_cpu_s, pids)), time.monotonic()
     finally:
         proc.terminate()
         proc.wait(timeout=20)
@@ -182,7 +186,10 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
 
 
 def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
-    """A short `egoallo bench --soak` (tiny random model): the figures #19 asks for are there."""
+    """A short `egoallo bench --soak` (tiny random model): the figures #19 asks for are there.
+
+    The pose node runs in its own process, as the bringup runs it.
+    """
     from egoallo_ros.io.demo_data import demo_bag
     from egoallo_ros.soak import run_soak
 
@@ -190,7 +197,9 @@ def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
                       estimator_params={"checkpoint": "random:tiny",
                                         "body_model": str(body_npz), "steps": 2})
     assert report["frames"] > 0 and report["input_hz"] > 20  # the bag's own device poses
-    assert report["intervals"] and {"output_hz", "p95_s"} <= set(report["intervals"][0])
+    assert report["intervals"] and {"output_hz", "p95_s", "frames_behind_max",
+                                    "worker_busy_share"} <= set(report["intervals"][0])
+    assert report["pose_layout"] == "process" and report["cpu_share_of_a_core"]["pose_node"] > 0
     assert {"start", "end", "max"} <= set(report["rss_mb"])
     assert report["latency"]["p95_s"] is not None and report["max_burst_frames"] >= 1
     lost = report["lost"]
