@@ -41,6 +41,11 @@ PENTADIAGONAL_MIN_BLOCK = 96
 #: per-kernel overhead dominates there. About where the two meet at 1 thread.
 DENSE_MAX_WORK = 2e7
 
+#: From this block size on, Cholesky factors come from LAPACK's upper potrf (transposed): with
+#: MKL at 1 thread on this CPU the lower one takes 2-3x as long at n = 117 (243 vs 83 µs) and
+#: 114 (the hands + wrist super-frames); on tiny blocks the upper one is the slower.
+UPPER_CHOLESKY_MIN = 48
+
 
 @dataclass
 class BlockBanded:
@@ -199,6 +204,13 @@ class BlockBanded:
         return out
 
 
+def _cholesky(A: Tensor) -> Tensor:
+    """L with A = LLᵀ, batched; garbage rather than an error where A is not positive definite."""
+    if A.shape[-1] >= UPPER_CHOLESKY_MIN:
+        return torch.linalg.cholesky_ex(A, upper=True)[0].mT
+    return torch.linalg.cholesky_ex(A)[0]
+
+
 def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor,
                               damping: Tensor | None = None) -> Tensor:
     """Solve a symmetric positive definite block-pentadiagonal system by block Cholesky.
@@ -214,35 +226,41 @@ def block_pentadiagonal_solve(D: Tensor, E1: Tensor, E2: Tensor, rhs: Tensor,
     m = E2.shape[-1]
     s = n - m
     solve_tri = torch.linalg.solve_triangular
+    # Per-frame views made once: at T = 128 per-kernel overhead is a large part of the solve.
+    Ds = D.unbind(1)
+    E1s = E1.unbind(1)
+    E2s = E2.unbind(1)
     lam_eye = None if damping is None else (
         damping.reshape(-1, 1, 1) * torch.eye(n, dtype=D.dtype, device=D.device))
 
-    def chol(A: Tensor) -> Tensor:
-        return torch.linalg.cholesky_ex(A)[0]
-
     def diag(t: int) -> Tensor:
-        return D[:, t] if lam_eye is None else D[:, t] + lam_eye
+        return Ds[t] if lam_eye is None else Ds[t] + lam_eye
 
-    Ls = [chol(diag(0))]
+    Ls = [_cholesky(diag(0))]
+    tails = [Ls[0][:, s:, s:].mT]  # tails[t] = last m × m of L[t, t], transposed
     L1: list[Tensor] = [D.new_zeros(0)]   # L1[t] = L[t, t-1]
+    L1t: list[Tensor] = [D.new_zeros(0)]  # its last m columns, transposed
     L2: list[Tensor] = [D.new_zeros(0)] * 2  # L2[t] = last m × m of L[t, t-2]
     for t in range(1, T):
-        A = E1[:, t - 1]
+        A = E1s[t - 1]
         if t >= 2:
-            L20 = solve_tri(Ls[t - 2][:, s:, s:].mT, E2[:, t - 2], upper=True, left=False)
+            L20 = solve_tri(tails[t - 2], E2s[t - 2], upper=True, left=False)
             L2.append(L20)
             A = A.clone()
-            A[:, s:].baddbmm_(L20, L1[t - 1][:, :, s:].mT, alpha=-1.0)
+            A[:, s:].baddbmm_(L20, L1t[t - 1], alpha=-1.0)
         L10 = solve_tri(Ls[t - 1].mT, A, upper=True, left=False)
         L1.append(L10)
+        L1t.append(L10[:, :, s:].mT)
         Dt = torch.baddbmm(diag(t), L10, L10.mT, alpha=-1.0)
         if t >= 2:
             Dt[:, s:, s:].baddbmm_(L20, L20.mT, alpha=-1.0)
-        Ls.append(chol(Dt))
-    b = rhs[..., None]
+        Lt = _cholesky(Dt)
+        Ls.append(Lt)
+        tails.append(Lt[:, s:, s:].mT)
+    b = rhs[..., None].unbind(1)
     ys: list[Tensor] = []
     for t in range(T):
-        r = b[:, t]
+        r = b[t]
         if t >= 1:
             r = torch.baddbmm(r, L1[t], ys[t - 1], alpha=-1.0)
         if t >= 2:
@@ -273,13 +291,12 @@ def block_tridiagonal_solve(D: Tensor, C: Tensor, rhs: Tensor) -> Tensor:
     Ls: list[Tensor] = []
     Ws: list[Tensor] = []
     ys: list[Tensor] = []
-    L, _ = torch.linalg.cholesky_ex(Ds[0])
+    L = _cholesky(Ds[0])
     Ls.append(L)
     ys.append(solve_tri(L, rs[0], upper=False))
     for i in range(1, len(Ds)):
         W = solve_tri(Ls[-1].transpose(-1, -2), Cs[i - 1], upper=True, left=False)
-        L, _ = torch.linalg.cholesky_ex(torch.baddbmm(Ds[i], W, W.transpose(-1, -2),
-                                                      alpha=-1.0))
+        L = _cholesky(torch.baddbmm(Ds[i], W, W.transpose(-1, -2), alpha=-1.0))
         y = solve_tri(L, torch.baddbmm(rs[i], W, ys[-1], alpha=-1.0), upper=False)
         Ls.append(L)
         Ws.append(W)
