@@ -356,7 +356,9 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     expected = n_cpf - 1
     wait_for(lambda: len(joints) >= expected, 60, f"{expected} joint states")
     time.sleep(0.3)
-    assert est.counts["idle_flushes"] == 1
+    # The last flush at least; a publisher starved of CPU for idle_flush_s mid-stream makes one
+    # more (the stamp checks below still ask for every frame exactly once).
+    assert est.counts["idle_flushes"] >= 1
     cpf_stamps = [stamp_to_ns(m.header.stamp) for m in cpf]
     assert cpf_stamps == [BASE_NS + round(k * PERIOD_NS) for k in range(n_cpf)]
     assert all(m.header.frame_id == "world" for m in cpf)
