@@ -47,7 +47,7 @@ from test_nodes import (  # noqa: E402
     graph,
     PERIOD_NS,
     pose_msg,
-    start_bringup,
+    running_bringup,
     T_world_device,
     wait_for,
 )
@@ -73,8 +73,7 @@ def _cpu_s(pid: int) -> float:
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
 def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
     """No busy polling: with no input, the bringup's processes sleep (< 10 % of a core)."""
-    proc, _, _ = start_bringup(body_npz)
-    try:
+    with running_bringup(body_npz) as (proc, _):
         time.sleep(1.0)  # discovery settles
         # The pose node's process too (and multiprocessing's resource tracker).
         pids = [proc.pid, *child_pids(proc.pid)]
@@ -82,7 +81,6 @@ def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
         cpu0, wall0 = sum(map(_cpu_s, pids)), time.monotonic()
         time.sleep(4.0)
         cpu1, wall1 = sum(map(_cpu_s, pids)), time.monotonic()
-    finally:
         proc.terminate()
         proc.wait(timeout=20)
     share = (cpu1 - cpu0) / (wall1 - wall0)

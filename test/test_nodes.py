@@ -22,6 +22,7 @@ npz, so the suite needs no checkpoint and runs in well under a minute on 2 cores
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 import math
 import os
 from pathlib import Path
@@ -996,16 +997,10 @@ def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
     """`egoallo_bringup` (and its pose node process) exits 0, no traceback, on SIGINT/SIGTERM."""
-    proc, lines, reader = start_bringup(body_npz)
-    try:
+    with running_bringup(body_npz) as (proc, lines):
         time.sleep(0.5)
         proc.send_signal(sig)
         rc = proc.wait(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    reader.join(timeout=5)
     out = "".join(lines)
     assert rc == 0, out
     assert "Traceback" not in out, out
@@ -1014,8 +1009,7 @@ def test_bringup_shuts_down_cleanly_on_signal(body_npz: Path, sig: int) -> None:
 def test_bringup_runs_the_pose_node_in_its_own_process(body_npz: Path,
                                                        ros_context: Any) -> None:
     """The pose node is a child process in the same DDS environment; SIGINT ends both, rc 0."""
-    proc, lines, reader = start_bringup(body_npz)
-    try:
+    with running_bringup(body_npz) as (proc, lines):
         up = re.search(r"egoallo_pose in process (\d+)", "".join(lines))
         assert up, "".join(lines)
         child = int(up.group(1))
@@ -1032,11 +1026,6 @@ def test_bringup_runs_the_pose_node_in_its_own_process(body_npz: Path,
             probe.destroy_node()
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    reader.join(timeout=5)
     out = "".join(lines)
     assert rc == 0 and "Traceback" not in out, out
     assert not Path(f"/proc/{child}").exists(), "the pose node's process outlived the bringup"
@@ -1044,16 +1033,10 @@ def test_bringup_runs_the_pose_node_in_its_own_process(body_npz: Path,
 
 def test_bringup_reports_a_pose_process_that_dies(body_npz: Path) -> None:
     """A killed pose node process: one line naming it, and the bringup ends with exit 1."""
-    proc, lines, reader = start_bringup(body_npz)
-    try:
+    with running_bringup(body_npz) as (proc, lines):
         child = int(re.search(r"egoallo_pose in process (\d+)", "".join(lines)).group(1))
         os.kill(child, signal.SIGKILL)
         rc = proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    reader.join(timeout=5)
     out = "".join(lines)
     died = [ln for ln in out.splitlines() if "pose node's process" in ln]
     assert rc == 1 and "Traceback" not in out, out
@@ -1073,10 +1056,12 @@ def child_pids(pid: int) -> set[int]:
     return out
 
 
-def start_bringup(body_npz: Path) -> tuple[subprocess.Popen, list[str], threading.Thread]:
-    """Start `egoallo_bringup` and wait until all its nodes are up: (process, output, reader).
+@contextmanager
+def running_bringup(body_npz: Path) -> Iterator[tuple[subprocess.Popen, list[str]]]:
+    """`egoallo_bringup`, once all its nodes are up: (process, output lines so far).
 
-    The reader thread collects the output lines; a bringup that does not come up is killed.
+    A reader thread collects the output lines. On leaving, a bringup still running is killed
+    and the reader has taken the rest of its output; one that does not come up is killed.
     """
     cmd, env = _bringup_command(body_npz)
     proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
@@ -1088,11 +1073,12 @@ def start_bringup(body_npz: Path) -> tuple[subprocess.Popen, list[str], threadin
         wait_for(lambda: any("all nodes up" in ln for ln in lines) or proc.poll() is not None,
                  60, "bringup to start")
         assert proc.poll() is None, "".join(lines)
-    except BaseException:
-        proc.kill()
-        proc.wait()
-        raise
-    return proc, lines, reader
+        yield proc, lines
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        reader.join(timeout=5)
 
 
 def _bringup_command(body_npz: Path, *params: str) -> tuple[list[str], dict[str, str]]:
