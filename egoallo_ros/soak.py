@@ -212,10 +212,7 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         load: list[tuple[float, int, float, int]] = []
         while not pipe.poll(LOAD_SAMPLE_S):
             now = time.monotonic() - start
-            with est._lock:
-                queued = sum(kind == "pose" for kind, _ in est._queue)
-            load.append((now, queued + est.estimator.pending_frames, est.worker_busy_s,
-                         est.counts["windows"]))
+            load.append((now, est.frames_behind, est.worker_busy_s, est.counts["windows"]))
             if now >= rss[-1][0] + interval_s:
                 rss.append((now, _rss_mb()))
         sent_wall, start, end_input = pipe.recv()

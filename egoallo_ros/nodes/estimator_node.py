@@ -824,11 +824,17 @@ class EstimatorNode(Node):
         self._live.set_internal(f"human_description_{self.body_id}", urdf_text,
                                 "URDF of the body (as on the latched urdf topic).")
 
+    @property
+    def frames_behind(self) -> int:
+        """Poses queued or buffered without their frame yet (/diagnostics; the soak samples it)."""
+        with self._lock:
+            queued_poses = sum(kind == "pose" for kind, _ in self._queue)
+        return queued_poses + self.estimator.pending_frames
+
     def publish_diagnostics(self, reset_reason: str = "") -> None:
         """Latency, buffer fill, drops, time per window on /diagnostics."""
         with self._lock:
             counts, queued = dict(self.counts), len(self._queue)
-            queued_poses = sum(kind == "pose" for kind, _ in self._queue)
         win = list(self._window_s)
         now = time.monotonic()
         recent = [lat for t, lat in list(self._recent_latency) if t >= now - LATENCY_HORIZON_S]
@@ -845,7 +851,7 @@ class EstimatorNode(Node):
              ("buffer_fill", self.estimator.buffer_fill), ("window", self.window),
              ("latency_s", self._latency_s), ("latency_p50_s", float(p50)),
              ("latency_p95_s", float(p95)), ("latency_frames", len(recent)),
-             ("frames_behind", queued_poses + self.estimator.pending_frames),
+             ("frames_behind", self.frames_behind),
              ("stamp_latency_s", self._stamp_latency_s),
              ("worker_busy_s", self.worker_busy_s),
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),
