@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 import csv
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 import json
 import math
 import os
@@ -40,6 +40,7 @@ from safetensors.torch import load_file, save_file
 import torch
 from tqdm import tqdm
 
+from egoallo_ros.body.model import BodyModel
 from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, TrainingBatch
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import quat_to_matrix
@@ -51,7 +52,7 @@ from egoallo_ros.model.state import DenoiseState
 OPTIMIZER_FILE = "optimizer.safetensors"
 EMA_DIR = "ema"
 #: Loss terms logged per row of trainlog.csv.
-LOG_TERMS = ("betas", "body_rotmats", "contacts", "hand_rotmats")
+LOG_TERMS = ("betas", "body_rotmats", "contacts", "hand_rotmats", "joints")
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,8 @@ class TrainConfig:
     #: The paper's NoShape ablation: the β target is the mean shape (zeros), so the model never
     #: learns body shape and every estimate has the mean body's height.
     no_shape: bool = False
+    #: Weight of the joint-position loss term (`LossConfig.joints`; 0: the reference's loss).
+    joint_loss: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject settings the loop cannot run with, naming the field."""
@@ -96,6 +99,8 @@ class TrainConfig:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        if not (self.joint_loss >= 0.0 and math.isfinite(self.joint_loss)):
+            raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -275,7 +280,10 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         for _ in range(max(1, config.val_windows // val_size))
     ]
     schedule = NoiseSchedule.cosine(model_config.max_t)
+    # The validation loss stays the reference's terms, comparable across runs and recipes.
     loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
+    train_loss_config = replace(loss_config, joints=config.joint_loss)
+    body_model = BodyModel.load(device=device) if config.joint_loss > 0 else None
     use_bf16 = str(device).startswith("cuda")
     # Only rank 0 touches the log (another rank creating it first would leave it headerless).
     log_file = _open_log(out_dir, config) if rank == 0 else None
@@ -299,7 +307,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
-                loss, terms = diffusion_loss(net, schedule, batch, loss_config)
+                loss, terms = diffusion_loss(net, schedule, batch, train_loss_config,
+                                             body_model=body_model)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)

@@ -24,7 +24,7 @@ import torch
 
 from egoallo_ros.body.joints import HEAD, JOINT_NAMES, MIRROR_PERMUTATION, SMPLH_PARENT_INDICES
 from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
-from egoallo_ros.geometry import quat_normalize, se3_apply, se3_inverse
+from egoallo_ros.geometry import quat_normalize, quat_to_matrix, se3_apply, se3_inverse
 
 _KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights", "f", "kintree_table")
 
@@ -121,6 +121,21 @@ def test_cpf_matches_input_after_eq10(model: BodyModel) -> None:
         axes = torch.eye(3).expand(S, T, 3, 3)
         d = se3_apply(got[..., None, :], axes) - se3_apply(T_world_cpf[..., None, :], axes)
         assert d.abs().max() < 1e-5
+
+
+def test_body_joints_in_cpf_match_the_body_hung_under_its_cpf(model: BodyModel) -> None:
+    # The training loss's matrix FK against the quaternion FK posed by Eq. 10 under any CPF.
+    gen = torch.Generator().manual_seed(2)
+    S, T = 2, 4
+    shaped = model.with_shape(torch.randn(S, 1, 16, generator=gen))
+    local = _random_quats(gen, S, T, 51, scale=1.0)
+    T_world_cpf = torch.cat(
+        (_random_quats(gen, S, T, scale=2.0), torch.randn(S, T, 3, generator=gen)), dim=-1)
+    posed = shaped.with_pose(T_world_root_from_cpf(shaped, local, T_world_cpf), local)
+    expected = se3_apply(se3_inverse(T_world_cpf)[..., None, :], posed.joints_world()[..., :22, :])
+    got = shaped.body_joints_in_cpf(quat_to_matrix(local[..., :21, :]))
+    assert got.shape == (S, T, 22, 3)
+    assert (got - expected).abs().max() < 1e-5
 
 
 def test_bone_lengths_pose_invariant(model: BodyModel) -> None:

@@ -28,16 +28,22 @@ import numpy as np
 import pytest
 import torch
 
-from egoallo_ros.body.model import BodyModel
+from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
+from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, noise_level_weights
+from egoallo_ros.diffusion.schedule import NoiseSchedule
+from egoallo_ros.geometry import (matrix_to_quat, quat_multiply, quat_to_matrix, se3_apply,
+                                  se3_inverse)
 from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.model.state import DenoiseState
 from egoallo_ros.motion.dataset import prepare, TrainingSet
 from egoallo_ros.pipeline.baseline import constant_body, load_mean_pose, mean_pose_in_cpf_yaw
 from egoallo_ros.pipeline.evaluate import (deterministic_slices, EvalConfig, evaluate_on_set,
                                            score_windows)
 from egoallo_ros.pipeline.metrics import mpjpe_mm
-from egoallo_ros.train import EMA_DIR, lr_at, train, TrainConfig, WeightAverage
+from egoallo_ros.train import (arrays_to_batch, EMA_DIR, lr_at, train, TrainConfig,
+                               WeightAverage)
 
 BANDAI = Path(__file__).resolve().parents[2] / "shared" / "data" / "motion" / "bandai"
 CLIPS = [BANDAI / "dataset-1" / "dataset-1_walk_normal_001.bvh.gz",
@@ -118,6 +124,55 @@ def test_train_init_ema_and_resume(tmp_path: Path, data: Path) -> None:
     train(data, run, TINY, dataclasses.replace(config, max_steps=8))
     assert resolve_checkpoint_dir(run).name == "checkpoints_8"
     assert resolve_checkpoint_dir(run / EMA_DIR).name == "checkpoints_8"
+
+
+class _Oracle(torch.nn.Module):
+    """A stand-in denoiser that answers a fixed x̂₀, to check what the loss makes of it."""
+
+    def __init__(self, x_0_hat: torch.Tensor) -> None:
+        super().__init__()
+        self.config, self.x_0_hat = TINY, x_0_hat
+
+    def forward(self, *args: object, **kwargs: object) -> torch.Tensor:
+        return self.x_0_hat
+
+
+@needs_data
+def test_joint_position_loss_term(data: Path, body_model: BodyModel) -> None:
+    batch = arrays_to_batch(TrainingSet(data, split="train").sample_batch(
+        np.random.default_rng(0), 2, 16))
+    schedule = NoiseSchedule.cosine(TINY.max_t)
+    config = LossConfig(joints=1.0)
+    with pytest.raises(ValueError, match="body model"):
+        diffusion_loss(_Oracle(batch.x_0), schedule, batch, config)
+    _, terms = diffusion_loss(_Oracle(batch.x_0), schedule, batch, config, body_model=body_model)
+    assert terms["joints"].item() == pytest.approx(0.0, abs=1e-12)
+    assert "joints" not in diffusion_loss(_Oracle(batch.x_0), schedule, batch)[1]
+    # Bend the spine (joint 3) by 0.3 rad about x: the term is the noise-weighted mean squared
+    # displacement of the 22 points in the CPF frame, re-computed here by quaternion FK.
+    state = DenoiseState.unpack(batch.x_0)
+    bend = torch.tensor([math.cos(0.15), math.sin(0.15), 0.0, 0.0])
+    quats = matrix_to_quat(state.body_rotmats)
+    bent_quats = quats.clone()
+    bent_quats[..., 2, :] = quat_multiply(quats[..., 2, :], bend)
+    bent = dataclasses.replace(state, body_rotmats=quat_to_matrix(bent_quats))
+    gen = torch.Generator().manual_seed(5)
+    _, terms = diffusion_loss(_Oracle(bent.pack()), schedule, batch, config, generator=gen,
+                              body_model=body_model)
+
+    def in_cpf(q: torch.Tensor) -> torch.Tensor:
+        shaped = body_model.with_shape(state.betas[:, :1])
+        T_world_cpf = batch.T_world_cpf
+        posed = shaped.with_pose_decomposed(T_world_root_from_cpf(shaped, q, T_world_cpf), q)
+        return se3_apply(se3_inverse(T_world_cpf)[..., None, :], posed.joints_world()[..., :22, :])
+
+    sq = ((in_cpf(bent_quats) - in_cpf(quats)) ** 2).mean((-1, -2))  # (B, T)
+    t = torch.randint(1, schedule.max_t + 1, (2,), generator=torch.Generator().manual_seed(5))
+    w_t = noise_level_weights(schedule)[t]
+    mask = batch.mask.float()
+    expected = (w_t * (mask * sq).sum(-1)).sum() / mask.sum()
+    assert terms["joints"].item() == pytest.approx(expected.item(), rel=1e-3)
+    assert sq.mean() > 1e-4  # the bend moved the points (mm scale at least)
 
 
 @needs_data

@@ -30,6 +30,7 @@ dimensions broadcast between the shape and the pose (betas (S, 1, 16) with poses
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 from pathlib import Path
 import zipfile
 import zlib
@@ -285,6 +286,30 @@ class ShapedBody:
         ids = self.model.cpf_vertex_ids
         return self.verts_zero[..., list(ids), :].mean(dim=-2)  # midpoint of the eye midpoints
 
+    def body_joints_in_cpf(self, body_rotmats: Tensor) -> Tensor:
+        """
+        Pelvis and body joints in the CPF frame, (..., 22, 3), from body_rotmats (..., 21, 3, 3).
+
+        What an MPJPE sees once Eq. 10 hangs the body under a known CPF: the root drops out.
+        Matrix FK, so it is differentiable in unprojected network outputs (a training loss).
+        """
+        parents = self.model.parent_indices[:NUM_BODY_JOINTS]
+        offsets = self.t_parent_joint[..., :NUM_BODY_JOINTS, :]
+        eye = torch.eye(3, dtype=body_rotmats.dtype, device=body_rotmats.device)
+        Rs: list[Tensor] = []
+        ts: list[Tensor] = []
+        for j, p in enumerate(parents):
+            R_parent = eye if p < 0 else Rs[p]
+            t_parent = offsets.new_zeros(3) if p < 0 else ts[p]
+            ts.append(t_parent + torch.einsum("...ab,...b->...a", R_parent, offsets[..., j, :]))
+            Rs.append(R_parent @ body_rotmats[..., j, :, :])
+        ts = list(torch.broadcast_tensors(*ts))
+        t_root_joint = torch.stack([torch.zeros_like(ts[0]), *ts], dim=-2)  # (..., 22, 3)
+        R_head = Rs[HEAD]
+        cpf_in_head = self.cpf_position() - self.joints_zero[..., HEAD, :]
+        p_cpf = ts[HEAD] + torch.einsum("...ab,...b->...a", R_head, cpf_in_head)
+        return torch.einsum("...ba,...jb->...ja", R_head, t_root_joint - p_cpf[..., None, :])
+
     def T_head_cpf(self) -> Tensor:
         """
         CPF in the head frame, (..., 7): identity rotation, p_cpf - p_head at rest.
@@ -362,10 +387,36 @@ def _join_quats(body_quats: Tensor, left: Tensor | None, right: Tensor | None) -
     return torch.cat(parts, dim=-2)
 
 
+def tree_levels(parents: tuple[int, ...], num: int | None = None) -> list[list[int]]:
+    """Joints 0..num-1 grouped by depth (parents before children), for level-order FK.
+
+    Why: one batched step per tree level (10 for SMPL-H) instead of one per joint (51); on the
+    few frames a streamed window poses, per-op overhead is the whole cost.
+    """
+    num = len(parents) if num is None else num
+    depth: list[int] = []
+    for j in range(num):
+        depth.append(0 if parents[j] < 0 else depth[parents[j]] + 1)
+    return [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
+
+
+@functools.lru_cache(maxsize=8)
+def _level_plan(parents: tuple[int, ...]) -> tuple[list[tuple[list[int], list[int]]], list[int]]:
+    """Per level its joints and their parents' slots in the previous level; the unsorting."""
+    levels = tree_levels(parents)
+    plan = [(level, [] if d == 0 else [levels[d - 1].index(parents[j]) for j in level])
+            for d, level in enumerate(levels)]
+    order = [j for level in levels for j in level]
+    unorder = [0] * len(order)
+    for k, j in enumerate(order):
+        unorder[j] = k
+    return plan, unorder
+
+
 def _forward_kinematics(parents: tuple[int, ...], t_parent_joint: Tensor, T_world_root: Tensor,
                         local_quats: Tensor) -> Tensor:
     """
-    World frames (..., 51, 7) of joints 1..51, one pass in parent-before-child order.
+    World frames (..., 51, 7) of joints 1..51, one batched step per tree level.
 
     T_world_joint[j] = T_world_parent · (q_j, t_parent_joint[j]).
     """
@@ -379,14 +430,18 @@ def _forward_kinematics(parents: tuple[int, ...], t_parent_joint: Tensor, T_worl
     T_root = T_world_root.expand(batch + (7,))
     quats = local_quats.expand(batch + local_quats.shape[-2:])
     offsets = t_parent_joint.expand(batch + t_parent_joint.shape[-2:])
-    frames: list[Tensor] = []
-    for j, p in enumerate(parents):
-        T_parent = T_root if p < 0 else frames[p]
-        q_parent = T_parent[..., :4]
-        q = quat_multiply(q_parent, quats[..., j, :])
-        t = T_parent[..., 4:] + quat_apply(q_parent, offsets[..., j, :])
-        frames.append(torch.cat((q, t), dim=-1))
-    return torch.stack(frames, dim=-2)
+    plan, unorder = _level_plan(parents)
+    q_prev, t_prev = T_root[..., None, :4], T_root[..., None, 4:]
+    qs: list[Tensor] = []
+    ts: list[Tensor] = []
+    for joints, parent_slots in plan:
+        q_parent = q_prev[..., parent_slots, :] if parent_slots else q_prev
+        t_parent = t_prev[..., parent_slots, :] if parent_slots else t_prev
+        q_prev = quat_multiply(q_parent, quats[..., joints, :])
+        t_prev = t_parent + quat_apply(q_parent, offsets[..., joints, :])
+        qs.append(q_prev)
+        ts.append(t_prev)
+    return torch.cat((torch.cat(qs, dim=-2), torch.cat(ts, dim=-2)), dim=-1)[..., unorder, :]
 
 
 def _chain_to_root(parents: tuple[int, ...], joint: int) -> list[int]:

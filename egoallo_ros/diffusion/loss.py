@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
+from egoallo_ros.body.model import BodyModel
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
@@ -41,6 +42,11 @@ class LossConfig:
     #: Mocap without fingers, retargeted with a neutral hand pose, should still teach that
     #: pose; otherwise the hand outputs are never trained at all.
     hands_from_static_sequences: bool = False
+    #: Weight of a joint-position term (not in the reference, 0 = off): squared error in m² of
+    #: the pelvis and 21 body joints in the CPF frame, the positions an MPJPE scores. The
+    #: rotation term weighs every joint alike; this one weighs each by how far its error
+    #: moves the chain below the head (a spine lean swings the feet).
+    joints: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -66,11 +72,15 @@ def noise_level_weights(schedule: NoiseSchedule) -> Tensor:
 
 def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: NoiseSchedule,
                    batch: TrainingBatch, config: LossConfig = LossConfig(),
-                   generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+                   generator: torch.Generator | None = None,
+                   body_model: BodyModel | None = None) -> tuple[Tensor, dict[str, Tensor]]:
     """Total loss and its weighted terms for one batch (t ~ U{1..max_t} per sample).
 
     `model` may be wrapped in DDP (data-parallel training); its config is read from the module.
+    `body_model` is needed by the joint-position term (`config.joints` > 0).
     """
+    if config.joints > 0 and body_model is None:
+        raise ValueError("the joint-position loss term needs a body model")
     include_hands = (model.module if isinstance(model, DistributedDataParallel)
                      else model).config.include_hands
     x_0, mask = batch.x_0, batch.mask
@@ -109,6 +119,17 @@ def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: Noise
         hand_denom = hand_mask.sum().clamp_min(float(config.hand_min_frames))
         terms["hand_rotmats"] = masked(
             (pred.hand_rotmats.flatten(-3) - hands) ** 2, hand_mask, hand_denom)
+    if config.joints > 0 and body_model is not None:
+        # One shape per window (the mean over its valid frames): β is constant per sequence.
+        def window_betas(betas: Tensor) -> Tensor:
+            return ((maskf[..., None] * betas).sum(1)
+                    / maskf.sum(1, keepdim=True).clamp_min(1.0))[:, None]
+
+        joints_pred = body_model.with_shape(window_betas(pred.betas)).body_joints_in_cpf(
+            pred.body_rotmats)
+        joints_gt = body_model.with_shape(window_betas(gt.betas)).body_joints_in_cpf(
+            gt.body_rotmats)
+        terms["joints"] = masked((joints_pred - joints_gt).flatten(-2) ** 2, maskf, denom)
     weighted = {k: getattr(config, k) * v for k, v in terms.items()}
     total = torch.stack(list(weighted.values())).sum()
     return total, weighted

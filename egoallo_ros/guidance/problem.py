@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.body.joints import FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST
-from egoallo_ros.body.model import BodyModel
+from egoallo_ros.body.model import BodyModel, tree_levels
 from egoallo_ros.geometry import (
     matrix_to_quat,
     quat_normalize,
@@ -90,14 +90,6 @@ def _sign_matrix(parents: tuple[int, ...], num: int) -> np.ndarray:
     return A
 
 
-def _levels(parents: tuple[int, ...], num: int) -> list[list[int]]:
-    """Joints grouped by depth, so FK runs one batched step per tree level."""
-    depth: list[int] = []
-    for j in range(num):
-        depth.append(0 if parents[j] < 0 else depth[parents[j]] + 1)
-    return [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
-
-
 class _Layout:
     """What a problem's structure needs that depends only on the body tree and the term set.
 
@@ -128,7 +120,7 @@ class _Layout:
                                      key=lambda j: (j < NUM_BODY, j))
         self.free_joints = [j for j in range(J) if not touched[j]]
         # FK in level order: each level is a contiguous slice, its parents one gather.
-        levels = _levels(parents, J)
+        levels = tree_levels(parents, J)
         order = [j for level in levels for j in level]
         pos = {j: i for i, j in enumerate(order)}
         self.fk_order = torch.tensor(order, device=device)
