@@ -39,7 +39,7 @@
     #   low_latency: window 32, hop 2, lookahead 3, steps 10, warm_steps 1, t_restart 1000,
     #             guidance live, guidance_iters 2 (and seam_decay 0.9, sample_every 2)
     threads: 1                        # torch intra-op threads; 1 is fastest on 2 busy cores
-    backend: eager                    # or onnx (ONNX Runtime; exports once, cached)
+    backend: auto                     # ONNX Runtime (exported once, in the background), eager, onnx
     num_samples: 1
     seed: 0
     use_hands: false                  # guide with hand observations (needs guidance on)

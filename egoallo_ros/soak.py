@@ -193,6 +193,8 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
         threads.append(threading.Thread(target=multi.spin, daemon=True))
         for t in threads:
             t.start()
+        # Measure the backend the node settles on, not a first run's background ONNX export.
+        est.backend_ready.wait(timeout=900.0)
         if pose_process is not None:
             input_topic = (pose_process.wait_up() or {})["input_topic"]
         pipe.send({"latched": [r for r in records if r[0] != bags.DEVICE_POSE],

@@ -248,7 +248,8 @@ def test_hostile_cpf_poses_and_floors_over_dds(graph: Graph, body_npz: Path,
     if not hasattr(graph, "est"):
         graph.est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
             Parameter(k, value=v) for k, v in {
-                "checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
+                "checkpoint": "random:tiny", "backend": "eager",
+                "body_model": str(body_npz), "steps": 2,
                 "stream_mode": "windowed", "idle_flush_s": 0.3,
                 "back_pressure": False}.items()]))
         graph.joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")

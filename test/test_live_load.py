@@ -95,7 +95,8 @@ def test_overload_burst_degrades_without_a_reset(graph: Graph, body_npz: Path) -
     """
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
-            "checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 20,
+            "checkpoint": "random:tiny", "backend": "eager",
+            "body_model": str(body_npz), "steps": 20,
             "stream_mode": "windowed", "warm_steps": 20, "max_queue": 120,
             "diagnostics_period_s": 0.2}.items()]))
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
@@ -145,7 +146,8 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
     """
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
-            "checkpoint": "random:tiny", "body_model": str(body_npz), "stream_mode":
+            "checkpoint": "random:tiny", "backend": "eager",
+            "body_model": str(body_npz), "stream_mode":
             "low_latency", "back_pressure": False, "diagnostics_period_s": 0.2}.items()]))
     assert (est.hop, est.lookahead, est.estimator.config.guidance) == (
         LOW_LATENCY.hop, LOW_LATENCY.lookahead, "live")
@@ -192,7 +194,7 @@ def test_soak_reports_rate_latency_memory_and_losses(body_npz: Path) -> None:
     from egoallo_ros.soak import run_soak
 
     report = run_soak(3.0, str(demo_bag()), interval_s=1.0, log=lambda s: None,
-                      estimator_params={"checkpoint": "random:tiny",
+                      estimator_params={"checkpoint": "random:tiny", "backend": "eager",
                                         "body_model": str(body_npz), "steps": 2})
     assert report["frames"] > 0 and report["input_hz"] > 20  # the bag's own device poses
     assert report["intervals"] and {"output_hz", "p95_s", "frames_behind_max",

@@ -63,6 +63,8 @@ from egoallo_ros.geometry import (  # noqa: E402
     se3_compose,
     xyzw_to_wxyz,
 )
+from egoallo_ros.model.network import EgoDenoiser  # noqa: E402
+from egoallo_ros.model.onnx import OnnxDenoiser  # noqa: E402
 from egoallo_ros.nodes.common import (  # noqa: E402
     best_effort_qos,
     BURST_QOS,
@@ -236,9 +238,10 @@ def make_pipeline(graph: Graph, body_npz: Path, pose_params: dict[str, Any] | No
     # No back-pressure: these tests count windows and idle flushes, which deferred windows
     # would make depend on the machine's load (back-pressure has its own test_live_load.py).
     # Windowed: these tests count hop-16 windows (the low-latency default has its own tests).
-    params = {"checkpoint": "random:tiny", "body_model": str(body_npz), "steps": 2,
-              "stream_mode": "windowed", "diagnostics_period_s": 0.2, "back_pressure": False,
-              **estimator}
+    # Eager PyTorch: "auto" would swap to ONNX Runtime mid-test (its own test below).
+    params = {"checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
+              "steps": 2, "stream_mode": "windowed", "diagnostics_period_s": 0.2,
+              "back_pressure": False, **estimator}
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
     return pose, est
@@ -474,6 +477,29 @@ def test_gap_resets_stream_and_clears_markers(graph: Graph, body_npz: Path) -> N
     assert any(d.get("resets") == "1" for d in diag_values(diags, "pose input"))
 
 
+def test_auto_backend_exports_in_the_background_and_swaps_to_onnx_runtime(
+        graph: Graph, body_npz: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """backend auto, no cached export: eager until the child's export is in, then ONNX."""
+    monkeypatch.setenv("EGOALLO_CACHE", str(tmp_path))
+    pose, est = make_pipeline(graph, body_npz, backend="auto")
+    assert isinstance(est.estimator.denoiser, EgoDenoiser) and not est.backend_ready.is_set()
+    joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    wait_for(est.backend_ready.is_set, 300, "the background ONNX export")
+    assert isinstance(est.estimator.denoiser, OnnxDenoiser)
+    assert list((tmp_path / "onnx").glob("denoiser_*.onnx"))
+    play(input_publisher(graph), [BASE_NS + i * 1_000_000 for i in range(1000)])
+    wait_for(lambda: len(joints) >= 29, 30, f"29 joint states ({len(joints)}, {est.counts})")
+    wait_for(lambda: any(d.get("backend") == "onnx" for d in diag_values(diags, "estimator")),
+             5, "backend onnx on /diagnostics")
+    # A node started on the cached export runs ONNX Runtime from its first window.
+    again = graph.add(EstimatorNode(context=graph.context, node_name="estimator_again",
+                                    parameter_overrides=[
+                                        Parameter("checkpoint", value="random:tiny"),
+                                        Parameter("body_model", value=str(body_npz))]))
+    assert isinstance(again.estimator.denoiser, OnnxDenoiser) and again.backend_ready.is_set()
+
+
 def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_npz: Path) -> None:
     """Hand PoseArrays + /tf_static extrinsics → the estimator's wrist goes to the observation.
 
@@ -559,8 +585,9 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
     """
     est = EstimatorNode(context=ros_context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
-            "checkpoint": "random:tiny", "body_model": str(body_npz), "max_queue": 4,
-            "stream_mode": "windowed", "guidance": "post", "use_hands": True}.items()])
+            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
+            "max_queue": 4, "stream_mode": "windowed", "guidance": "post",
+            "use_hands": True}.items()])
     try:
         est._on_floor(Float64(data=0.0))
         est._on_tf_static(TFMessage(transforms=[TransformStamped(child_frame_id="aria_cpf")]))

@@ -20,20 +20,27 @@ attention/LayerNorm/GELU kernels, no Python per op), and the sampler only needs
 
 The export (torch.export → ONNX, dynamic batch and frame count) takes tens of seconds, so
 exported files are cached by a hash of the weights, the config and the exporter versions.
+`export_in_subprocess` runs it in a niced child process (`python -m egoallo_ros.model.onnx`),
+so a live node keeps streaming on eager PyTorch meanwhile: the export is pure Python for most
+of its time and in a thread it would hold the interpreter lock against the node's worker.
 Needs `onnxruntime`, and `onnx` + `onnxscript` for a fresh export.
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import os
 from pathlib import Path
+import subprocess
+import sys
 import tempfile
 
 import numpy as np
 import torch
 from torch import nn, Tensor
 
+from egoallo_ros.model.checkpoint import load_denoiser, save_checkpoint
 from egoallo_ros.model.config import DenoiserConfig
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
@@ -123,6 +130,42 @@ def cached_export(model: EgoDenoiser, cache_dir: str | Path | None = None,
     return export_onnx(model, path) if export else None
 
 
+def export_in_subprocess(model: EgoDenoiser, cache_dir: str | Path | None = None,
+                         niceness: int = 10, timeout_s: float = 900.0) -> Path:
+    """The cached .onnx of `model`, exported first (if missing) by a niced child process.
+
+    The child gets the weights as a float32 safetensors checkpoint (the same bytes, so the same
+    cache key) and one thread. Raises RuntimeError with the child's last line if it fails.
+    """
+    cache = Path(cache_dir or default_cache_dir())
+    path = cache / f"denoiser_{model_key(model)}.onnx"
+    if path.exists():
+        return path
+    with tempfile.TemporaryDirectory(prefix="egoallo_export_") as tmp:
+        ckpt = save_checkpoint(tmp, 0, model)
+        env = dict(os.environ, OMP_NUM_THREADS="1")
+        done = subprocess.run(
+            [sys.executable, "-m", "egoallo_ros.model.onnx", str(ckpt), "--cache-dir", str(cache),
+             "--nice", str(niceness)], env=env, capture_output=True, text=True, timeout=timeout_s)
+    if done.returncode != 0 or not path.exists():
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise RuntimeError(f"ONNX export failed (exit {done.returncode}): {last}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m egoallo_ros.model.onnx CHECKPOINT [--cache-dir D] [--nice N]`: export it."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("checkpoint")
+    parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--nice", type=int, default=0, help="lower this process's priority")
+    args = parser.parse_args(argv)
+    os.nice(args.nice)  # in the child itself: no pre-exec hook in a threaded parent
+    torch.set_num_threads(1)
+    print(cached_export(load_denoiser(args.checkpoint), args.cache_dir))
+    return 0
+
+
 class OnnxDenoiser:
     """An ONNX Runtime session with `EgoDenoiser.forward`'s call signature (float32, CPU).
 
@@ -188,3 +231,7 @@ class OnnxDenoiser:
 
 def _np32(x: Tensor) -> np.ndarray:
     return x.detach().cpu().to(torch.float32).contiguous().numpy()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -103,6 +103,8 @@ from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.bags import DEVICE_FRAME, MPS_WRIST_PALM
 from egoallo_ros.io.tf_tree import StaticTfTree
+from egoallo_ros.model.network import EgoDenoiser
+from egoallo_ros.model.onnx import export_in_subprocess, onnx_available, OnnxDenoiser
 from egoallo_ros.nodes.common import (
     BURST_QOS,
     check_frame_id,
@@ -141,6 +143,8 @@ _MISMATCH_RUN = 3
 #: lookahead, steps, warm_start, warm_steps, t_restart, guidance and guidance_iters.
 STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(),
                                            "low_latency": LOW_LATENCY}
+#: `backend` values: "auto" is ONNX Runtime where it imports, eager PyTorch until it is ready.
+BACKEND_CHOICES = ("auto", "eager", "onnx")
 #: Seconds of recent frames the latency percentiles on /diagnostics cover.
 LATENCY_HORIZON_S = 5.0
 #: A CPF stamp step of at most this is counted as lost input (`input_gaps`, `input_missing`,
@@ -208,13 +212,17 @@ def default_estimator_factory(settings: Any) -> Any:
         from egoallo_ros.model.checkpoint import load_denoiser
 
         denoiser = load_denoiser(settings.checkpoint)
-    if settings.backend != "eager":
+    if settings.backend == "onnx" or (settings.backend == "auto" and onnx_available()):
         from egoallo_ros.model.backends import BackendOptions, open_denoiser
         from egoallo_ros.pipeline.estimate import load_default_denoiser
 
         eager = denoiser if denoiser is not None else load_default_denoiser()
-        denoiser = open_denoiser(settings.backend, eager,
-                                 BackendOptions(threads=max(settings.threads, 1)))
+        # "auto" takes a cached export only; without one the node exports in the background.
+        try:
+            denoiser = open_denoiser("onnx", eager, BackendOptions(
+                threads=max(settings.threads, 1), export=settings.backend == "onnx"))
+        except FileNotFoundError:
+            denoiser = eager
     body_model = None
     if settings.body_model:
         from egoallo_ros.body.model import BodyModel
@@ -313,6 +321,15 @@ class EstimatorNode(Node):
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
         self._live = LiveParameters(self, LIVE_PARAMETERS, self._check_live, self._queue_live)
+        #: Set once the denoiser backend is final ("auto": after the background export).
+        self.backend_ready = threading.Event()
+        denoiser = getattr(self.estimator, "denoiser", None)
+        if (self.backend == "auto" and isinstance(denoiser, EgoDenoiser)
+                and onnx_available()):
+            threading.Thread(target=self._export_backend, args=(denoiser,), daemon=True,
+                             name="egoallo_onnx_export").start()
+        else:
+            self.backend_ready.set()
         self.get_logger().info(
             f"body '{bid}': {self.cpf_pose_topic} -> {self._names.prefix}/* (window "
             f"{self.window}, hop "
@@ -367,8 +384,12 @@ class EstimatorNode(Node):
             self, "threads", 1,
             "torch intra-op threads (0 = torch's default); one is fastest on 2 busy cores.",
             int_range=(0, 256))
-        self.backend: str = declare(self, "backend", "eager",
-                                    "Denoiser backend: eager (PyTorch) or onnx (ONNX Runtime).")
+        self.backend: str = declare(
+            self, "backend", "auto",
+            "Denoiser backend: auto (ONNX Runtime where it imports, 1.3x less CPU per "
+            "low-latency frame; eager PyTorch until a first export, made in a niced child "
+            "process, is ready), eager (PyTorch) or onnx (ONNX Runtime; a first export blocks "
+            "start-up for tens of seconds).", choices=BACKEND_CHOICES)
         self.num_samples: int = declare(self, "num_samples", 1,
                                         "Samples per window (the first is published).",
                                         int_range=(1, 64))
@@ -464,8 +485,6 @@ class EstimatorNode(Node):
             if not getattr(self, name):
                 reject(self, name, "", "must not be empty")
         self._check_live({name: self.get_parameter(name).value for name in LIVE_PARAMETERS})
-        if self.backend not in ("eager", "onnx"):
-            reject(self, "backend", self.backend, "must be eager or onnx")
         if self.checkpoint.startswith("random:"):
             from egoallo_ros.model.config import NAMED_CONFIGS
 
@@ -604,6 +623,23 @@ class EstimatorNode(Node):
             self._queue.append(("floor", float(msg.data)))
         self._wake.trigger()
 
+    def _export_backend(self, model: EgoDenoiser) -> None:
+        """Backend auto without a cached export: export in a child process, then swap."""
+        self.get_logger().info("exporting the denoiser to ONNX Runtime in the background "
+                               "(once per checkpoint); eager PyTorch until it is ready")
+        t0 = time.monotonic()
+        try:
+            denoiser = OnnxDenoiser(export_in_subprocess(model), model.config,
+                                    threads=max(self.threads, 1))
+        except Exception as exc:  # noqa: B902 - any failure leaves the eager backend working
+            self.get_logger().warn(f"staying on eager PyTorch: {exc}")
+            self.backend_ready.set()
+            return
+        self.get_logger().info(f"ONNX export ready after {time.monotonic() - t0:.0f} s")
+        with self._lock:
+            self._queue.append(("backend", denoiser))
+        self._wake.trigger()
+
     # -- worker group ------------------------------------------------------------------------
     def _work(self) -> None:
         """Feed queued poses to the estimator; run (and publish) every window that is due.
@@ -646,6 +682,10 @@ class EstimatorNode(Node):
             self._add_wrist(item)
         elif kind == "params":
             self._apply_live(item)
+        elif kind == "backend":
+            self.estimator.set_denoiser(item)
+            self.get_logger().info("denoiser backend: ONNX Runtime")
+            self.backend_ready.set()
         else:
             self._offer(*item, behind=behind, bridge=bridge)
 
@@ -852,6 +892,8 @@ class EstimatorNode(Node):
              ("latency_s", self._latency_s), ("latency_p50_s", float(p50)),
              ("latency_p95_s", float(p95)), ("latency_frames", len(recent)),
              ("frames_behind", self.frames_behind),
+             ("backend", "onnx" if isinstance(getattr(self.estimator, "denoiser", None),
+                                              OnnxDenoiser) else "eager"),
              ("stamp_latency_s", self._stamp_latency_s),
              ("worker_busy_s", self.worker_busy_s),
              ("window_time_s_mean", float(np.mean(win)) if win else 0.0),

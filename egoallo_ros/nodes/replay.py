@@ -233,6 +233,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
             Parameter("window", value=window), Parameter("hop", value=hop),
             Parameter("diagnostics_period_s", value=0.2),
             Parameter("back_pressure", value=False),  # same windows in every run, any load
+            # and the same network: "auto" could swap to ONNX Runtime mid-replay.
+            Parameter("backend", value="eager"),
             Parameter("guidance", value="post" if (hands or mps_hands) and guidance == "off"
                       else guidance),
             Parameter("use_hands", value=hands or mps_hands),

@@ -603,6 +603,17 @@ class StreamingEstimator:
         return aria if self._wrist_frames else None
 
     @property
+    def denoiser(self) -> Denoiser:
+        """The network backend the windows call."""
+        return self._denoiser
+
+    def set_denoiser(self, denoiser: Denoiser) -> None:
+        """Swap the backend between windows (the same network, e.g. eager → ONNX Runtime)."""
+        if denoiser.config != self._denoiser.config:
+            raise ValueError("set_denoiser needs a backend of the same network config")
+        self._denoiser = denoiser
+
+    @property
     def pending_frames(self) -> int:
         """Frames buffered that no window has emitted yet."""
         return self._new_frames
