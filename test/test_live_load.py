@@ -73,7 +73,8 @@ def _cpu_s(pid: int) -> float:
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs /proc")
 def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
     """No busy polling: with no input, the bringup's processes sleep (< 10 % of a core)."""
-    with running_bringup(body_npz) as (proc, _):
+    # Eager: backend auto's one-time background ONNX export would be counted as busy.
+    with running_bringup(body_npz, "egoallo_estimator:backend:=eager") as (proc, _):
         time.sleep(1.0)  # discovery settles
         # The pose node's process too (and multiprocessing's resource tracker).
         pids = [proc.pid, *child_pids(proc.pid)]

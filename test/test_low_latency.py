@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+import time
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -37,6 +39,7 @@ from egoallo_ros.io.trajectory import CpfTrajectory
 from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.config import DenoiserConfig
 from egoallo_ros.model.state import DenoiseState
+from egoallo_ros.nodes.pacer import OutputPacer
 from egoallo_ros.pipeline.estimate import load_default_denoiser, pose_bodies
 from egoallo_ros.pipeline.metrics import foot_skate
 from egoallo_ros.pipeline.stream import FrameEstimate, LOW_LATENCY, StreamingEstimator
@@ -168,3 +171,31 @@ def test_guide_holds_fixed_frames(body_model: BodyModel, denoiser: Denoiser,
         assert guided.body_rotmats.shape == state.body_rotmats.shape
     with pytest.raises(ValueError, match="fixed_frames"):
         guide(body_model, T_world_cpf, state, params, fixed_frames=13)
+
+
+def test_output_pacer_spaces_frames_and_keeps_the_order() -> None:
+    """Frames leave ≥ min_interval apart, other messages in their place without delay."""
+    sent: list[tuple[str, float]] = []
+    errors: list[Exception] = []
+    pacer = OutputPacer(0.02, errors.append)
+    try:
+        def item(name: str) -> Callable[[], None]:
+            return lambda: sent.append((name, time.monotonic()))
+
+        pacer.put(item("shape"), frame=False)
+        for k in range(6):  # one clump, as a late window and its successor would hand it over
+            pacer.put(item(f"frame{k}"), frame=True)
+        pacer.put(lambda: 1 / 0, frame=False)  # a failing publish is reported, not fatal
+        pacer.put(item("reset"), frame=False)
+        pacer.put(item("frame6"), frame=True)
+        assert pacer.drain(5.0) and pacer.frames_waiting == 0
+    finally:
+        pacer.close()
+    assert [n for n, _ in sent] == ["shape", *(f"frame{k}" for k in range(6)), "reset",
+                                    "frame6"]
+    frame_times = [t for n, t in sent if n.startswith("frame")]
+    assert min(np.diff(frame_times)) >= 0.02 - 1e-4
+    assert len(errors) == 1 and isinstance(errors[0], ZeroDivisionError)
+    pacer.put(item("late"), frame=True)  # closed: nothing more goes out
+    time.sleep(0.05)
+    assert sent[-1][0] == "frame6"

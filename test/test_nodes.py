@@ -1084,13 +1084,14 @@ def child_pids(pid: int) -> set[int]:
 
 
 @contextmanager
-def running_bringup(body_npz: Path) -> Iterator[tuple[subprocess.Popen, list[str]]]:
+def running_bringup(body_npz: Path, *params: str
+                    ) -> Iterator[tuple[subprocess.Popen, list[str]]]:
     """`egoallo_bringup`, once all its nodes are up: (process, output lines so far).
 
     A reader thread collects the output lines. On leaving, a bringup still running is killed
     and the reader has taken the rest of its output; one that does not come up is killed.
     """
-    cmd, env = _bringup_command(body_npz)
+    cmd, env = _bringup_command(body_npz, *params)
     proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

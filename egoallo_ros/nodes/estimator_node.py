@@ -124,6 +124,7 @@ from egoallo_ros.nodes.common import (
     TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
+from egoallo_ros.nodes.pacer import OutputPacer
 from egoallo_ros.pipeline.stream import (
     ContinuityGate,
     float32_safe,
@@ -290,6 +291,9 @@ class EstimatorNode(Node):
         self._stamp_latency_s = 0.0
         self._floor_z: float | None = None
 
+        #: Publishes the worker's messages in order on its own thread, frames spaced.
+        self._pacer = OutputPacer(1.0 / (3.0 * self.rate_hz) if self.pace_frames else 0.0,
+                                  self._on_publish_error)
         self._io_group = MutuallyExclusiveCallbackGroup()
         self._worker_group = MutuallyExclusiveCallbackGroup()
         self._bridge = False  # the queue dropped poses: take the next one across the gap
@@ -462,6 +466,10 @@ class EstimatorNode(Node):
             self, "back_pressure", True,
             "When poses are queued behind the one fed, defer the due window so one window "
             "emits several hops (windows then depend on load: off for reproducible replays).")
+        self.pace_frames: bool = declare(
+            self, "pace_frames", True,
+            "Publish frames at least a third of an input period apart (`nodes/pacer.py`): a "
+            "window's frames, and a backlog after a late one, never leave in one clump.")
         self.max_queue: int = declare(self, "max_queue", 4096,
                                       "Bound on queued inputs (the oldest pose or hand is "
                                       "dropped, counted).",
@@ -822,11 +830,38 @@ class EstimatorNode(Node):
 
     # -- outputs -----------------------------------------------------------------------------
     def _send(self, key: str, msg: Any) -> None:
-        """Publish a `ros_convert` (rosbags) message as CDR bytes on the output `key`."""
-        self.output_pubs[key].publish(rc.to_cdr(msg))
+        """Publish a `ros_convert` (rosbags) message as CDR bytes on `key`, in output order."""
+        data, pub = rc.to_cdr(msg), self.output_pubs[key]
+        self._pacer.put(lambda: pub.publish(data), frame=False)
+
+    def _emit(self, outputs: dict[str, bytes], stamp_ns: int, recv: float | None) -> None:
+        """Publish one frame's messages (on the pacer's thread) and note its latency."""
+        for key, data in outputs.items():
+            self.output_pubs[key].publish(data)
+        self.counts["frames_published"] += 1
+        now = time.monotonic()
+        if recv is not None:
+            self._latency_s = now - recv
+            self._recent_latency.append((now, self._latency_s))
+        while self._recent_latency and self._recent_latency[0][0] < now - LATENCY_HORIZON_S:
+            self._recent_latency.popleft()
+        self._stamp_latency_s = (self.get_clock().now().nanoseconds - stamp_ns) * 1e-9
+
+    def _on_publish_error(self, exc: Exception) -> None:
+        self.get_logger().error(f"publishing an output failed: {exc!r}",
+                                throttle_duration_sec=5.0)
+
+    def destroy_node(self) -> None:
+        """Let the frames already made go out (briefly), then stop the pacer and the node."""
+        self._pacer.drain(1.0)
+        self._pacer.close()
+        super().destroy_node()
 
     def _publish_frames(self, frames: list[Any]) -> None:
-        """Publish every output for each frame (one window's); latched ones when they change."""
+        """Hand every output of each frame (one window's) to the pacer; latched ones on change.
+
+        The messages are serialized here, on the worker; the pacer only sends the bytes.
+        """
         self.counts["windows"] += 1
         window = self.estimator.last_window
         if window is not None:
@@ -843,19 +878,9 @@ class EstimatorNode(Node):
             outputs = self._frame_cdr(f, offsets=self._offsets, tf=self.publish_tf,
                                       joint_tf=self.publish_joint_tf,
                                       markers=self.publish_markers)
-            for key, data in outputs.items():
-                self.output_pubs[key].publish(data)
-            self.counts["frames_published"] += 1
-        now = time.monotonic()
+            stamp, recv = f.timestamp_ns, self._recv_wall.get(f.timestamp_ns)
+            self._pacer.put(lambda o=outputs, s=stamp, r=recv: self._emit(o, s, r), frame=True)
         newest = frames[-1].timestamp_ns
-        for f in frames:
-            recv = self._recv_wall.get(f.timestamp_ns)
-            if recv is not None:
-                self._latency_s = now - recv
-                self._recent_latency.append((now, self._latency_s))
-        while self._recent_latency and self._recent_latency[0][0] < now - LATENCY_HORIZON_S:
-            self._recent_latency.popleft()
-        self._stamp_latency_s = (self.get_clock().now().nanoseconds - newest) * 1e-9
         for s in [s for s in self._recv_wall if s <= newest]:
             del self._recv_wall[s]
 
@@ -866,10 +891,13 @@ class EstimatorNode(Node):
 
     @property
     def frames_behind(self) -> int:
-        """Poses queued or buffered without their frame yet (/diagnostics; the soak samples it)."""
+        """Poses whose frame is not published yet: queued, buffered or waiting in the pacer.
+
+        On /diagnostics; the soak samples it.
+        """
         with self._lock:
             queued_poses = sum(kind == "pose" for kind, _ in self._queue)
-        return queued_poses + self.estimator.pending_frames
+        return queued_poses + self.estimator.pending_frames + self._pacer.frames_waiting
 
     def publish_diagnostics(self, reset_reason: str = "") -> None:
         """Latency, buffer fill, drops, time per window on /diagnostics."""
