@@ -16,12 +16,12 @@
 
 Why this shape: a diffusion window takes tens to hundreds of milliseconds, far longer than a
 33 ms frame. Subscriptions only queue (one lock, no model work) in their own callback group and
-trigger a guard condition; its callback, the worker, in a MutuallyExclusiveCallbackGroup,
-drains that queue into the `StreamingEstimator` (`feed`, which runs a window whenever a hop is
-full). Nothing polls: an idle node wakes only for /diagnostics and the idle-flush check
-(`idle_flush_s / 4`). Under a MultiThreadedExecutor inputs, diagnostics and the window never
-block each other. All estimator calls happen on the worker, so the estimator needs no locking
-of its own.
+wake the worker, a thread of the node's own, which drains that queue into the
+`StreamingEstimator` (`feed`, which runs a window whenever a hop is full) and hands the
+serialized outputs to the pacer (`nodes/pacer.py`), which publishes them in order. Nothing
+polls: an idle node wakes only for /diagnostics, and the worker only when an input comes or an
+idle flush falls due. Inputs, diagnostics and the window never block each other. All
+estimator calls happen on the worker, so the estimator needs no locking of its own.
 
 Back-pressure (`back_pressure`): when poses are still queued behind the one being fed, the
 worker is behind, and the due window is deferred (`feed(defer=True)`) until the queue is
@@ -295,7 +295,9 @@ class EstimatorNode(Node):
         self._pacer = OutputPacer(1.0 / (3.0 * self.rate_hz) if self.pace_frames else 0.0,
                                   self._on_publish_error)
         self._io_group = MutuallyExclusiveCallbackGroup()
-        self._worker_group = MutuallyExclusiveCallbackGroup()
+        #: Set by every input (and the ONNX export) for the worker thread; see `_run_worker`.
+        self._wake = threading.Event()
+        self._stopping = False
         self._bridge = False  # the queue dropped poses: take the next one across the gap
         #: `ros_convert.OUTPUT_KEYS` key → publisher: every output, made from the one table.
         self.output_pubs: dict[str, Any] = {
@@ -318,10 +320,6 @@ class EstimatorNode(Node):
         if self.use_hands:
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static,
                                      TF_STATIC_QOS, callback_group=self._io_group)
-        self._wake = self.create_guard_condition(self._work, callback_group=self._worker_group)
-        if self.idle_flush_s > 0:
-            self.create_timer(self.idle_flush_s / 4, self._work,
-                              callback_group=self._worker_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
         self._live = LiveParameters(self, LIVE_PARAMETERS, self._check_live, self._queue_live)
@@ -334,6 +332,9 @@ class EstimatorNode(Node):
                              name="egoallo_onnx_export").start()
         else:
             self.backend_ready.set()
+        self._worker = threading.Thread(target=self._run_worker, daemon=True,
+                                        name="egoallo_estimator_worker")
+        self._worker.start()
         self.get_logger().info(
             f"body '{bid}': {self.cpf_pose_topic} -> {self._names.prefix}/* (window "
             f"{self.window}, hop "
@@ -572,7 +573,7 @@ class EstimatorNode(Node):
             self._make_room()
             self._last_recv = time.monotonic()
             self._queue.append(("pose", (stamp, T, self._last_recv)))
-        self._wake.trigger()
+        self._wake.set()
 
     def _make_room(self) -> None:
         """At `max_queue`, drop the oldest pose or hand (counted); floor and /tf_static stay."""
@@ -599,7 +600,7 @@ class EstimatorNode(Node):
                 return
             self._make_room()
             self._queue.append(("hand", item))
-        self._wake.trigger()
+        self._wake.set()
 
     def _on_wrist(self, msg: Float64MultiArray) -> None:
         with self._lock:
@@ -613,12 +614,12 @@ class EstimatorNode(Node):
                 return
             self._make_room()
             self._queue.append(("wrist", row))
-        self._wake.trigger()
+        self._wake.set()
 
     def _on_tf_static(self, msg: Any) -> None:
         with self._lock:
             self._queue.append(("tf_static", list(msg.transforms)))
-        self._wake.trigger()
+        self._wake.set()
 
     def _on_floor(self, msg: Float64) -> None:
         with self._lock:
@@ -629,7 +630,7 @@ class EstimatorNode(Node):
                                        throttle_duration_sec=5.0)
                 return
             self._queue.append(("floor", float(msg.data)))
-        self._wake.trigger()
+        self._wake.set()
 
     def _export_backend(self, model: EgoDenoiser) -> None:
         """Backend auto without a cached export: export in a child process, then swap."""
@@ -646,13 +647,34 @@ class EstimatorNode(Node):
         self.get_logger().info(f"ONNX export ready after {time.monotonic() - t0:.0f} s")
         with self._lock:
             self._queue.append(("backend", denoiser))
-        self._wake.trigger()
+        self._wake.set()
 
-    # -- worker group ------------------------------------------------------------------------
+    # -- worker thread -----------------------------------------------------------------------
+    def _run_worker(self) -> None:
+        """The worker thread: sleep until an input comes or an idle flush falls due; `_work`.
+
+        A thread of its own rather than an executor callback: each wake through rclpy's
+        executor rebuilds its wait set in Python, a quarter of this process's CPU at 30 Hz
+        (py-spy, low_latency over DDS). It only times out while there is something to flush.
+        """
+        while not self._stopping:
+            timeout = None
+            if self.idle_flush_s > 0 and self._last_recv is not None and (
+                    getattr(self.estimator, "pending_frames", 0) or self._gate.held):
+                timeout = max(0.0, self._last_recv + self.idle_flush_s - time.monotonic())
+            self._wake.wait(timeout)
+            self._wake.clear()
+            if self._stopping:
+                return
+            try:
+                self._work()
+            except Exception as exc:  # noqa: B902 - a bug must not stop the worker for good
+                self.get_logger().error(f"estimator worker: {exc!r}", throttle_duration_sec=5.0)
+
     def _work(self) -> None:
         """Feed queued poses to the estimator; run (and publish) every window that is due.
 
-        Runs when an input arrives (the guard condition) and on the idle check. With the queue
+        Runs when an input arrives and when an idle flush is due. With the queue
         empty and no pose for `idle_flush_s`, the frames short of a hop are emitted too (a
         later pose continues from them, as from any window). `worker_busy_s` adds up the time
         each input and flush took, as it goes (a worker that is behind never returns).
@@ -852,9 +874,17 @@ class EstimatorNode(Node):
                                 throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
-        """Let the frames already made go out (briefly), then stop the pacer and the node."""
-        self._pacer.drain(1.0)
-        self._pacer.close()
+        """Stop the worker, let the frames already made go out (briefly), stop the pacer."""
+        self._stopping = True
+        wake, worker = getattr(self, "_wake", None), getattr(self, "_worker", None)
+        if wake is not None:  # both absent when __init__ failed before them
+            wake.set()
+        if worker is not None and threading.current_thread() is not worker:
+            worker.join(timeout=5.0)
+        pacer = getattr(self, "_pacer", None)
+        if pacer is not None:
+            pacer.drain(1.0)
+            pacer.close()
         super().destroy_node()
 
     def _publish_frames(self, frames: list[Any]) -> None:
