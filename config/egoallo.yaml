@@ -60,6 +60,7 @@
     publish_markers: true
     urdf_beta_tolerance: 0.05
     max_queue: 4096
+    pace_frames: true                 # frames >= 1/3 input period apart (no clumps)
     idle_flush_s: 1.0                 # no pose for this long: emit the partial last hop
     max_abs_position_m: 10000.0       # CPF poses and floor heights further out are dropped
     max_speed_mps: 20.0
