@@ -111,6 +111,10 @@ def test_cpf_matches_input_after_eq10(model: BodyModel) -> None:
     local = _random_quats(gen, S, T, 51)
     T_world_cpf = torch.cat(
         (_random_quats(gen, S, T, scale=2.0), torch.randn(S, T, 3, generator=gen)), dim=-1)
+    once = shaped.with_pose_under_cpf(T_world_cpf, local)  # one FK pass, the same body
+    reference = shaped.with_pose(T_world_root_from_cpf(shaped, local, T_world_cpf), local)
+    assert (once.joints_world() - reference.joints_world()).abs().max() < 1e-5
+    assert (once.T_world_cpf()[..., 4:] - T_world_cpf[..., 4:]).abs().max() < 1e-5
     for quats in (local, local[..., :21, :]):
         T_world_root = T_world_root_from_cpf(shaped, quats, T_world_cpf)
         assert T_world_root.shape == (S, T, 7)

@@ -273,6 +273,25 @@ class ShapedBody:
             Ts_world_joint=Ts_world_joint,
         )
 
+    def with_pose_under_cpf(self, T_world_cpf: Tensor, local_quats: Tensor) -> PosedBody:
+        """Forward kinematics with the root placed by Eq. 10 under T_world_cpf (..., 7).
+
+        One FK pass with the root at identity, then one rigid transform of every joint: what
+        `with_pose(T_world_root_from_cpf(...), ...)` gives, without walking the head chain
+        twice (on a streamed window's two frames the second pass cost as much as the first).
+        """
+        batch = torch.broadcast_shapes(T_world_cpf.shape[:-1], local_quats.shape[:-2],
+                                       self.t_parent_joint.shape[:-2])
+        identity = self.t_parent_joint.new_zeros(batch + (7,))
+        identity[..., 0] = 1.0
+        Ts_root_joint = _forward_kinematics(self.model.parent_indices, self.t_parent_joint,
+                                            identity, local_quats)
+        T_root_cpf = se3_compose(Ts_root_joint[..., HEAD, :], self.T_head_cpf())
+        T_world_root = se3_compose(T_world_cpf.expand(batch + (7,)), se3_inverse(T_root_cpf))
+        return PosedBody(shaped=self, T_world_root=T_world_root,
+                         local_quats=local_quats.expand(batch + local_quats.shape[-2:]),
+                         Ts_world_joint=se3_compose(T_world_root[..., None, :], Ts_root_joint))
+
     def with_pose_decomposed(self, T_world_root: Tensor, body_quats: Tensor,
                              left_hand_quats: Tensor | None = None,
                              right_hand_quats: Tensor | None = None) -> PosedBody:

@@ -28,7 +28,7 @@ from typing import Sequence, TYPE_CHECKING
 import numpy as np
 import torch
 
-from egoallo_ros.body.model import BodyModel, PosedBody, T_world_root_from_cpf
+from egoallo_ros.body.model import BodyModel, PosedBody
 from egoallo_ros.diffusion.sampler import GuidanceFn, sample, SamplerConfig
 from egoallo_ros.geometry import matrix_to_quat, project_to_so3, quat_to_matrix
 from egoallo_ros.io.trajectory import CpfTrajectory
@@ -144,7 +144,7 @@ def pose_bodies(body_model: BodyModel, state: DenoiseState,
     local = local_quats_of(state)
     shaped = body_model.with_shape(state.betas)
     T_world_cpf = Ts_world_cpf.expand(local.shape[:-2] + (7,))
-    return shaped.with_pose(T_world_root_from_cpf(shaped, local, T_world_cpf), local)
+    return shaped.with_pose_under_cpf(T_world_cpf, local)
 
 
 def estimate(

@@ -71,7 +71,7 @@ import time
 import numpy as np
 import torch
 
-from egoallo_ros.body.model import BodyModel, ShapedBody, T_world_root_from_cpf
+from egoallo_ros.body.model import BodyModel, ShapedBody
 from egoallo_ros.body.urdf import height_proxy
 from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
@@ -772,7 +772,7 @@ class StreamingEstimator:
                 body.betas, body.verts_zero, body.joints_zero, body.t_parent_joint,
                 body.root_offset)))
             T_world_cpf = Ts[1 + first_new:1 + end].expand(local.shape[:-2] + (7,))
-            posed = shaped.with_pose(T_world_root_from_cpf(shaped, local, T_world_cpf), local)
+            posed = shaped.with_pose_under_cpf(T_world_cpf, local)
             Ts_world_root, joints = posed.T_world_root, posed.joints_world()
             local, Ts_world_joint = posed.local_quats, posed.Ts_world_joint
         # What is pinned is what was published: the new frames with the held β.
