@@ -59,7 +59,7 @@ the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_
 
 `stream_mode` picks the streaming preset (`STREAM_PRESETS`): `windowed` (hop 16 over 128
 frames, bursts of 16, no guidance) or `low_latency` (`stream.LOW_LATENCY`: two frames every
-two poses, 3 frames of lookahead, live body guidance). The preset gives the defaults of the
+two poses, 2 frames of lookahead, live body guidance). The preset gives the defaults of the
 window parameters; any of them set explicitly wins. /diagnostics carries the latency a consumer
 sees (pose received → its frame published, in the node) as p50/p95 over the last
 `LATENCY_HORIZON_S`, `frames_behind` (poses queued or buffered without their frame yet), the

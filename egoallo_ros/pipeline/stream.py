@@ -40,15 +40,16 @@ aria_hamer when it has image hands too (`guidance.params.hand_mode`).
 
 Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
 time as the poses do, never in a burst. A frame sampled as the newest of its window has no
-later head motion to go on (the gait phase is read from it), so the `lookahead` = 3 newest
+later head motion to go on (the gait phase is read from it), so the `lookahead` = 2 newest
 frames of each window stay provisional: sampled, not emitted, re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
-already acted on. Each frame thus arrives 3–4 poses (≈ 0.12 s) plus one window after its
+already acted on. Each frame thus arrives 2–3 poses (≈ 0.08 s) plus one window after its
 pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
 be: every second window samples (`sample_every` = 2), with one network call over 32 frames
 (the pinned published frames carry the context); the window between two samples only poses
-the next 2 of the last sample's provisional frames, which have seen 1–2 later poses instead of
-3–4 (a lookahead of 4 was not measurably better on held-out clips). With one call there is no
+the next 2 of the last sample's provisional frames, which have seen 0–1 later poses instead of
+2–3. On 16 held-out slices a lookahead of 3 was no more accurate (+0.3 ± 2.1 mm paired for 2)
+for a pose period more latency; at a 64-frame window 4 was 3.1 ± 2.4 mm better than 3. With one call there is no
 later step for inpainting to act through, so each sample's new frames take over its miss on
 the last published frame, fading by `seam_decay` per frame (`diffusion/sampler.py`): no step
 at the seams. A warm start (t_restart < 1000) would begin
@@ -410,11 +411,11 @@ class StreamConfig:
                                  seam_decay=self.seam_decay)
 
 
-#: Teleoperation: two frames every two poses, each 3–4 poses late, never a burst (module
+#: Teleoperation: two frames every two poses, each 2–3 poses late, never a burst (module
 #: docstring). One network call from t = 1000 every second window, the seam carried over
 #: (seam_decay 0.9); live guidance with the "streamed" skating weight (at the post phase's
 #: weight the held published frames froze the feet on locomotion).
-LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=3, steps=10, warm_steps=1,
+LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=2, steps=10, warm_steps=1,
                            t_restart=1000, seam_decay=0.9, sample_every=2, guidance="live",
                            guidance_iters=2)
 
