@@ -49,10 +49,10 @@ be: every second window samples (`sample_every` = 2), with one network call over
 (the pinned published frames carry the context); the window between two samples only poses
 the next 2 of the last sample's provisional frames, which have seen 0–1 later poses instead of
 2–3. On 16 held-out slices a lookahead of 3 was no more accurate (+0.3 ± 2.1 mm paired for 2)
-for a pose period more latency; at a 64-frame window 4 was 3.1 ± 2.4 mm better than 3. With one call there is no
-later step for inpainting to act through, so each sample's new frames take over its miss on
-the last published frame, fading by `seam_decay` per frame (`diffusion/sampler.py`): no step
-at the seams. A warm start (t_restart < 1000) would begin
+for a pose period more latency; at a 64-frame window 4 was 3.1 ± 2.4 mm better than 3.
+With one call there is no later step for inpainting to act through, so each sample's new
+frames take over its miss on the last published frame, fading by `seam_decay` per frame
+(`diffusion/sampler.py`): no step at the seams. A warm start (t_restart < 1000) would begin
 from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–600 froze the
 motion on a held-out walk (254–264 mm MPJPE against 146 mm for two calls from t = 1000), so
 the preset restarts from noise. Body guidance
