@@ -325,8 +325,7 @@ class ShapedBody:
         ts = list(torch.broadcast_tensors(*ts))
         t_root_joint = torch.stack([torch.zeros_like(ts[0]), *ts], dim=-2)  # (..., 22, 3)
         R_head = Rs[HEAD]
-        cpf_in_head = self.cpf_position() - self.joints_zero[..., HEAD, :]
-        p_cpf = ts[HEAD] + torch.einsum("...ab,...b->...a", R_head, cpf_in_head)
+        p_cpf = ts[HEAD] + torch.einsum("...ab,...b->...a", R_head, self.T_head_cpf()[..., 4:])
         return torch.einsum("...ba,...jb->...ja", R_head, t_root_joint - p_cpf[..., None, :])
 
     def T_head_cpf(self) -> Tensor:
@@ -406,23 +405,21 @@ def _join_quats(body_quats: Tensor, left: Tensor | None, right: Tensor | None) -
     return torch.cat(parts, dim=-2)
 
 
-def tree_levels(parents: tuple[int, ...], num: int | None = None) -> list[list[int]]:
-    """Joints 0..num-1 grouped by depth (parents before children), for level-order FK.
+@functools.lru_cache(maxsize=8)
+def level_plan(parents: tuple[int, ...], num: int | None = None
+               ) -> tuple[list[tuple[list[int], list[int]]], list[int]]:
+    """The level-order FK plan of joints 0..num-1 (cached: the lists are shared, not copies).
 
-    Why: one batched step per tree level (10 for SMPL-H) instead of one per joint (51); on the
-    few frames a streamed window poses, per-op overhead is the whole cost.
+    Per tree level, parents before children: its joints and their parents' slots in the
+    previous level (none for the root's children); and `unorder`, where joint j sits in level
+    order. Why: one batched step per tree level (10 for SMPL-H) instead of one per joint
+    (51); on the few frames a streamed window poses, per-op overhead is the whole cost.
     """
     num = len(parents) if num is None else num
     depth: list[int] = []
     for j in range(num):
         depth.append(0 if parents[j] < 0 else depth[parents[j]] + 1)
-    return [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
-
-
-@functools.lru_cache(maxsize=8)
-def _level_plan(parents: tuple[int, ...]) -> tuple[list[tuple[list[int], list[int]]], list[int]]:
-    """Per level its joints and their parents' slots in the previous level; the unsorting."""
-    levels = tree_levels(parents)
+    levels = [[j for j in range(num) if depth[j] == d] for d in range(max(depth) + 1)]
     plan = [(level, [] if d == 0 else [levels[d - 1].index(parents[j]) for j in level])
             for d, level in enumerate(levels)]
     order = [j for level in levels for j in level]
@@ -449,7 +446,7 @@ def _forward_kinematics(parents: tuple[int, ...], t_parent_joint: Tensor, T_worl
     T_root = T_world_root.expand(batch + (7,))
     quats = local_quats.expand(batch + local_quats.shape[-2:])
     offsets = t_parent_joint.expand(batch + t_parent_joint.shape[-2:])
-    plan, unorder = _level_plan(parents)
+    plan, unorder = level_plan(parents)
     q_prev, t_prev = T_root[..., None, :4], T_root[..., None, 4:]
     qs: list[Tensor] = []
     ts: list[Tensor] = []

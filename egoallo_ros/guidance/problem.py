@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.body.joints import FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST
-from egoallo_ros.body.model import BodyModel, tree_levels
+from egoallo_ros.body.model import BodyModel, level_plan
 from egoallo_ros.geometry import (
     matrix_to_quat,
     quat_normalize,
@@ -120,19 +120,16 @@ class _Layout:
                                      key=lambda j: (j < NUM_BODY, j))
         self.free_joints = [j for j in range(J) if not touched[j]]
         # FK in level order: each level is a contiguous slice, its parents one gather.
-        levels = tree_levels(parents, J)
-        order = [j for level in levels for j in level]
-        pos = {j: i for i, j in enumerate(order)}
-        self.fk_order = torch.tensor(order, device=device)
-        self.fk_unorder = torch.tensor([pos[j] for j in range(J)], device=device)
+        plan, unorder = level_plan(parents, J)
+        self.fk_order = torch.tensor([j for joints, _ in plan for j in joints], device=device)
+        self.fk_unorder = torch.tensor(unorder, device=device)
         #: (start, end, parents' indices within the previous level or None for the first).
         self.fk_levels: list[tuple[int, int, Tensor | None]] = []
         start = 0
-        for d, level in enumerate(levels):
-            par = None if d == 0 else torch.tensor(
-                [levels[d - 1].index(parents[j]) for j in level], device=device)
-            self.fk_levels.append((start, start + len(level), par))
-            start += len(level)
+        for joints, slots in plan:
+            par = torch.tensor(slots, device=device) if slots else None
+            self.fk_levels.append((start, start + len(joints), par))
+            start += len(joints)
         self.sign_cache: dict[tuple, Tensor] = {}
         self.deps_cache: dict[tuple[tuple[int, ...], bool], tuple[list[int], Tensor]] = {}
 

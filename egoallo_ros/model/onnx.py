@@ -121,10 +121,15 @@ def export_onnx(model: EgoDenoiser, path: str | Path) -> Path:
     return path
 
 
+def cache_path(model: EgoDenoiser, cache_dir: str | Path | None = None) -> Path:
+    """Where the export of `model` is cached (whether or not it exists yet)."""
+    return Path(cache_dir or default_cache_dir()) / f"denoiser_{model_key(model)}.onnx"
+
+
 def cached_export(model: EgoDenoiser, cache_dir: str | Path | None = None,
                   export: bool = True) -> Path | None:
     """The cached .onnx of `model`, exporting it first if missing and `export` is set."""
-    path = Path(cache_dir or default_cache_dir()) / f"denoiser_{model_key(model)}.onnx"
+    path = cache_path(model, cache_dir)
     if path.exists():
         return path
     return export_onnx(model, path) if export else None
@@ -137,16 +142,16 @@ def export_in_subprocess(model: EgoDenoiser, cache_dir: str | Path | None = None
     The child gets the weights as a float32 safetensors checkpoint (the same bytes, so the same
     cache key) and one thread. Raises RuntimeError with the child's last line if it fails.
     """
-    cache = Path(cache_dir or default_cache_dir())
-    path = cache / f"denoiser_{model_key(model)}.onnx"
+    path = cache_path(model, cache_dir)
     if path.exists():
         return path
     with tempfile.TemporaryDirectory(prefix="egoallo_export_") as tmp:
         ckpt = save_checkpoint(tmp, 0, model)
         env = dict(os.environ, OMP_NUM_THREADS="1")
         done = subprocess.run(
-            [sys.executable, "-m", "egoallo_ros.model.onnx", str(ckpt), "--cache-dir", str(cache),
-             "--nice", str(niceness)], env=env, capture_output=True, text=True, timeout=timeout_s)
+            [sys.executable, "-m", "egoallo_ros.model.onnx", str(ckpt),
+             "--cache-dir", str(path.parent), "--nice", str(niceness)],
+            env=env, capture_output=True, text=True, timeout=timeout_s)
     if done.returncode != 0 or not path.exists():
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
         raise RuntimeError(f"ONNX export failed (exit {done.returncode}): {last}")
