@@ -250,7 +250,7 @@ def test_estimator_node_streams_mps_wrists_over_dds(aria_dir: Path, tail_bag: Pa
 def test_estimator_node_wrist_rows_are_decoded_queued_or_counted(ros_context: object) -> None:
     """hand_source mps: a row of the bag layout is queued; a malformed one is a counted drop.
 
-    The node is not spinning, so the queue keeps what arrived; at `max_queue` the oldest row
+    The node has no worker thread, so the queue keeps what arrived; at `max_queue` the oldest row
     goes (counted). `hand_source` takes only its choices.
     """
     rclpy_parameter = pytest.importorskip("rclpy.parameter")
@@ -262,6 +262,7 @@ def test_estimator_node_wrist_rows_are_decoded_queued_or_counted(ros_context: ob
 
     def node(**params: object) -> EstimatorNode:
         return EstimatorNode(context=ros_context, estimator_factory=lambda n: None,
+                             start_worker=False,
                              parameter_overrides=[rclpy_parameter.Parameter(k, value=v)
                                                   for k, v in params.items()])
 

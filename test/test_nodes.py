@@ -581,9 +581,9 @@ def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
         ros_context: Any, body_npz: Path) -> None:
     """max_queue bounds the backlog: the oldest pose or hand goes, counted.
 
-    Floor and /tf_static items never do (the node is not spinning here, so nothing drains).
+    Floor and /tf_static items never do (no worker thread here, so nothing drains).
     """
-    est = EstimatorNode(context=ros_context, parameter_overrides=[
+    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
             "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
             "max_queue": 4, "stream_mode": "windowed", "guidance": "post",

@@ -237,8 +237,12 @@ class EstimatorNode(Node):
 
     def __init__(self, *, node_name: str = "egoallo_estimator",
                  estimator_factory: EstimatorFactory = default_estimator_factory,
-                 **kwargs: Any) -> None:
-        """Declare and check every parameter, build the estimator, wire topics and timers."""
+                 start_worker: bool = True, **kwargs: Any) -> None:
+        """Declare and check every parameter, build the estimator, wire topics and timers.
+
+        `start_worker=False` leaves the input queue undrained: a node built to inspect how
+        its callbacks validate and queue input, with no worker thread racing it.
+        """
         super().__init__(node_name, **kwargs)
         self._declare_parameters()
         self.estimator = estimator_factory(self)
@@ -334,7 +338,8 @@ class EstimatorNode(Node):
             self.backend_ready.set()
         self._worker = threading.Thread(target=self._run_worker, daemon=True,
                                         name="egoallo_estimator_worker")
-        self._worker.start()
+        if start_worker:
+            self._worker.start()
         self.get_logger().info(
             f"body '{bid}': {self.cpf_pose_topic} -> {self._names.prefix}/* (window "
             f"{self.window}, hop "
@@ -879,7 +884,8 @@ class EstimatorNode(Node):
         wake, worker = getattr(self, "_wake", None), getattr(self, "_worker", None)
         if wake is not None:  # both absent when __init__ failed before them
             wake.set()
-        if worker is not None and threading.current_thread() is not worker:
+        if (worker is not None and worker.is_alive()
+                and threading.current_thread() is not worker):
             worker.join(timeout=5.0)
         pacer = getattr(self, "_pacer", None)
         if pacer is not None:
