@@ -500,6 +500,36 @@ def test_auto_backend_exports_in_the_background_and_swaps_to_onnx_runtime(
     assert isinstance(again.estimator.denoiser, OnnxDenoiser) and again.backend_ready.is_set()
 
 
+def _export_children(cache_dir: Path) -> list[int]:
+    """Pids of live `python -m egoallo_ros.model.onnx` processes writing into cache_dir."""
+    pids = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"egoallo_ros.model.onnx" in argv and str(cache_dir).encode() in b" ".join(argv):
+            pids.append(int(proc.name))
+    return pids
+
+
+def test_stopping_mid_export_leaves_no_export_process(
+        ros_context: Any, body_npz: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """destroy_node while the background ONNX export runs kills the child and stays eager."""
+    monkeypatch.setenv("EGOALLO_CACHE", str(tmp_path))
+    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
+        Parameter("checkpoint", value="random:tiny"), Parameter("backend", value="auto"),
+        Parameter("body_model", value=str(body_npz))])
+    try:
+        wait_for(lambda: bool(_export_children(tmp_path)), 60, "the export child")
+    finally:
+        est.destroy_node()
+    assert not _export_children(tmp_path)
+    assert est.backend_ready.wait(5)  # final: eager
+    assert isinstance(est.estimator.denoiser, EgoDenoiser)
+    assert not list((tmp_path / "onnx").glob("denoiser_*.onnx"))
+
+
 def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_npz: Path) -> None:
     """Hand PoseArrays + /tf_static extrinsics → the estimator's wrist goes to the observation.
 

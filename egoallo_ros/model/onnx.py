@@ -29,12 +29,16 @@ Needs `onnxruntime`, and `onnx` + `onnxscript` for a fresh export.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import hashlib
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 
 import numpy as np
 import torch
@@ -136,26 +140,49 @@ def cached_export(model: EgoDenoiser, cache_dir: str | Path | None = None,
 
 
 def export_in_subprocess(model: EgoDenoiser, cache_dir: str | Path | None = None,
-                         niceness: int = 10, timeout_s: float = 900.0) -> Path:
+                         niceness: int = 10, timeout_s: float = 900.0,
+                         stop: threading.Event | None = None) -> Path:
     """The cached .onnx of `model`, exported first (if missing) by a niced child process.
 
     The child gets the weights as a float32 safetensors checkpoint (the same bytes, so the same
-    cache key) and one thread. Raises RuntimeError with the child's last line if it fails.
+    cache key) and one thread. Setting `stop` kills the child (a node shutting down mid-export
+    leaves no process behind; the child also dies with its parent). Raises RuntimeError with
+    the child's last line if it fails, is stopped or runs past `timeout_s`.
     """
     path = cache_path(model, cache_dir)
     if path.exists():
         return path
+    deadline = time.monotonic() + timeout_s
     with tempfile.TemporaryDirectory(prefix="egoallo_export_") as tmp:
         ckpt = save_checkpoint(tmp, 0, model)
         env = dict(os.environ, OMP_NUM_THREADS="1")
-        done = subprocess.run(
-            [sys.executable, "-m", "egoallo_ros.model.onnx", str(ckpt),
-             "--cache-dir", str(path.parent), "--nice", str(niceness)],
-            env=env, capture_output=True, text=True, timeout=timeout_s)
-    if done.returncode != 0 or not path.exists():
-        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        raise RuntimeError(f"ONNX export failed (exit {done.returncode}): {last}")
+        with subprocess.Popen(
+                [sys.executable, "-m", "egoallo_ros.model.onnx", str(ckpt),
+                 "--cache-dir", str(path.parent), "--nice", str(niceness)],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) as child:
+            while True:
+                try:
+                    stderr = child.communicate(timeout=0.25)[1]
+                    break
+                except subprocess.TimeoutExpired:
+                    stopped = stop is not None and stop.is_set()
+                    if stopped or time.monotonic() > deadline:
+                        child.kill()
+                        child.communicate()
+                        raise RuntimeError("ONNX export " + (
+                            "stopped" if stopped else f"timed out after {timeout_s:.0f} s"))
+    if child.returncode != 0 or not path.exists():
+        last = (stderr.strip().splitlines() or ["no output"])[-1]
+        raise RuntimeError(f"ONNX export failed (exit {child.returncode}): {last}")
     return path
+
+
+def _die_with_parent() -> None:
+    """Linux: have the kernel send this process SIGTERM when its parent exits."""
+    if not sys.platform.startswith("linux"):
+        return
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nice", type=int, default=0, help="lower this process's priority")
     args = parser.parse_args(argv)
     os.nice(args.nice)  # in the child itself: no pre-exec hook in a threaded parent
+    _die_with_parent()
     torch.set_num_threads(1)
     print(cached_export(load_denoiser(args.checkpoint), args.cache_dir))
     return 0

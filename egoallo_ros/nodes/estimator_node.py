@@ -330,10 +330,14 @@ class EstimatorNode(Node):
         #: Set once the denoiser backend is final ("auto": after the background export).
         self.backend_ready = threading.Event()
         denoiser = getattr(self.estimator, "denoiser", None)
+        #: Set by `destroy_node`: an export still running is killed, not left behind.
+        self._export_stop = threading.Event()
+        self._exporter: threading.Thread | None = None
         if (self.backend == "auto" and isinstance(denoiser, EgoDenoiser)
                 and onnx_available()):
-            threading.Thread(target=self._export_backend, args=(denoiser,), daemon=True,
-                             name="egoallo_onnx_export").start()
+            self._exporter = threading.Thread(target=self._export_backend, args=(denoiser,),
+                                              daemon=True, name="egoallo_onnx_export")
+            self._exporter.start()
         else:
             self.backend_ready.set()
         self._worker = threading.Thread(target=self._run_worker, daemon=True,
@@ -643,10 +647,11 @@ class EstimatorNode(Node):
                                "(once per checkpoint); eager PyTorch until it is ready")
         t0 = time.monotonic()
         try:
-            denoiser = OnnxDenoiser(export_in_subprocess(model), model.config,
-                                    threads=max(self.threads, 1))
+            denoiser = OnnxDenoiser(export_in_subprocess(model, stop=self._export_stop),
+                                    model.config, threads=max(self.threads, 1))
         except Exception as exc:  # noqa: B902 - any failure leaves the eager backend working
-            self.get_logger().warn(f"staying on eager PyTorch: {exc}")
+            if not self._export_stop.is_set():
+                self.get_logger().warn(f"staying on eager PyTorch: {exc}")
             self.backend_ready.set()
             return
         self.get_logger().info(f"ONNX export ready after {time.monotonic() - t0:.0f} s")
@@ -879,8 +884,12 @@ class EstimatorNode(Node):
                                 throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
-        """Stop the worker, let the frames already made go out (briefly), stop the pacer."""
+        """Stop the worker and any export, let the frames made go out (briefly), stop the pacer."""
         self._stopping = True
+        exporter = getattr(self, "_exporter", None)
+        if exporter is not None:
+            self._export_stop.set()
+            exporter.join(timeout=5.0)
         wake, worker = getattr(self, "_wake", None), getattr(self, "_worker", None)
         if wake is not None:  # both absent when __init__ failed before them
             wake.set()
