@@ -90,6 +90,9 @@ class TrainConfig:
     no_shape: bool = False
     #: Weight of the joint-position loss term (`LossConfig.joints`; 0: the reference's loss).
     joint_loss: float = 0.0
+    #: Training windows replayed at speeds in [1 − w, 1 + w] (`TrainingSet.sample_warped_batch`;
+    #: 0: as recorded). The validation windows stay as recorded, comparable across runs.
+    time_warp: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject settings the loop cannot run with, naming the field."""
@@ -101,6 +104,8 @@ class TrainConfig:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
         if not (self.joint_loss >= 0.0 and math.isfinite(self.joint_loss)):
             raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
+        if not 0.0 <= self.time_warp < 1.0:
+            raise ValueError(f"time_warp must be in [0, 1), got {self.time_warp}")
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -301,9 +306,10 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     try:
         while not _any_rank(step >= config.max_steps or stop["requested"]
                             or (time.time() - start) / 60 >= config.max_minutes, ddp, device):
-            batch = arrays_to_batch(
-                train_set.sample_batch(rng, config.batch_size, config.subseq_len), device,
-                config.no_shape)
+            windows = (train_set.sample_warped_batch(rng, config.batch_size, config.subseq_len,
+                                                     config.time_warp) if config.time_warp > 0
+                       else train_set.sample_batch(rng, config.batch_size, config.subseq_len))
+            batch = arrays_to_batch(windows, device, config.no_shape)
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, config)
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):

@@ -32,7 +32,7 @@ from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
 from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, noise_level_weights
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import (matrix_to_quat, quat_multiply, quat_to_matrix, se3_apply,
-                                  se3_inverse)
+                                  se3_compose, se3_inverse)
 from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
@@ -106,7 +106,8 @@ def test_train_init_ema_and_resume(tmp_path: Path, data: Path) -> None:
     assert resolve_checkpoint_dir(init_dir).name == "checkpoints_3"
     config = TrainConfig(batch_size=2, subseq_len=32, max_steps=7, warmup_steps=2,
                          lr_schedule="cosine", schedule_origin=3, ema_decay=0.5,
-                         checkpoint_every=2, keep_checkpoints=0, val_every=100, log_every=1)
+                         checkpoint_every=2, keep_checkpoints=0, val_every=100, log_every=1,
+                         time_warp=0.2)
     run = tmp_path / "run"
     train(data, run, TINY, config, init=init_dir)
     steps = sorted(int(p.name.split("_")[-1]) for p in run.glob("checkpoints_*"))
@@ -173,6 +174,61 @@ def test_joint_position_loss_term(data: Path, body_model: BodyModel) -> None:
     expected = (w_t * (mask * sq).sum(-1)).sum() / mask.sum()
     assert terms["joints"].item() == pytest.approx(expected.item(), rel=1e-3)
     assert sq.mean() > 1e-4  # the bend moved the points (mm scale at least)
+
+
+@needs_data
+def test_time_warped_windows_replay_the_source_at_another_speed(data: Path) -> None:
+    """Speed 1 gives the stored window; speed ½ puts the slerp/lerp midpoints between frames.
+
+    The midpoints are re-computed independently (normalized quaternion sums, mean positions);
+    the relative CPF motion must be that of consecutive warped frames, so the conditioning
+    sees the new tempo.
+    """
+    ts = TrainingSet(data, split="train", in_memory=True)
+    seq = np.array([int(ts.indices[0])])
+    var, start = np.array([0]), np.array([5])
+    plain = ts.window(int(seq[0]), 0, 5, 40)
+    same = ts.warped_windows(seq, var, start, np.array([1.0]), 40)
+    for key in ("body_quats", "hand_quats", "T_world_cpf", "T_world_root", "contacts", "mask"):
+        np.testing.assert_allclose(same[key][0], plain[key], atol=1e-6, err_msg=key)
+    np.testing.assert_allclose(same["T_cpf_tm1_cpf_t"][0], plain["T_cpf_tm1_cpf_t"], atol=2e-5)
+
+    slow = ts.warped_windows(seq, var, start, np.array([0.5]), 40)
+    np.testing.assert_allclose(slow["body_quats"][0, ::2], plain["body_quats"][:20], atol=1e-6)
+
+    def aligned_mid(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+        q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+        mid = q0 + q1
+        return mid / np.linalg.norm(mid, axis=-1, keepdims=True)
+
+    src = plain["body_quats"].astype(np.float64)
+    np.testing.assert_allclose(slow["body_quats"][0, 1::2], aligned_mid(src[:20], src[1:21]),
+                               atol=1e-5)
+    T = plain["T_world_cpf"].astype(np.float64)
+    np.testing.assert_allclose(slow["T_world_cpf"][0, 1::2, 4:], (T[:20, 4:] + T[1:21, 4:]) / 2,
+                               atol=1e-5)
+    warped = torch.from_numpy(slow["T_world_cpf"][0].astype(np.float64))
+    rel = se3_compose(se3_inverse(warped[:-1]), warped[1:])
+    rel_stored = torch.from_numpy(slow["T_cpf_tm1_cpf_t"][0, 1:].astype(np.float64))
+    rel_stored = torch.where(rel_stored[:, :1] * rel[:, :1] < 0, -rel_stored, rel_stored)
+    np.testing.assert_allclose(rel_stored[:, 4:], rel[:, 4:], atol=1e-5)
+    np.testing.assert_allclose(rel_stored[:, :4].abs(), rel[:, :4].abs(), atol=1e-5)
+
+    n = int(ts.sequence_lengths[0])
+    fast = ts.warped_windows(seq, var, np.array([n - 30]), np.array([1.2]), 40)
+    assert fast["mask"][0].sum() == 25  # frames n−30 + 1.2·k ≤ n − 1: k ≤ 24
+
+    a = ts.sample_warped_batch(np.random.default_rng(7), 6, 32, time_warp=0.2)
+    b = ts.sample_warped_batch(np.random.default_rng(7), 6, 32, time_warp=0.2)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert a["body_quats"].shape == (6, 32, 21, 4) and a["mask"].shape == (6, 32)
+    np.testing.assert_allclose(np.linalg.norm(a["body_quats"], axis=-1), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="time_warp"):
+        ts.sample_warped_batch(np.random.default_rng(7), 2, 32, time_warp=1.0)
+    with pytest.raises(ValueError, match="in_memory"):
+        TrainingSet(data, split="train").warped_windows(seq, var, start, np.array([1.0]), 8)
+    with pytest.raises(ValueError, match="time_warp"):
+        TrainConfig(time_warp=-0.1)
 
 
 @needs_data

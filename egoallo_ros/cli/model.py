@@ -59,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--joint-loss", type=float, default=0.0, metavar="WEIGHT",
                    help="add a joint-position term (body joints in the CPF frame, m²) with "
                         "this weight; 0: the reference's loss")
+    p.add_argument("--time-warp", type=float, default=0.0, metavar="W",
+                   help="replay training windows at speeds in [1-W, 1+W] (tempo augmentation, "
+                        "e.g. 0.2); 0: as recorded")
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser("export-checkpoint",
@@ -156,7 +159,7 @@ def _train(args: argparse.Namespace) -> int:
         ema_decay=args.ema, max_steps=args.steps, max_minutes=args.minutes,
         checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep,
         val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
-        joint_loss=args.joint_loss,
+        joint_loss=args.joint_loss, time_warp=args.time_warp,
     )
     out = train(args.data, args.out, args.config, config, args.device,
                 resume=not args.no_resume, init=args.init)

@@ -47,6 +47,7 @@ from typing import Any, Callable, Iterator, Sequence
 import h5py
 import numpy as np
 
+from egoallo_ros.geometry.numpy_se3 import quat_slerp, se3_relative
 from egoallo_ros.motion.amass import amass_sequence, read_amass
 from egoallo_ros.motion.bvh import BvhClip, read_bvh
 from egoallo_ros.motion.retarget import Retargeted, Retargeter, SourceRig
@@ -454,6 +455,77 @@ class TrainingSet:
             out[k] = self._mem[k][idx]
         for k in PER_VARIANT:
             out[k] = self._mem[k][var[:, None], idx].astype(np.float32)
+        return out
+
+    def sample_warped_batch(self, rng: np.random.Generator, batch_size: int, length: int = 128,
+                            time_warp: float = 0.2) -> dict[str, np.ndarray]:
+        """Random windows replayed at speeds drawn from U[1 − time_warp, 1 + time_warp].
+
+        Why: the styles the prior is scored on differ from the training clips in tempo as
+        much as in pose, and the data has one tempo per clip. Same fields as `sample_batch`
+        (in-memory sets only); see `warped_windows`.
+        """
+        if not 0.0 <= time_warp < 1.0:
+            raise ValueError(f"time_warp must be in [0, 1), got {time_warp}")
+        seq, var, _ = self.draw(rng, batch_size, length)
+        speed = rng.uniform(1.0 - time_warp, 1.0 + time_warp, batch_size)
+        n = self._length[seq]
+        # Frame 0's previous pose is the dropped raw frame: start at 1 so every window has one.
+        last = n - 1 - np.ceil((length - 1) * speed).astype(np.int64)
+        start = 1 + np.floor(rng.random(batch_size) * np.maximum(last, 0))
+        return self.warped_windows(seq, var, np.minimum(start, n - 1), speed, length)
+
+    def warped_windows(self, seq: np.ndarray, variant: np.ndarray, start: np.ndarray,
+                       speed: np.ndarray, length: int) -> dict[str, np.ndarray]:
+        """Windows (B, L, ...) whose frame k is source frame start + k·speed, interpolated.
+
+        Rotations are slerped and positions lerped between the two source frames around
+        each fractional index, contacts taken from the nearest; `T_cpf_tm1_cpf_t` is the
+        motion from the warped previous frame (fractional index − speed), so the conditioning
+        sees the new tempo. Past the sequence end frames repeat the last one, `mask` False.
+        seq, variant, start (B,) int; speed (B,) float > 0.
+        """
+        if self._mem is None:
+            raise ValueError("warped windows need a TrainingSet opened with in_memory=True")
+        mem = self._mem
+        n = self._length[seq][:, None]
+        frac = start[:, None] + speed[:, None] * np.arange(length)[None, :]  # (B, L)
+        mask = frac <= n - 1 + 1e-9
+        frac = np.minimum(frac, n - 1)
+        s0 = self._start[seq][:, None]
+        v = variant[:, None]
+
+        def at(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            lo = np.floor(f).astype(np.int64)
+            hi = np.minimum(lo + 1, n - 1)
+            return s0 + lo, s0 + hi, (f - lo)
+
+        def rotations(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, a: np.ndarray,
+                      per_variant: bool) -> np.ndarray:
+            q0, q1 = (q[v, lo] if per_variant else q[lo]), (q[v, hi] if per_variant else q[hi])
+            a = a.reshape(a.shape + (1,) * (q0.ndim - a.ndim - 1))
+            return quat_slerp(q0.astype(np.float64), q1.astype(np.float64),
+                              np.broadcast_to(a, q0.shape[:-1]))
+
+        def poses(key: str, f: np.ndarray) -> np.ndarray:
+            lo, hi, a = at(f)
+            T0, T1 = mem[key][v, lo].astype(np.float64), mem[key][v, hi].astype(np.float64)
+            xyz = T0[..., 4:] + a[..., None] * (T1[..., 4:] - T0[..., 4:])
+            return np.concatenate([quat_slerp(T0[..., :4], T1[..., :4], a), xyz], axis=-1)
+
+        lo, hi, a = at(frac)
+        T_world_cpf = poses("T_world_cpf", frac)
+        T_prev = poses("T_world_cpf", np.maximum(frac - speed[:, None], 0.0))
+        nearest = s0 + np.rint(frac).astype(np.int64)
+        out = {
+            "betas": self._betas[seq, variant].astype(np.float32), "mask": mask,
+            "body_quats": rotations(mem["body_quats"], lo, hi, a, False).astype(np.float32),
+            "hand_quats": rotations(mem["hand_quats"], lo, hi, a, False).astype(np.float32),
+            "T_world_cpf": T_world_cpf.astype(np.float32),
+            "T_cpf_tm1_cpf_t": se3_relative(T_prev, T_world_cpf).astype(np.float32),
+            "T_world_root": poses("T_world_root", frac).astype(np.float32),
+            "contacts": mem["contacts"][v, nearest].astype(np.float32),
+        }
         return out
 
     def iter_batches(self, seed: int, batch_size: int, length: int = 128
