@@ -37,7 +37,8 @@
     #   windowed: window 128, hop 16, lookahead 0, steps 10, warm_steps 4, t_restart 1000,
     #             guidance "off"
     #   low_latency: window 32, hop 2, lookahead 2, steps 10, warm_steps 1, t_restart 1000,
-    #             guidance live, guidance_iters 2 (and seam_decay 0.9, sample_every 2)
+    #             guidance live, guidance_iters 1 (and seam_decay 0.9, sample_every 2,
+    #             first_window 32: a stream's first frames come once 32 poses are in)
     threads: 1                        # torch intra-op threads; 1 is fastest on 2 busy cores
     backend: auto                     # ONNX Runtime (exported once, in the background), eager, onnx
     num_samples: 1

@@ -425,14 +425,22 @@ def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
 
     Latency here is what a consumer over DDS sees: a pose sent by the driver → its frame's
     joint state received, through the real pose node and estimator (`run_soak`). A row is
-    named by its mode, and with more than one layout `mode/layout`.
+    named by its mode, and with more than one layout `mode/layout`. Each mode's start-up (its
+    preset's `first_window` of poses) plus `warmup_s` is left out of the steady figures.
     """
+    from egoallo_ros.nodes.estimator_node import STREAM_PRESETS
+
     out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
     for mode in modes:
+        preset = STREAM_PRESETS[mode]
+        first = min(max(preset.first_window, preset.hop + preset.lookahead), preset.window)
+        startup_s = first / float(estimator_params.get("rate_hz", 30.0) if estimator_params
+                                  else 30.0)
         for layout in layouts:
             row = mode if len(layouts) == 1 else f"{mode}/{layout}"
             out["modes"][row] = _dds_row(run_soak(
-                seconds, bag, device_csv, log=log, warmup_s=warmup_s, pose_layout=layout,
+                seconds, bag, device_csv, log=log, warmup_s=startup_s + warmup_s,
+                pose_layout=layout,
                 estimator_params={**(estimator_params or {}), "stream_mode": mode}))
             log(f"dds latency {row}: " + format_dds_latency(out).splitlines()[-1])
     return out
@@ -447,7 +455,7 @@ def _dds_row(soak: dict[str, Any]) -> dict[str, Any]:
                                     "output_hz", "foot_skate", "foot_skate_per_frame",
                                     "frames", "input_hz", "lost", "worker_busy_s",
                                     "worker_busy_share", "pose_layout",
-                                    "cpu_share_of_a_core")},
+                                    "cpu_share_of_a_core", "warmup_s")},
             "resets": soak["drops"]["estimator"]["resets"],
             "windows_skipped": soak["drops"]["estimator"]["windows_skipped"],
             "rss_mb": soak["rss_mb"]["max"], "soak": soak}

@@ -166,12 +166,14 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
     wait_for(lambda: len(joints) >= 39 - est.lookahead - 1, 120, "the frames of 40 poses")
     wait_for(lambda: est.counts["frames_published"] == 39, 30, "the idle flush")
     wait_for(lambda: len(joints) == 39, 10, "every joint state")
-    # Every window published at most hop frames, but the final flush (the lookahead).
+    # The start-up window publishes all but the lookahead of its `first_window` frames; every
+    # window after it at most hop frames, but the final flush (the lookahead).
     first = list(est.window_first_stamps)
     js = [stamp_to_ns(m.header.stamp) for m in joints]
     assert js == stamps[1:40]
     runs = np.diff([js.index(s) for s in first] + [len(js)])
-    assert max(runs[:-1]) <= 2 and runs[-1] <= 2 + est.lookahead, runs
+    assert runs[0] == LOW_LATENCY.first_window - est.lookahead, runs
+    assert max(runs[1:-1]) <= 2 and runs[-1] <= 2 + est.lookahead, runs
     wait_for(lambda: any(float(d.get("latency_p95_s", 0)) > 0 and d.get("frames_behind") == "0"
                          for d in diag_values(diags, "estimator")), 5,
              "latency percentiles and frames behind on /diagnostics")

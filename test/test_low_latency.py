@@ -89,8 +89,13 @@ def _copy(f: FrameEstimate) -> dict[str, np.ndarray]:
 
 def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser,
                                        demo: CpfTrajectory) -> None:
-    """≤ 2 frames per feed, a fixed lag, input stamps and poses, published frames kept."""
+    """After the start-up window ≤ 2 frames per feed at a fixed lag, input stamps, kept frames.
+
+    The start-up window comes once `first_window` frames are buffered and emits all but the
+    lookahead of them.
+    """
     hop, lookahead = LOW_LATENCY.hop, LOW_LATENCY.lookahead
+    first = min(max(LOW_LATENCY.first_window, hop + lookahead), LOW_LATENCY.window)
     assert hop <= 2 and LOW_LATENCY.window + 1 < POSES
     calls = _Counting(denoiser)
     stream = StreamingEstimator(calls, body_model, LOW_LATENCY)
@@ -100,9 +105,12 @@ def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser
     published: list[dict[str, np.ndarray]] = []
     for i, (stamp, pose) in enumerate(zip(demo.timestamps_ns, demo.T_world_cpf)):
         out = stream.feed(int(stamp), pose)
-        assert len(out) <= 2
         frames += out
         published += [_copy(f) for f in out]
+        if i < first:  # the start-up: nothing until `first` frames are buffered, then those
+            assert not out
+            continue
+        assert len(out) == first - lookahead if i == first else len(out) <= 2
         # Pose i completes frame i (N + 1 poses give N frames); only the `lookahead` newest
         # and those short of a hop wait.
         assert i - len(frames) <= lookahead + hop - 1

@@ -24,9 +24,13 @@ in one run (so the ratios hold on a loaded machine):
   feeds it once it has arrived, and each `feed` occupies it for its measured wall time;
 - a frame is *returned* when the `feed` (or the final `flush`) that produced it returns; its
   latency is that time minus its pose's arrival;
-- `max_burst_frames`: most frames one `feed` returned (`flush_frames`: what the final flush
-  returned, the provisional frames of the end of the stream); `output_jitter_ms`: std of the
-  intervals between consecutive returned frames (frames of one call count as 0 ms apart);
+- the stream's first window (`StreamConfig.first_window` frames buffered) is its start-up:
+  `startup_s` (first pose's arrival → its first frame) and `first_frames` (what that window
+  returned) are reported on their own, and the latency, burst and jitter figures are those of
+  the frames after it, the stream's steady state;
+- `max_burst_frames`: most frames one later `feed` returned (`flush_frames`: what the final
+  flush returned, the provisional frames of the end of the stream); `output_jitter_ms`: std of
+  the intervals between consecutive returned frames (frames of one call count as 0 ms apart);
 - `streaming_rtf`: stream duration / time spent in `feed` and `flush` (`_cpu`: their CPU
   time, which a loaded machine inflates less);
 - `seam_step_mm` / `inner_step_mm`: median joint displacement between consecutive frames
@@ -119,9 +123,11 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
     flushed = call(estimator.flush)
     if flushed:
         bursts.pop()
+    first = bursts.pop(0) if bursts else 0
+    startup_s = returned[0] - float(arrival[0]) if returned else float("nan")
     duration = float(arrival[-1] - arrival[0]) + (float(np.median(np.diff(arrival)))
                                                   if len(arrival) > 1 else 0.0)
-    lat = np.asarray(latencies) if latencies else np.zeros(1)
+    lat = np.asarray(latencies[first:]) if latencies[first:] else np.zeros(1)
     joints = np.stack([f.joints_world for f in frames]) if frames else np.zeros((0, 52, 3))
     step = np.linalg.norm(np.diff(joints, axis=0), axis=-1).mean(-1) * 1e3  # (F-1,) mm
     seam = np.diff([f.window_index for f in frames]) != 0
@@ -135,10 +141,11 @@ def simulate_consumer(estimator: StreamingEstimator, traj: CpfTrajectory,
         "latency_p50_s": float(np.percentile(lat, 50)),
         "latency_p95_s": float(np.percentile(lat, 95)),
         "latency_max_s": float(lat.max()),
+        "startup_s": startup_s, "first_frames": first,
         "max_burst_frames": max(bursts, default=0), "flush_frames": flushed,
-        "output_jitter_ms": float(np.std(np.diff(returned)) * 1e3) if len(returned) > 2
-        else 0.0,
-        "windows": len(bursts) + int(flushed > 0),
+        "output_jitter_ms": float(np.std(np.diff(returned[first:])) * 1e3)
+        if len(returned) - first > 2 else 0.0,
+        "windows": len(bursts) + int(first > 0) + int(flushed > 0),
         "seam_step_mm": float(np.median(step[seam])) if seam.any() else None,
         "inner_step_mm": float(np.median(step[~seam])) if (~seam).any() else None,
         "window_wall_s_median": float(np.median([w.wall_s for w in runs])) if runs else None,
@@ -244,7 +251,8 @@ def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajec
                               "seam_decay": v.stream.seam_decay,
                               "sample_every": v.stream.sample_every}
         out["variants"][v.name] = result
-        log(f"latency {v.name}: p50 {result['latency_p50_s']:.3f} s, p95 "
+        log(f"latency {v.name}: start-up {result['startup_s']:.3f} s "
+            f"({result['first_frames']} frames), then p50 {result['latency_p50_s']:.3f} s, p95 "
             f"{result['latency_p95_s']:.3f} s, max {result['latency_max_s']:.3f} s, burst "
             f"{result['max_burst_frames']}, jitter {result['output_jitter_ms']:.1f} ms, "
             f"RTF {result['streaming_rtf']:.2f}")
@@ -259,13 +267,15 @@ def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajec
 
 def format_latency_table(report: dict[str, Any]) -> str:
     """The consumer-side figures as a plain-text table."""
-    lines = [f"{'latency (in process)':22s} {'p50 s':>6s} {'p95 s':>6s} {'max s':>6s} "
-             f"{'burst':>5s} {'jitter ms':>9s} {'RTF':>5s} {'skate':>6s} {'seam/inner mm':>13s}"]
+    lines = [f"{'latency (in process)':22s} {'start s':>7s} {'p50 s':>6s} {'p95 s':>6s} "
+             f"{'max s':>6s} {'burst':>5s} {'jitter ms':>9s} {'RTF':>5s} {'skate':>6s} "
+             f"{'seam/inner mm':>13s}"]
     for name, r in report["variants"].items():
         seam = (f"{r['seam_step_mm']:.1f}/{r['inner_step_mm']:.1f}"
                 if r["seam_step_mm"] is not None and r["inner_step_mm"] is not None
                 else str(r["seam_step_mm"]))
-        lines.append(f"{name:22s} {r['latency_p50_s']:6.3f} {r['latency_p95_s']:6.3f} "
+        lines.append(f"{name:22s} {r['startup_s']:7.3f} {r['latency_p50_s']:6.3f} "
+                     f"{r['latency_p95_s']:6.3f} "
                      f"{r['latency_max_s']:6.3f} {r['max_burst_frames']:5d} "
                      f"{r['output_jitter_ms']:9.1f} {r['streaming_rtf']:5.2f} "
                      f"{r['foot_skate']:6.3f} {seam:>13s}")

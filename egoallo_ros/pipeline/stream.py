@@ -39,8 +39,13 @@ had arrived when it ran. Aria MPS wrists and palms (`push_wrist`, device frame, 
 aria_hamer when it has image hands too (`guidance.params.hand_mode`).
 
 Low latency (`LOW_LATENCY`, the teleoperation preset): a hop of 2, so frames come two at a
-time as the poses do, never in a burst. A frame sampled as the newest of its window has no
-later head motion to go on (the gait phase is read from it), so the `lookahead` = 2 newest
+time as the poses do, never in a burst, once a stream has started. Its first window waits
+for a full window of poses (`first_window` = 32, ≈ 1 s): sampled over the first 4 poses, as
+it was, the start was far off (legs 0.85 m on a held-out standing clip with step 21,962) and
+every later frame continued it, pinned and guided against it, so on 16 held-out 128-frame
+slices the stream scored 151 mm against 86 mm with the full first window. A frame sampled as
+the newest of its window has no later head motion to go on (the gait phase is read from it),
+so the `lookahead` = 2 newest
 frames of each window stay provisional: sampled, not emitted, re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
 already acted on. Each frame thus arrives 2–3 poses (≈ 0.08 s) plus one window after its
@@ -346,6 +351,14 @@ class StreamConfig:
     #: Newest frames of each window kept provisional: sampled, neither emitted nor pinned, so
     #: an emitted frame has seen this many later poses (flush emits them too).
     lookahead: int = 0
+    #: Frames a fresh stream (a start or a reset) buffers before its first window, at least
+    #: hop + lookahead and at most `window`. A window of a few frames is far from the
+    #: 128-frame windows the prior trained on, and every later frame continues the ones it
+    #: published (pinned, guided against them), so a bad start lingers for seconds. 0: one
+    #: hop (+ lookahead). For these windowed settings a full window (≈ 4.3 s before the first
+    #: frame) was 5.9 ± 1.7 mm better on 16 held-out 256-frame slices, 64 frames 4.5 ± 1.2
+    #: better; the preset keeps one hop, the low-latency preset waits for its full window.
+    first_window: int = 0
     #: Steps of a window with nothing to warm-start from (the first after a reset).
     steps: int = 10
     num_samples: int = 1
@@ -394,6 +407,8 @@ class StreamConfig:
                              f"lookahead, got {self.sample_every}")
         if not 0.0 <= self.seam_decay < 1.0:
             raise ValueError(f"seam_decay must be in [0, 1), got {self.seam_decay}")
+        if self.first_window < 0:
+            raise ValueError(f"first_window must be >= 0, got {self.first_window}")
         if not self.shape_tolerance_m > 0 or self.shape_horizon < 1:
             raise ValueError("shape_tolerance_m must be > 0 and shape_horizon >= 1")
         if not 1 <= self.t_restart <= 1000:
@@ -411,13 +426,15 @@ class StreamConfig:
                                  seam_decay=self.seam_decay)
 
 
-#: Teleoperation: two frames every two poses, each 2–3 poses late, never a burst (module
-#: docstring). One network call from t = 1000 every second window, the seam carried over
-#: (seam_decay 0.9); live guidance with the "streamed" skating weight (at the post phase's
-#: weight the held published frames froze the feet on locomotion).
-LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=2, steps=10, warm_steps=1,
-                           t_restart=1000, seam_decay=0.9, sample_every=2, guidance="live",
-                           guidance_iters=2)
+#: Teleoperation: after a start-up of one window (32 frames, ≈ 1 s), two frames every two
+#: poses, each 2–3 poses late, never a burst (module docstring). One network call from
+#: t = 1000 every second window, the seam carried over (seam_decay 0.9); live guidance with
+#: the "streamed" skating weight (at the post phase's weight the held published frames froze
+#: the feet on locomotion) and one LM iteration (16 held-out slices, step 21,962: 86.1 mm and
+#: foot skate 0.71 with one or two).
+LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=2, first_window=32, steps=10,
+                           warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
+                           guidance="live", guidance_iters=1)
 
 
 @dataclass(frozen=True)
@@ -690,7 +707,8 @@ class StreamingEstimator:
             return False
         due = self.config.hop + self.config.lookahead
         if not self._emitted:
-            return self._new_frames >= min(due, self.config.window)
+            return self._new_frames >= min(max(due, self.config.first_window),
+                                           self.config.window)
         return self._new_frames >= due
 
     def _sample(self, stamps: list[int], Ts: torch.Tensor, prefix_rows: list[np.ndarray],
