@@ -432,10 +432,8 @@ def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
 
     out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
     for mode in modes:
-        preset = STREAM_PRESETS[mode]
-        first = min(max(preset.first_window, preset.hop + preset.lookahead), preset.window)
-        startup_s = first / float(estimator_params.get("rate_hz", 30.0) if estimator_params
-                                  else 30.0)
+        startup_s = STREAM_PRESETS[mode].startup_frames / float(
+            (estimator_params or {}).get("rate_hz", 30.0))
         for layout in layouts:
             row = mode if len(layouts) == 1 else f"{mode}/{layout}"
             out["modes"][row] = _dds_row(run_soak(

@@ -172,7 +172,7 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
     js = [stamp_to_ns(m.header.stamp) for m in joints]
     assert js == stamps[1:40]
     runs = np.diff([js.index(s) for s in first] + [len(js)])
-    assert runs[0] == LOW_LATENCY.first_window - est.lookahead, runs
+    assert runs[0] == LOW_LATENCY.startup_frames - est.lookahead, runs
     assert max(runs[1:-1]) <= 2 and runs[-1] <= 2 + est.lookahead, runs
     wait_for(lambda: any(float(d.get("latency_p95_s", 0)) > 0 and d.get("frames_behind") == "0"
                          for d in diag_values(diags, "estimator")), 5,

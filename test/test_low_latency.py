@@ -95,7 +95,8 @@ def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser
     lookahead of them.
     """
     hop, lookahead = LOW_LATENCY.hop, LOW_LATENCY.lookahead
-    first = min(max(LOW_LATENCY.first_window, hop + lookahead), LOW_LATENCY.window)
+    first = LOW_LATENCY.startup_frames
+    assert first == LOW_LATENCY.window  # the preset waits for one full window
     assert hop <= 2 and LOW_LATENCY.window + 1 < POSES
     calls = _Counting(denoiser)
     stream = StreamingEstimator(calls, body_model, LOW_LATENCY)

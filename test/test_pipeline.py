@@ -74,6 +74,25 @@ def test_offline_estimate_aligns_cpf(body_model: BodyModel, denoiser: EgoDenoise
                                atol=1e-4)
 
 
+def test_first_window_waits_then_hops(body_model: BodyModel, denoiser: EgoDenoiser) -> None:
+    """A fresh stream's first window comes at `first_window` frames, later ones every hop."""
+    assert StreamConfig(hop=16).startup_frames == 16  # 0: one hop
+    assert StreamConfig(window=32, hop=8, first_window=100).startup_frames == 32
+    with pytest.raises(ValueError, match="first_window"):
+        StreamConfig(first_window=-1)
+    traj = _walk(50)
+    stream = StreamingEstimator(denoiser, body_model,
+                                StreamConfig(window=32, hop=8, steps=2, first_window=20))
+    stream.set_floor_z(traj.floor_z)
+    windows = [len(out) for stamp, pose in zip(traj.timestamps_ns, traj.T_world_cpf)
+               if (out := stream.feed(int(stamp), pose))]
+    assert windows == [20, 8, 8, 8] and len(stream.flush()) == 49 - 44
+    stream.reset()  # a reset starts a fresh stream: the first window waits again
+    later = traj.timestamps_ns[-1] + 10_000_000_000
+    outs = [len(stream.feed(int(later + k * 33_333_333), traj.T_world_cpf[k])) for k in range(21)]
+    assert outs == [0] * 20 + [20]
+
+
 def test_streaming_emits_every_frame_once(body_model: BodyModel, denoiser: EgoDenoiser) -> None:
     traj = _walk(80)
     stream = StreamingEstimator(denoiser, body_model, StreamConfig(window=32, hop=8, steps=2))

@@ -45,8 +45,8 @@ it was, the start was far off (legs 0.85 m on a held-out standing clip with step
 every later frame continued it, pinned and guided against it, so on 16 held-out 128-frame
 slices the stream scored 151 mm against 86 mm with the full first window. A frame sampled as
 the newest of its window has no later head motion to go on (the gait phase is read from it),
-so the `lookahead` = 2 newest
-frames of each window stay provisional: sampled, not emitted, re-sampled by the next sample.
+so the `lookahead` = 2 newest frames of each window stay provisional: sampled, not emitted,
+re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
 already acted on. Each frame thus arrives 2–3 poses (≈ 0.08 s) plus one window after its
 pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
@@ -419,6 +419,11 @@ class StreamConfig:
             raise ValueError(f"hand_mode must be one of {HAND_MODES}, got {self.hand_mode!r}")
 
     @property
+    def startup_frames(self) -> int:
+        """Frames a fresh stream buffers before its first window (`first_window`, bounded)."""
+        return min(max(self.first_window, self.hop + self.lookahead), self.window)
+
+    @property
     def fast(self) -> FastSamplerConfig:
         """The sampler settings these streaming settings imply."""
         return FastSamplerConfig(steps=self.warm_steps, t_restart=self.t_restart,
@@ -705,11 +710,9 @@ class StreamingEstimator:
         """A window is due: `hop` new frames, or the first frames of a fresh buffer."""
         if len(self._poses) < 2:
             return False
-        due = self.config.hop + self.config.lookahead
         if not self._emitted:
-            return self._new_frames >= min(max(due, self.config.first_window),
-                                           self.config.window)
-        return self._new_frames >= due
+            return self._new_frames >= self.config.startup_frames
+        return self._new_frames >= self.config.hop + self.config.lookahead
 
     def _sample(self, stamps: list[int], Ts: torch.Tensor, prefix_rows: list[np.ndarray],
                 guess_rows: list[np.ndarray]) -> DenoiseState:
