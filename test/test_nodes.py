@@ -324,7 +324,10 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     Also: TF and JointState agree (joint values drive the URDF to the published pose), the head
     pose equals the input CPF pose, the URDF is latched, and window boundaries are continuous.
     """
-    pose, est = make_pipeline(graph, body_npz)
+    # The idle flush waits 3 s, not 1: a publisher starved of CPU for a second mid-stream (a
+    # loaded CI machine) would otherwise flush a short window, and the window count below
+    # would follow the machine's load.
+    pose, est = make_pipeline(graph, body_npz, idle_flush_s=3.0)
     cpf = graph.collect(PoseStamped, "egoallo/cpf_pose")
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     tfs = graph.collect(TFMessage, "/tf")
@@ -360,9 +363,7 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     expected = n_cpf - 1
     wait_for(lambda: len(joints) >= expected, 60, f"{expected} joint states")
     time.sleep(0.3)
-    # The last flush at least; a publisher starved of CPU for idle_flush_s mid-stream makes one
-    # more (the stamp checks below still ask for every frame exactly once).
-    assert est.counts["idle_flushes"] >= 1
+    assert est.counts["idle_flushes"] == 1
     cpf_stamps = [stamp_to_ns(m.header.stamp) for m in cpf]
     assert cpf_stamps == [BASE_NS + round(k * PERIOD_NS) for k in range(n_cpf)]
     assert all(m.header.frame_id == "world" for m in cpf)
