@@ -41,7 +41,8 @@ import torch
 from tqdm import tqdm
 
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, TrainingBatch
+from egoallo_ros.diffusion.loss import (diffusion_loss, LossConfig, NOISE_WEIGHTINGS,
+                                        TrainingBatch)
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import quat_to_matrix
 from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
@@ -93,6 +94,9 @@ class TrainConfig:
     #: Training windows replayed at speeds in [1 − w, 1 + w] (`TrainingSet.sample_warped_batch`;
     #: 0: as recorded). The validation windows stay as recorded, comparable across runs.
     time_warp: float = 0.0
+    #: `LossConfig.noise_weighting` of the training loss (the validation loss stays the
+    #: reference's, comparable across runs).
+    noise_weighting: str = "reference"
 
     def __post_init__(self) -> None:
         """Reject settings the loop cannot run with, naming the field."""
@@ -106,6 +110,9 @@ class TrainConfig:
             raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
         if not 0.0 <= self.time_warp < 1.0:
             raise ValueError(f"time_warp must be in [0, 1), got {self.time_warp}")
+        if self.noise_weighting not in NOISE_WEIGHTINGS:
+            raise ValueError(f"noise_weighting must be one of {NOISE_WEIGHTINGS}, "
+                             f"got {self.noise_weighting!r}")
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -287,7 +294,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     schedule = NoiseSchedule.cosine(model_config.max_t)
     # The validation loss stays the reference's terms, comparable across runs and recipes.
     loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
-    train_loss_config = replace(loss_config, joints=config.joint_loss)
+    train_loss_config = replace(loss_config, joints=config.joint_loss,
+                                noise_weighting=config.noise_weighting)
     body_model = BodyModel.load(device=device) if config.joint_loss > 0 else None
     use_bf16 = str(device).startswith("cuda")
     # Only rank 0 touches the log (another rank creating it first would leave it headerless).

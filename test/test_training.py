@@ -177,6 +177,34 @@ def test_joint_position_loss_term(data: Path, body_model: BodyModel) -> None:
 
 
 @needs_data
+def test_noise_level_weightings(data: Path) -> None:
+    """Uniform: every noise level at the reference's 0.01; reference: ε-emulating w_t."""
+    batch = arrays_to_batch(TrainingSet(data, split="train").sample_batch(
+        np.random.default_rng(1), 4, 16))
+    schedule = NoiseSchedule.cosine(TINY.max_t)
+    state = DenoiseState.unpack(batch.x_0)
+    delta = 0.1  # every rotation-matrix entry off by δ: the squared error is δ² everywhere
+    off = dataclasses.replace(state, body_rotmats=state.body_rotmats + delta).pack()
+    mask = batch.mask.float()
+    # A seed whose batch draws a level near t = 1 (most levels weigh 0.01 in both weightings).
+    seed = next(s for s in range(10_000) if noise_level_weights(schedule)[torch.randint(
+        1, schedule.max_t + 1, (4,), generator=torch.Generator().manual_seed(s))].max() > 0.1)
+    t = torch.randint(1, schedule.max_t + 1, (4,), generator=torch.Generator().manual_seed(seed))
+    w_t = noise_level_weights(schedule)[t]
+    for weighting, expected in (
+            ("uniform", 0.01 * delta ** 2),
+            ("reference", float((w_t * mask.sum(-1)).sum() / mask.sum()) * delta ** 2)):
+        _, terms = diffusion_loss(_Oracle(off), schedule, batch,
+                                  LossConfig(noise_weighting=weighting),
+                                  generator=torch.Generator().manual_seed(seed))
+        assert terms["body_rotmats"].item() == pytest.approx(expected, rel=1e-4), weighting
+    with pytest.raises(ValueError, match="noise_weighting"):
+        LossConfig(noise_weighting="min_snr")
+    with pytest.raises(ValueError, match="noise_weighting"):
+        TrainConfig(noise_weighting="min_snr")
+
+
+@needs_data
 def test_time_warped_windows_replay_the_source_at_another_speed(data: Path) -> None:
     """Speed 1 gives the stored window; speed ½ puts the slerp/lerp midpoints between frames.
 

@@ -62,6 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--time-warp", type=float, default=0.0, metavar="W",
                    help="replay training windows at speeds in [1-W, 1+W] (tempo augmentation, "
                         "e.g. 0.2); 0: as recorded")
+    p.add_argument("--noise-weighting", default="reference",
+                   help="loss weights across noise levels: reference (ε-emulating) or uniform "
+                        "(every level at the reference's floor, 0.01)")
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser("export-checkpoint",
@@ -160,6 +163,7 @@ def _train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep,
         val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
         joint_loss=args.joint_loss, time_warp=args.time_warp,
+        noise_weighting=args.noise_weighting,
     )
     out = train(args.data, args.out, args.config, config, args.device,
                 resume=not args.no_resume, init=args.init)

@@ -47,6 +47,24 @@ class LossConfig:
     #: rotation term weighs every joint alike; this one weighs each by how far its error
     #: moves the chain below the head (a spine lean swings the feet).
     joints: float = 0.0
+    #: Weights across noise levels: "reference" emulates ε-prediction (`noise_level_weights`:
+    #: 97 % of levels at 0.01, the few near t = 1 up to 1, so a batch that draws one is
+    #: dominated by it); "uniform" gives every level the reference's floor of 0.01 (plain x₀
+    #: regression: the same scale for most batches, no spikes, and as much weight on t = 1000,
+    #: where the low-latency stream's single network call starts, as on any other level).
+    noise_weighting: str = "reference"
+
+    def __post_init__(self) -> None:
+        """Reject an unknown noise weighting."""
+        if self.noise_weighting not in NOISE_WEIGHTINGS:
+            raise ValueError(f"noise_weighting must be one of {NOISE_WEIGHTINGS}, "
+                             f"got {self.noise_weighting!r}")
+
+
+#: LossConfig.noise_weighting values.
+NOISE_WEIGHTINGS = ("reference", "uniform")
+#: The reference weights' floor, which "uniform" gives every noise level.
+_WEIGHT_FLOOR = 0.01
 
 
 @dataclass(frozen=True)
@@ -67,7 +85,7 @@ def noise_level_weights(schedule: NoiseSchedule) -> Tensor:
     """Weights w_t = 0.99·w̃_t/w̃_1 + 0.01, w̃_t = ᾱ_t/(1−ᾱ_t): (max_t + 1,) float32."""
     ab = schedule.alpha_bar
     w = ab / (1 - ab).clamp_min(1e-30)
-    return (0.99 * w / w[1] + 0.01).float()
+    return ((1 - _WEIGHT_FLOOR) * w / w[1] + _WEIGHT_FLOOR).float()
 
 
 def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: NoiseSchedule,
@@ -92,7 +110,8 @@ def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: Noise
     x_t = alpha_bar.sqrt()[:, None, None] * x_0 + (1 - alpha_bar).sqrt()[:, None, None] * eps
     x_0_hat = model(x_t, t, batch.T_world_cpf, batch.T_cpf_tm1_cpf_t, mask=mask)
 
-    w_t = noise_level_weights(schedule).to(device)[t]
+    w_t = (noise_level_weights(schedule).to(device)[t] if config.noise_weighting == "reference"
+           else torch.full((B,), _WEIGHT_FLOOR, device=device))
     pred = DenoiseState.unpack(x_0_hat, include_hands)
     gt = DenoiseState.unpack(x_0, include_hands)
     maskf = mask.to(x_0.dtype)
