@@ -428,7 +428,7 @@ def run_dds_latency(seconds: float, bag: str, device_csv: str | None = None,
     named by its mode, and with more than one layout `mode/layout`. Each mode's start-up (its
     preset's `first_window` of poses) plus `warmup_s` is left out of the steady figures.
     """
-    from egoallo_ros.nodes.estimator_node import STREAM_PRESETS
+    from egoallo_ros.pipeline.stream import STREAM_PRESETS
 
     out: dict[str, Any] = {"seconds": seconds, "warmup_s": warmup_s, "modes": {}}
     for mode in modes:

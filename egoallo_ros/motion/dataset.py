@@ -432,11 +432,16 @@ class TrainingSet:
     def draw(self, rng: np.random.Generator, batch_size: int,
              length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Random windows as (sequence, variant, start) arrays (B,), for `window`."""
-        seq = self.indices[rng.choice(self.indices.size, size=batch_size, p=self._p)]
-        var = self.variants[rng.integers(self.variants.size, size=batch_size)]
+        seq, var = self._draw_sequences(rng, batch_size)
         n = self._length[seq]
         start = np.floor(rng.random(batch_size) * (np.maximum(n - length, 0) + 1))
         return seq, var, start.astype(np.int64)
+
+    def _draw_sequences(self, rng: np.random.Generator,
+                        batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sequence, variant) arrays (B,): sequences by sampling weight, variants uniformly."""
+        seq = self.indices[rng.choice(self.indices.size, size=batch_size, p=self._p)]
+        return seq, self.variants[rng.integers(self.variants.size, size=batch_size)]
 
     def sample_batch(self, rng: np.random.Generator, batch_size: int,
                      length: int = 128) -> dict[str, np.ndarray]:
@@ -467,7 +472,7 @@ class TrainingSet:
         """
         if not 0.0 <= time_warp < 1.0:
             raise ValueError(f"time_warp must be in [0, 1), got {time_warp}")
-        seq, var, _ = self.draw(rng, batch_size, length)
+        seq, var = self._draw_sequences(rng, batch_size)
         speed = rng.uniform(1.0 - time_warp, 1.0 + time_warp, batch_size)
         n = self._length[seq]
         # Frame 0's previous pose is the dropped raw frame: start at 1 so every window has one.

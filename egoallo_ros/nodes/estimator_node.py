@@ -57,7 +57,7 @@ the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_
 (`mps`: std_msgs/Float64MultiArray rows as `aria-to-bag` writes them, device frame, with the
 `aria_device` → `cpf_frame` extrinsic from `/tf_static`), or `both`.
 
-`stream_mode` picks the streaming preset (`STREAM_PRESETS`): `windowed` (hop 16 over 128
+`stream_mode` picks the streaming preset (`stream.STREAM_PRESETS`): `windowed` (hop 16 over 128
 frames, bursts of 16, no guidance) or `low_latency` (`stream.LOW_LATENCY`: two frames every
 two poses, 2 frames of lookahead, live body guidance). The preset gives the defaults of the
 window parameters; any of them set explicitly wins. /diagnostics carries the latency a consumer
@@ -131,8 +131,7 @@ from egoallo_ros.pipeline.stream import (
     GapCounter,
     GUIDANCE_MODES,
     HAND_SOURCES,
-    LOW_LATENCY,
-    StreamConfig,
+    STREAM_PRESETS,
 )
 
 #: Relative tolerance of the CPF stamp step around one period (the pose node's grid is exact).
@@ -140,10 +139,6 @@ STEP_TOLERANCE = 0.1
 #: Steady off-period steps in a row that make a rate mismatch.
 _MISMATCH_RUN = 3
 
-#: `stream_mode` → the streaming preset whose settings are the defaults of window, hop,
-#: lookahead, steps, warm_start, warm_steps, t_restart, guidance and guidance_iters.
-STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(),
-                                           "low_latency": LOW_LATENCY}
 #: `backend` values: "auto" is ONNX Runtime where it imports, eager PyTorch until it is ready.
 BACKEND_CHOICES = ("auto", "eager", "onnx")
 #: Seconds of recent frames the latency percentiles on /diagnostics cover.

@@ -440,6 +440,10 @@ class StreamConfig:
 LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
                            guidance="live", guidance_iters=1)
+#: The estimator's `stream_mode` → its preset, whose settings are the defaults of the node's
+#: window, hop, lookahead, steps, warm_start, warm_steps, t_restart, guidance and
+#: guidance_iters parameters.
+STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(), "low_latency": LOW_LATENCY}
 
 
 @dataclass(frozen=True)
