@@ -45,7 +45,7 @@ from egoallo_ros.pipeline.metrics import foot_skate
 from egoallo_ros.pipeline.stream import FrameEstimate, LOW_LATENCY, StreamingEstimator
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "data" / "demo" / "aria_sample.mcap"
-#: Poses streamed per run: 35 windows of the 32-frame preset, the buffer full for most.
+#: Poses streamed per run: 22 windows after the preset's 32-pose start-up.
 POSES = 75
 
 
@@ -96,7 +96,7 @@ def test_low_latency_follows_the_input(body_model: BodyModel, denoiser: Denoiser
     """
     hop, lookahead = LOW_LATENCY.hop, LOW_LATENCY.lookahead
     first = LOW_LATENCY.startup_frames
-    assert first == LOW_LATENCY.window  # the preset waits for one full window
+    assert first == LOW_LATENCY.first_window < LOW_LATENCY.window  # then the buffer grows
     assert hop <= 2 and LOW_LATENCY.window + 1 < POSES
     calls = _Counting(denoiser)
     stream = StreamingEstimator(calls, body_model, LOW_LATENCY)

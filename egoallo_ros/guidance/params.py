@@ -47,12 +47,14 @@ def hand_mode(images: bool, wrists: bool, image_mode: str = "hamer_wrist") -> st
 #: 0.84× to about half the unguided value, MPJPE unchanged (docs/motion_prior.md). "streamed"
 #: is for guidance over a few new frames next to held published ones (`pipeline.stream`'s
 #: "live"): there each frame's feet are pulled towards frames that can no longer move, so the
-#: reference's weight froze the feet on locomotion (129 mm vs 57 unguided on a held-out walk)
-#: and 10 is what kept the motion (8 val clips: README, Performance).
+#: reference's weight froze the feet on locomotion (129 mm vs 57 unguided on a held-out walk).
+#: 25 is the lightest weight whose streamed foot skate is at most offline post guidance's (32
+#: held-out slices, 64-frame windows: 10 / 20 / 25 / 30 gave 0.68 / 0.49 / 0.43 / 0.40 against
+#: 0.46, MPJPE 75.9 / 79.4 / 81.7 / 84.3 mm: the held feet drag the legs as it grows).
 SKATING: dict[str, tuple[float, float]] = {
     "reference": (30.0, 1.0),
     "horizontal": (130.0, 30.0 / 130.0),
-    "streamed": (10.0, 1.0),
+    "streamed": (25.0, 1.0),
 }
 
 

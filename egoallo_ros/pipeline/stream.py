@@ -50,8 +50,9 @@ re-sampled by the next sample.
 They are never published (no corrections topic): a consumer would have to undo a pose it
 already acted on. Each frame thus arrives 2–3 poses (≈ 0.08 s) plus one window after its
 pose. Such a window must cost well under two pose periods, so it is cheap everywhere it can
-be: every second window samples (`sample_every` = 2), with one network call over 32 frames
-(the pinned published frames carry the context); the window between two samples only poses
+be: every second window samples (`sample_every` = 2), with one network call over up to 64
+frames (the pinned published frames carry the context; 32 scored 5.2 ± 1.2 mm worse on 32
+held-out slices, 128 no better than 64); the window between two samples only poses
 the next 2 of the last sample's provisional frames, which have seen 0–1 later poses instead of
 2–3. On 16 held-out slices a lookahead of 3 was no more accurate (+0.3 ± 2.1 mm paired for 2)
 for a pose period more latency; at a 64-frame window 4 was 3.1 ± 2.4 mm better than 3.
@@ -431,13 +432,14 @@ class StreamConfig:
                                  seam_decay=self.seam_decay)
 
 
-#: Teleoperation: after a start-up of one window (32 frames, ≈ 1 s), two frames every two
-#: poses, each 2–3 poses late, never a burst (module docstring). One network call from
-#: t = 1000 every second window, the seam carried over (seam_decay 0.9); live guidance with
-#: the "streamed" skating weight (at the post phase's weight the held published frames froze
-#: the feet on locomotion) and one LM iteration (16 held-out slices, step 21,962: 86.1 mm and
-#: foot skate 0.71 with one or two).
-LOW_LATENCY = StreamConfig(window=32, hop=2, lookahead=2, first_window=32, steps=10,
+#: Teleoperation: after a start-up of 32 poses (≈ 1 s), two frames every two poses, each 2–3
+#: poses late, never a burst (module docstring). One network call from t = 1000 every second
+#: window over up to 64 frames, the seam carried over (seam_decay 0.9); live guidance with the
+#: "streamed" skating weight and one LM iteration (a second changed nothing measurable). On 32
+#: held-out 128-frame slices (step 21,962) the 64-frame window with skating weight 25 scored
+#: 81.7 mm and foot skate 0.43 (offline + post guidance: 64.7 mm, 0.46), against 81.1 mm and
+#: 0.74 for 32 frames at weight 10; 64 frames at 10: 75.9 mm, 0.68 (README, Known limits).
+LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
                            guidance="live", guidance_iters=1)
 #: The estimator's `stream_mode` → its preset, whose settings are the defaults of the node's
