@@ -41,8 +41,7 @@ import torch
 from tqdm import tqdm
 
 from egoallo_ros.body.model import BodyModel
-from egoallo_ros.diffusion.loss import (diffusion_loss, LossConfig, NOISE_WEIGHTINGS,
-                                        TrainingBatch)
+from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, TrainingBatch
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import quat_to_matrix
 from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
@@ -110,9 +109,7 @@ class TrainConfig:
             raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
         if not 0.0 <= self.time_warp < 1.0:
             raise ValueError(f"time_warp must be in [0, 1), got {self.time_warp}")
-        if self.noise_weighting not in NOISE_WEIGHTINGS:
-            raise ValueError(f"noise_weighting must be one of {NOISE_WEIGHTINGS}, "
-                             f"got {self.noise_weighting!r}")
+        LossConfig(noise_weighting=self.noise_weighting)  # its check, before any data loads
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
