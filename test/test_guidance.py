@@ -260,6 +260,41 @@ def test_skating_falls_and_gt_error_does_not_grow(model: BodyModel) -> None:
     assert torch.equal(guided.hand_rotmats, clip.init.hand_rotmats)
 
 
+def test_height_gate_lets_lifted_feet_go(model: BodyModel) -> None:
+    T = 48
+    clip = make_clip(model, T, S=2, skate=0.15, seed=1)
+    plain = GuidanceParams.defaults("no_hands", "post")
+    gated = replace(plain, skate_height_gate=True)
+    problem = build_problem(model, clip.T_world_cpf, clip.init, plain)
+    _, p0 = problem.forward_kinematics(problem.q_init)
+    z = p0[:, :, FEET, 2]  # the clip's feet hover 6-17 cm above z = 0
+    skate0 = _skate(problem, problem.q_init)
+
+    def run(floor_z: float):
+        gp = build_problem(model, clip.T_world_cpf, clip.init, gated, floor_z=floor_z)
+        guided, _ = guide(model, clip.T_world_cpf, clip.init, gated, floor_z=floor_z)
+        return gp.contact_pair, _skate(problem, matrix_to_quat(guided.body_rotmats))
+
+    # Every foot below the floor: the reference's term, the same guidance.
+    pair, skate = run(float(z.max()) + 0.01)
+    torch.testing.assert_close(pair, problem.contact_pair, rtol=0, atol=0)
+    plain_guided, _ = guide(model, clip.T_world_cpf, clip.init, plain)
+    torch.testing.assert_close(skate, _skate(problem, matrix_to_quat(plain_guided.body_rotmats)))
+    assert bool((skate < skate0 / 8).all())
+    # A metre above the floor nothing is held: the feet slide as before.
+    pair, skate = run(float(z.min()) - 1.0)
+    assert float(pair.abs().max()) == 0.0
+    assert bool((skate > 0.9 * skate0).all()), (skate, skate0)
+    # Floor at the lowest foot: the metric's weight 2 - 2^(z/H) below H, 0 above, per frame.
+    floor = float(z.min())
+    pair, skate = run(floor)
+    h = (z - floor) / torch.tensor([0.08, 0.08, 0.04, 0.04])
+    w = torch.where(h < 1, 2.0 - 2.0 ** h.clamp(0, 1), torch.zeros_like(h))
+    torch.testing.assert_close(pair, problem.contact_pair * 0.5 * (w[:, :-1] + w[:, 1:]))
+    assert 0.0 < float(pair.mean()) < float(problem.contact_pair.mean())
+    assert bool((skate < skate0).all())
+
+
 @pytest.mark.parametrize("mode", ["hamer_wrist", "hamer_reproj2"])
 def test_wrist_target_is_reached(model: BodyModel, mode: str) -> None:
     T = 16
@@ -336,6 +371,10 @@ def test_params_defaults_follow_the_reference() -> None:
     assert post.skate_weight > 30.0
     assert post.skate_weight * post.skate_vertical_scale == pytest.approx(30.0)
     assert (inner.skate_weight, inner.skate_vertical_scale) == (30.0, 1.0)
+    # Only the streamed term lets lifted feet go.
+    assert GuidanceParams.defaults(skating="streamed").skate_height_gate
+    assert not (post.skate_height_gate or ref.skate_height_gate or inner.skate_height_gate)
+    assert not GuidanceParams.defaults("no_hands", "inner", "streamed").skate_height_gate
     with pytest.raises(ValueError, match="skating"):
         GuidanceParams.defaults(skating="bogus")
     assert (post.body_quat_delta_smoothness_weight, post.body_quat_vel_smoothness_weight) \

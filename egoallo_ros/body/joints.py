@@ -54,6 +54,9 @@ NUM_HAND_JOINTS = 15  # per hand
 FOOT_JOINTS: tuple[int, int, int, int] = (6, 7, 9, 10)  # left/right ankle, left/right toe
 #: The same joints in the 52-joint indexing of joint positions (pelvis = 0).
 FOOT_JOINTS_52: tuple[int, ...] = tuple(j + 1 for j in FOOT_JOINTS)
+#: Contact heights (m) of the foot joints (ankles, then toes), as the foot-skate metric of the
+#: reference (EgoEgo's) uses them: a foot joint higher than this above the floor is in the air.
+FOOT_HEIGHTS: tuple[float, float, float, float] = (0.08, 0.08, 0.04, 0.04)
 HEAD = 14
 LEFT_WRIST = 19
 RIGHT_WRIST = 20

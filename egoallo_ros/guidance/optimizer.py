@@ -42,27 +42,30 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 def build_problem(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
                   params: GuidanceParams, hands: HandObservations | None = None,
-                  aria: AriaWristObservations | None = None) -> GuidanceProblem:
+                  aria: AriaWristObservations | None = None,
+                  floor_z: float = 0.0) -> GuidanceProblem:
     """The LM problem for a state (S, T, …) and the T output frames' world CPF poses (T, 7)."""
     return GuidanceProblem(
         body_model, T_world_cpf, state.betas, state.body_rotmats, state.contacts,
-        state.hand_rotmats, params, hands=hands, aria=aria, dtype=_DTYPES[params.dtype])
+        state.hand_rotmats, params, hands=hands, aria=aria, dtype=_DTYPES[params.dtype],
+        floor_z=floor_z)
 
 
 def guide(body_model: BodyModel, T_world_cpf: Tensor, state: DenoiseState,
           params: GuidanceParams, hands: HandObservations | None = None,
           aria: AriaWristObservations | None = None,
-          fixed_frames: int = 0) -> tuple[DenoiseState, LMResult]:
+          fixed_frames: int = 0, floor_z: float = 0.0) -> tuple[DenoiseState, LMResult]:
     """Run the LM on `state` and return the guided state (input dtype) and the LM history.
 
     The first `fixed_frames` frames stay as they are (`solver.pinned_solver`): their residuals
-    still shape the others (streaming guides only the frames a window emits).
+    still shape the others (streaming guides only the frames a window emits). `floor_z`: the
+    floor's world height, for a height-gated skating term.
     """
     if not 0 <= fixed_frames <= state.body_rotmats.shape[1]:
         raise ValueError(f"fixed_frames must be in [0, {state.body_rotmats.shape[1]}], "
                          f"got {fixed_frames}")
     with torch.no_grad():
-        problem = build_problem(body_model, T_world_cpf, state, params, hands, aria)
+        problem = build_problem(body_model, T_world_cpf, state, params, hands, aria, floor_z)
         result = solve_lm(problem, linear_solver=pinned_solver(fixed_frames))
         R = q2m(result.quats).to(state.body_rotmats.dtype)  # unit quats (q_init or retracted)
         hand_rotmats = state.hand_rotmats
@@ -101,7 +104,8 @@ def make_guidance(body_model: BodyModel, trajectory: CpfTrajectory, mode: str = 
             raise ValueError(f"state has {state.body_rotmats.shape[1]} frames, the trajectory "
                              f"gives {T_world_cpf.shape[0]} output frames")
         guided, _ = guide(body_model, T_world_cpf.to(state.body_rotmats.device), state,
-                          by_phase[phase], hands=hands, aria=aria)
+                          by_phase[phase], hands=hands, aria=aria,
+                          floor_z=trajectory.floor_z)
         return guided
 
     return guidance

@@ -17,7 +17,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, NamedTuple
 
 Phase = Literal["inner", "post"]
 
@@ -41,20 +41,27 @@ def hand_mode(images: bool, wrists: bool, image_mode: str = "hamer_wrist") -> st
     return image_mode if images else "no_hands"
 
 
-#: The post phase's skating term, (skate_weight, skate_vertical_scale) by name: the reference's
-#: (30 on all axes), and this project's default, which weighs horizontal sliding more and keeps
-#: the reference's weight (30) on vertical motion. On the val walks it brings foot skate from
-#: 0.84× to about half the unguided value, MPJPE unchanged (docs/motion_prior.md). "streamed"
-#: is for guidance over a few new frames next to held published ones (`pipeline.stream`'s
-#: "live"): there each frame's feet are pulled towards frames that can no longer move, so the
-#: reference's weight froze the feet on locomotion (129 mm vs 57 unguided on a held-out walk).
-#: 25 is the lightest weight whose streamed foot skate is at most offline post guidance's (32
-#: held-out slices, 64-frame windows: 10 / 20 / 25 / 30 gave 0.68 / 0.49 / 0.43 / 0.40 against
-#: 0.46, MPJPE 75.9 / 79.4 / 81.7 / 84.3 mm: the held feet drag the legs as it grows).
-SKATING: dict[str, tuple[float, float]] = {
-    "reference": (30.0, 1.0),
-    "horizontal": (130.0, 30.0 / 130.0),
-    "streamed": (25.0, 1.0),
+class SkatingTerm(NamedTuple):
+    """A post phase skating term (`GuidanceParams`' skate_* fields of the same names)."""
+
+    weight: float
+    vertical_scale: float
+    height_gate: bool = False
+
+
+#: The post phase's skating term by name: the reference's (30 on all axes), and this project's
+#: default, which weighs horizontal sliding more and keeps the reference's weight (30) on
+#: vertical motion. On the val walks it brings foot skate from 0.84× to about half the unguided
+#: value, MPJPE unchanged (docs/motion_prior.md). "streamed" is for guidance over a few new
+#: frames next to held published ones (`pipeline.stream`'s "live"): there each frame's feet are
+#: pulled towards frames that can no longer move, so a contact the prior predicts on a foot it
+#: lifts drags the leg (the reference's term froze the feet on locomotion: 129 mm vs 57
+#: unguided on a held-out walk). Gated by height, a lifted foot is let go, so the term can be
+#: strong on the feet that stand (README, Known limits).
+SKATING: dict[str, SkatingTerm] = {
+    "reference": SkatingTerm(30.0, 1.0),
+    "horizontal": SkatingTerm(130.0, 30.0 / 130.0),
+    "streamed": SkatingTerm(80.0, 0.3, height_gate=True),
 }
 
 
@@ -72,6 +79,11 @@ class GuidanceParams:
     #: Weight of a foot's vertical motion relative to its horizontal sliding in the skating
     #: term (the reference: 1, all three axes alike).
     skate_vertical_scale: float = 1.0
+    #: Weigh each foot joint's skating also by its height above the floor in the initial pose:
+    #: (2 − 2^(z/H)) below its contact height H (`body.joints.FOOT_HEIGHTS`), 0 above it (the
+    #: foot-skate metric's weight), so a foot the prior lifts is not held, whatever its
+    #: predicted contact. Off in the reference.
+    skate_height_gate: bool = False
     # Hand terms (hand variables exist only when hand_quat_priors is on and detections exist).
     hand_quat_priors: bool = True
     hand_quat_prior_weight: float = 0.1
@@ -117,9 +129,10 @@ class GuidanceParams:
         if skating not in SKATING:
             raise ValueError(f"unknown skating preset {skating!r}; expected one of "
                              f"{tuple(SKATING)}")
-        weight, vertical = SKATING[skating if phase == "post" else "reference"]
-        p = GuidanceParams(max_iters=5 if phase == "inner" else 20, skate_weight=weight,
-                           skate_vertical_scale=vertical)
+        term = SKATING[skating if phase == "post" else "reference"]
+        p = GuidanceParams(max_iters=5 if phase == "inner" else 20, skate_weight=term.weight,
+                           skate_vertical_scale=term.vertical_scale,
+                           skate_height_gate=term.height_gate)
         if mode == "no_hands":
             return replace(p, hand_quat_priors=False, hamer_local_pose=False,
                            hamer_wrist_pose=False, hamer_reproj=False, aria_wrists=False)

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from egoallo_ros.body.joints import FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST
+from egoallo_ros.body.joints import FOOT_HEIGHTS, FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST
 from egoallo_ros.body.model import BodyModel, level_plan
 from egoallo_ros.geometry import (
     matrix_to_quat,
@@ -303,13 +303,14 @@ class GuidanceProblem:
         hand_rotmats: (S, T, 30, 3, 3) initial hand rotations (may be non-orthogonal) or None.
         hands / aria: observations for the hand terms, or None.
         dtype: working precision.
+        floor_z: the floor's world height (for `GuidanceParams.skate_height_gate`).
     """
 
     def __init__(self, body_model: BodyModel, T_world_cpf: Tensor, betas: Tensor,
                  body_rotmats: Tensor, contacts: Tensor, hand_rotmats: Tensor | None,
                  params: GuidanceParams, hands: HandObservations | None = None,
                  aria: AriaWristObservations | None = None,
-                 dtype: torch.dtype = torch.float32) -> None:
+                 dtype: torch.dtype = torch.float32, floor_z: float = 0.0) -> None:
         device = body_rotmats.device
         self.params = params
         self.dtype = dtype
@@ -375,6 +376,11 @@ class GuidanceProblem:
         self._fk_init = self.forward_kinematics(q0)
         p0 = self._fk_init[1]
         self.p_torso_init = p0[:, :, list(TORSO_JOINTS)]
+        if params.skate_height_gate:
+            H = torch.tensor(FOOT_HEIGHTS, dtype=dtype, device=device)
+            z = (p0[:, :, feet, 2] - floor_z) / H  # (S, T, 4), in contact heights
+            gate = torch.where(z < 1.0, 2.0 - 2.0 ** z.clamp(0.0, 1.0), torch.zeros_like(z))
+            self.contact_pair = self.contact_pair * 0.5 * (gate[:, :-1] + gate[:, 1:])
 
         if hands is not None and (self.use_hamer_pose or self.use_hamer_wrist
                                   or self.use_reproj):

@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from egoallo_ros.body.joints import FOOT_JOINTS_52
+from egoallo_ros.body.joints import FOOT_HEIGHTS, FOOT_JOINTS_52
 
-#: Contact heights (m) of `FOOT_JOINTS_52` (ankles, then toes).
-FOOT_HEIGHTS = (0.08, 0.08, 0.04, 0.04)
 HEAD_52 = 15
 #: The 22 scored points (pelvis + 21 body joints, SMPL-H order) by body part.
 BODY_PARTS: dict[str, tuple[int, ...]] = {

@@ -63,10 +63,12 @@ from the last sample's provisional frames (`diffusion/fast.py`), but t = 200–6
 motion on a held-out walk (254–264 mm MPJPE against 146 mm for two calls from t = 1000), so
 the preset restarts from noise. Body guidance
 `"live"` runs a few LM iterations over only the frames up to the next sample, the two
-published frames before them held fixed (`guide(..., fixed_frames=...)`), with a light
-skating weight (`guidance.params.SKATING["streamed"]`): at the post phase's weight each new
-frame's feet were pulled to the held ones and froze on locomotion (607 vs 57 mm on a held-out
-walk).
+published frames before them held fixed (`guide(..., fixed_frames=...)`), with its own
+skating term (`guidance.params.SKATING["streamed"]`): gated by each foot's height above the
+floor, so only the feet that stand are held to the published ones. Ungated, the feet the prior
+lifts were dragged back wherever it predicted contact: at the post phase's weight they froze on
+locomotion (607 vs 57 mm on a held-out walk), and at the lightest weight that skated no more
+than offline post guidance (25) the legs were 88 mm off against 84 gated at 80.
 """
 
 from __future__ import annotations
@@ -435,10 +437,10 @@ class StreamConfig:
 #: Teleoperation: after a start-up of 32 poses (≈ 1 s), two frames every two poses, each 2–3
 #: poses late, never a burst (module docstring). One network call from t = 1000 every second
 #: window over up to 64 frames, the seam carried over (seam_decay 0.9); live guidance with the
-#: "streamed" skating weight and one LM iteration (a second changed nothing measurable). On 32
-#: held-out 128-frame slices (step 21,962) the 64-frame window with skating weight 25 scored
-#: 81.7 mm and foot skate 0.43 (offline + post guidance: 64.7 mm, 0.46), against 81.1 mm and
-#: 0.74 for 32 frames at weight 10; 64 frames at 10: 75.9 mm, 0.68 (README, Known limits).
+#: height-gated "streamed" skating term and one LM iteration (a second changed nothing
+#: measurable). On 32 held-out 128-frame slices (step 27,785): 73.0 mm, foot skate 0.23
+#: (offline + post guidance: 52.5 mm, 0.36; mocap 0.73), against 74.8 mm and 0.49 ungated at
+#: weight 25 (README, Known limits).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
                            guidance="live", guidance_iters=1)
@@ -661,7 +663,8 @@ class StreamingEstimator:
                          max_iters=self.config.guidance_iters)
         T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
         guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
-                          params, hands=hands, fixed_frames=first_new - lo)
+                          params, hands=hands, fixed_frames=first_new - lo,
+                          floor_z=self._floor_z)
         return _cat_frames(state.apply(lambda x: x[:, :lo]), guided)
 
     def _held_shape(self, betas: np.ndarray) -> ShapedBody:
