@@ -61,7 +61,7 @@ class SkatingTerm(NamedTuple):
 SKATING: dict[str, SkatingTerm] = {
     "reference": SkatingTerm(30.0, 1.0),
     "horizontal": SkatingTerm(130.0, 30.0 / 130.0),
-    "streamed": SkatingTerm(80.0, 0.3, height_gate=True),
+    "streamed": SkatingTerm(100.0, 0.3, height_gate=True),
 }
 
 

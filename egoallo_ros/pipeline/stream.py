@@ -68,7 +68,8 @@ skating term (`guidance.params.SKATING["streamed"]`): gated by each foot's heigh
 floor, so only the feet that stand are held to the published ones. Ungated, the feet the prior
 lifts were dragged back wherever it predicted contact: at the post phase's weight they froze on
 locomotion (607 vs 57 mm on a held-out walk), and at the lightest weight that skated no more
-than offline post guidance (25) the legs were 88 mm off against 84 gated at 80.
+than offline post guidance (25) the legs were 88 mm off against 84 gated at 80
+(step 27,785).
 """
 
 from __future__ import annotations
@@ -438,9 +439,9 @@ class StreamConfig:
 #: poses late, never a burst (module docstring). One network call from t = 1000 every second
 #: window over up to 64 frames, the seam carried over (seam_decay 0.9); live guidance with the
 #: height-gated "streamed" skating term and one LM iteration (a second changed nothing
-#: measurable). On 32 held-out 128-frame slices (step 27,785): 73.0 mm, foot skate 0.23
-#: (offline + post guidance: 52.5 mm, 0.36; mocap 0.73), against 74.8 mm and 0.49 ungated at
-#: weight 25 (README, Known limits).
+#: measurable). On 32 held-out 128-frame slices (step 31,785): 67.9 mm, foot skate 0.27
+#: (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); with step 27,785 the gate brought
+#: 74.8 mm and 0.49 (ungated, weight 25) to 73.0 and 0.23 (weight 80) (README, Known limits).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
                            guidance="live", guidance_iters=1)
