@@ -163,15 +163,34 @@ def test_banded_solve_matches_dense(T: int, n: int, bandwidth: int, group: int |
     ref = torch.linalg.solve(H + lam[:, None, None] * torch.eye(N, dtype=torch.float64),
                              rhs.reshape(B, N, 1))[..., 0]
     torch.testing.assert_close(band.solve(rhs, lam, group=group).reshape(B, N), ref)
-    if group is None:  # small enough for the dense path: check the banded one too
-        torch.testing.assert_close(band.solve(rhs, lam, dense=False).reshape(B, N), ref)
+    if group is None:  # small enough for the dense path: check the banded ones too
+        for lapack in (True, False):
+            torch.testing.assert_close(
+                band.solve(rhs, lam, dense=False, lapack=lapack).reshape(B, N), ref)
     if band2_vars and band2_vars == list(range(n - len(band2_vars), n)):
         m = len(band2_vars)
         tail = BlockBanded(band.diag, band.off1, band.off2[:, :, -m:, -m:])
         torch.testing.assert_close(tail.to_dense(), H)
         torch.testing.assert_close(tail.matvec(x).reshape(B, N), (H @ x.reshape(B, N, 1))[..., 0])
         torch.testing.assert_close(tail.solve(rhs, lam, group=group).reshape(B, N), ref)
-        torch.testing.assert_close(tail.solve(rhs, lam, dense=False).reshape(B, N), ref)
+        for lapack in (True, False):
+            torch.testing.assert_close(
+                tail.solve(rhs, lam, dense=False, lapack=lapack).reshape(B, N), ref)
+
+
+def test_banded_solve_flags_indefinite_systems_with_nan() -> None:
+    # The LM rejects a step whose solve is NaN: the dense and LAPACK paths give NaN (not an
+    # error), and only for the batch entry whose system is indefinite.
+    torch.manual_seed(0)
+    T, n = 5, PENTADIAGONAL_MIN_BLOCK
+    diag = torch.eye(n).repeat(2, T, 1, 1)
+    diag[1, 3, 7, 7] = -1.0
+    band = BlockBanded(diag, torch.zeros(2, T - 1, n, n), torch.zeros(2, T - 2, n, n))
+    rhs = torch.randn(2, T, n)
+    for dense in (True, False):
+        x = band.solve(rhs, 0.0, dense=dense, lapack=True)
+        torch.testing.assert_close(x[0], rhs[0])
+        assert torch.isnan(x[1]).any()
 
 
 def test_forward_kinematics_matches_body_model(model: BodyModel) -> None:

@@ -15,18 +15,24 @@
 """Symmetric block-banded matrices over time and their Cholesky solve, batched.
 
 Every guidance residual touches at most three consecutive frames, so JᵀJ has nonzero blocks
-only at (t, t), (t±1, t) and (t±2, t). Grouping K ≥ bandwidth consecutive frames into one
-"super-frame" turns that into a block-tridiagonal matrix, which a sequential block Cholesky
-factors in O(T) time and memory (vs O(T³) / O(T²) dense). Larger groups mean fewer, larger
-batched kernels, which pays off for tiny blocks (3×3 hand-joint chains). Large blocks instead
-use a block-pentadiagonal Cholesky frame by frame, which exploits that the second band only
-touches some variables.
+only at (t, t), (t±1, t) and (t±2, t). On the CPU the whole band goes to LAPACK's banded
+Cholesky (?pbtrf/?pbtrs) in one call, which runs level-3 kernels over the band where a
+frame-by-frame loop of small torch kernels pays per-kernel overhead on every frame. Elsewhere
+(a GPU) grouping K ≥ bandwidth consecutive frames into one "super-frame" turns the matrix into
+a block-tridiagonal one, which a sequential block Cholesky factors in O(T) time and memory
+(vs O(T³) / O(T²) dense); large blocks instead use a block-pentadiagonal Cholesky frame by
+frame, which exploits that the second band only touches some variables. Tiny blocks (3×3
+hand-joint chains) use block cyclic reduction everywhere: few, larger batched kernels.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
+import numpy as np
+from scipy.linalg import get_lapack_funcs
+from threadpoolctl import ThreadpoolController
 import torch
 from torch import Tensor
 
@@ -40,6 +46,13 @@ PENTADIAGONAL_MIN_BLOCK = 96
 #: (T ≈ 6) or a short chain is a few small kernels that way instead of a frame loop, whose
 #: per-kernel overhead dominates there. About where the two meet at 1 thread.
 DENSE_MAX_WORK = 2e7
+
+#: On the CPU, systems with blocks larger than this (and bandwidth ≥ 1) are solved by LAPACK's
+#: banded Cholesky. The guidance's coupled systems at T = 128, 1 thread, the solve alone, best
+#: of 7 interleaved on the idle machine: n = 33 (body) 5.8 vs 14.3 ms, n = 57 (hands + wrist)
+#: 10.7 vs 24.9 ms, n = 117 (with reprojection) 49.4 vs 65.8 ms against the torch paths below;
+#: the 3×3 chains stay with cyclic reduction.
+LAPACK_MIN_BLOCK = 16
 
 #: From this block size on, Cholesky factors come from LAPACK's upper potrf (transposed): with
 #: MKL at 1 thread on this CPU the lower one takes 2-3x as long at n = 117 (243 vs 83 µs) and
@@ -100,18 +113,21 @@ class BlockBanded:
         return H.reshape(B, T * n, T * n)
 
     def solve(self, rhs: Tensor, damping: Tensor | float = 0.0,
-              group: int | None = None, dense: bool | None = None) -> Tensor:
+              group: int | None = None, dense: bool | None = None,
+              lapack: bool | None = None) -> Tensor:
         """x (B, T, n) with (H + damping·I) x = rhs (B, T, n); damping is (B,) or scalar.
 
-        Group K = bandwidth frames per super-frame (a block-tridiagonal matrix): tiny blocks
-        (≤ 16, the 3×3 joint chains) are solved by block cyclic reduction, others by the
-        sequential block Cholesky. Blocks of `PENTADIAGONAL_MIN_BLOCK` or more with bandwidth 2
-        use the block-pentadiagonal Cholesky instead, which also skips the zero rows/columns of
-        the second band (only body joints carry the velocity term). An explicit `group`
-        forces the sequential block-tridiagonal path with K frames per super-frame. Small
-        systems (`DENSE_MAX_WORK`; `dense` forces either way) are solved as one dense matrix.
-        A block that is not positive definite yields NaNs (the LM then rejects the step)
-        rather than raising.
+        Small systems (`DENSE_MAX_WORK`; `dense` forces either way) are solved as one dense
+        matrix. On the CPU (`lapack`: None = there, False forces the torch paths), blocks
+        larger than `LAPACK_MIN_BLOCK` with bandwidth ≥ 1 go to `band_cholesky_solve`. The
+        torch paths group K = bandwidth frames per super-frame (a block-tridiagonal matrix):
+        tiny blocks (≤ 16, the 3×3 joint chains) are solved by block cyclic reduction, others
+        by the sequential block Cholesky. Blocks of `PENTADIAGONAL_MIN_BLOCK` or more with
+        bandwidth 2 use the block-pentadiagonal Cholesky instead, which also skips the zero
+        rows/columns of the second band (only body joints carry the velocity term). An
+        explicit `group` forces the sequential block-tridiagonal path with K frames per
+        super-frame. The dense and LAPACK paths give NaNs for a system that is not positive
+        definite (the LM then rejects the step), the others garbage; none raises.
         """
         B, T, n, _ = self.diag.shape
         bw = self.bandwidth
@@ -119,6 +135,10 @@ class BlockBanded:
             dense = group is None and B * (T * n) ** 3 <= DENSE_MAX_WORK
         if dense:
             return self._solve_dense(rhs, damping)
+        if lapack is None:
+            lapack = self.diag.device.type == "cpu" and n > LAPACK_MIN_BLOCK
+        if lapack and group is None and bw >= 1 and T >= 2:
+            return band_cholesky_solve(self.diag, self.off1, self.off2, rhs, damping)
         reduce = group is None and n * max(bw, 1) <= 16
         if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
             return self._solve_pentadiagonal(rhs, damping)
@@ -202,6 +222,66 @@ class BlockBanded:
         out = torch.empty_like(x)
         out[:, :, perm] = x
         return out
+
+
+@cache
+def _blas_threads() -> ThreadpoolController:
+    """The BLAS libraries' thread pools (scipy's OpenBLAS spins up one thread per core)."""
+    return ThreadpoolController()
+
+
+def band_cholesky_solve(D: Tensor, E1: Tensor | None, E2: Tensor | None, rhs: Tensor,
+                        damping: Tensor | float = 0.0) -> Tensor:
+    """(H + λI) x = rhs by LAPACK's banded Cholesky (?pbtrf, ?pbtrs), one system per batch.
+
+    D (B, T, n, n) = H[t, t]; E1 (B, T-1, n, n) = H[t+1, t]; E2 (B, T-2, m, m) = the last m
+    rows and columns of H[t+2, t] (zero elsewhere); rhs (B, T, n); λ (B,) or scalar; CPU
+    tensors. In frame-major order H has kd = max(2n − 1, 2n + max(a − b) over E2's nonzeros)
+    sub-diagonals (3×3 joint blocks on the second band: 2n + 2). LAPACK's upper band storage
+    ab[kd + c − r, r] = H[c, r] (c ≤ r) holds, in C order, row r of H's lower triangle:
+    H[r, c] at flat r·kd + c + kd, so each block is copied in its own memory order through one
+    strided view. D's upper triangle lands on the far band of the next row (kd ≥ 2n − 1
+    keeps it clear of D's own entries): zeros go there first, and E1 and E2, written after,
+    put their values. A system that is not positive definite gives NaNs.
+    """
+    B, T, n, _ = D.shape
+    N = T * n
+    kd = 2 * n - 1
+    rows = cols = torch.zeros(0, dtype=torch.long)
+    if E2 is not None and E2.shape[1] > 0:
+        m = E2.shape[-1]
+        rows, cols = torch.nonzero(E2.abs().reshape(-1, m, m).amax(0) > 0, as_tuple=True)
+        if len(rows):
+            kd = max(kd, 2 * n + int((rows - cols).max()))
+    L = kd + 1
+    ab = D.new_zeros(B, N * L)
+
+    def band_view(frames: int, offset: int) -> Tensor:
+        """(B, frames, n, n) view of ab: [t, a, b] is H[tn + a + offset, tn + b]."""
+        return ab.as_strided((B, frames, n, n), (N * L, n * L, kd, 1), (offset + 1) * kd)
+
+    band_view(T, 0).copy_(torch.tril(D))
+    if E1 is not None:
+        band_view(T - 1, n).copy_(E1)
+    if len(rows):
+        assert E2 is not None
+        s = n - E2.shape[-1]
+        t = torch.arange(T - 2)[:, None]
+        # H[(t+2)n + s + row, tn + s + col]:
+        flat = t * n * L + (2 * n + s + rows + 1) * kd + s + cols
+        ab[:, flat.reshape(-1)] = E2[:, :, rows, cols].reshape(B, -1)
+    lam = torch.as_tensor(damping, dtype=D.dtype).expand(B)
+    ab.view(B, N, L)[:, :, kd] += lam[:, None]
+    bands = ab.numpy()
+    b_np = rhs.reshape(B, N).numpy()
+    x = np.full((B, N), np.nan, dtype=bands.dtype)
+    pbtrf, pbtrs = get_lapack_funcs(("pbtrf", "pbtrs"), (bands,))
+    with _blas_threads().limit(limits=torch.get_num_threads(), user_api="blas"):
+        for i in range(B):
+            factor, info = pbtrf(bands[i].reshape(N, L).T, lower=0, overwrite_ab=1)
+            if info == 0:
+                x[i], _ = pbtrs(factor, b_np[i], lower=0)
+    return torch.from_numpy(x).reshape(B, T, n)
 
 
 def _cholesky(A: Tensor) -> Tensor:
