@@ -136,6 +136,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--splits", nargs="+", default=["val", "train"])
     p.add_argument("--every", type=int, default=1,
                    help="skip checkpoints closer than this many steps to the last one scored")
+    p.add_argument("--previous", default=None,
+                   help="JSON of an earlier curve whose points are kept (runs whose checkpoints "
+                   "are gone); its baselines must match these windows'")
     p.add_argument("--out", required=True, help="PNG of the curve (JSON of the points beside)")
     p.set_defaults(func=_learning_curve)
 
@@ -323,6 +326,12 @@ def _learning_curve(args: argparse.Namespace) -> int:
     curve: dict[str, list[tuple[int, float]]] = {}
     baselines: dict[str, float] = {}
     losses: dict[str, list[tuple[int, float]]] = {}
+    previous: dict[str, float] = {}
+    if args.previous:
+        earlier = json.loads(Path(args.previous).read_text())
+        curve.update({k: [(int(s), float(v)) for s, v in pts]
+                      for k, pts in earlier["curve"].items()})
+        previous = {k: float(v) for k, v in earlier["baselines"].items()}
     for run in map(Path, args.runs):
         scored = -args.every
         ckpts = sorted(run.glob("checkpoints_*"), key=lambda p: int(p.name.split("_")[-1]))
@@ -341,6 +350,9 @@ def _learning_curve(args: argparse.Namespace) -> int:
                     cache.write_text(json.dumps(result, indent=2) + "\n")
                 curve.setdefault(f"{run.name}, {split}", []).append((step, result["mpjpe_mm"]))
                 baselines[split] = result["baseline/mpjpe_mm"]
+                if split in previous and abs(previous[split] - baselines[split]) > 0.05:
+                    raise SystemExit(f"--previous: its {split} baseline {previous[split]:.2f} mm "
+                                     f"is not these windows' {baselines[split]:.2f} mm")
                 print(f"{run} step {step} {split}: MPJPE {result['mpjpe_mm']:.1f} mm "
                       f"(baseline {result['baseline/mpjpe_mm']:.1f})", flush=True)
         log = run / "trainlog.csv"
