@@ -156,23 +156,31 @@ def plot_learning_curve(curves: dict[str, list[tuple[int, float]]],
                         baselines: dict[str, float], path: str | Path, title: str = "") -> Path:
     """MPJPE against optimizer step, one line per curve, the loss below, each baseline a line.
 
-    `curves`: "run, split" → [(step, MPJPE mm)] (train splits dashed); `losses`: run →
-    [(step, training loss)] (smoothed here); `baselines`: split → the constant-body
-    baseline's MPJPE (mm) on the same windows.
+    `curves`: "run, split" → [(step, MPJPE mm)] (one color per run, train splits dashed);
+    `losses`: run → [(step, training loss)] (smoothed here); `baselines`: split → the
+    constant-body baseline's MPJPE (mm) on the same windows.
     """
     plt = _pyplot()
     fig, (ax, ax_loss) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True,
                                       gridspec_kw={"height_ratios": (2, 1)})
+    runs = list(dict.fromkeys(label.rsplit(", ", 1)[0] for label in curves))
+    cmap = plt.get_cmap("tab10")
+    color = {run: cmap(i % 10) for i, run in enumerate(runs)}
     for label, points in curves.items():
         if not points:
             continue
+        run, _, split = label.rpartition(", ")
         steps, values = zip(*sorted(points))
-        ax.plot(steps, values, "o--" if label.endswith("train") else "o-", label=label)
-    for (split, value), color in zip(sorted(baselines.items()), ("0.2", "0.55")):
-        ax.axhline(value, color=color, ls=":", lw=1.5, label=f"constant body, {split}")
+        train = split == "train"
+        ax.plot(steps, values, "o--" if train else "o-", ms=4, color=color[run],
+                alpha=0.6 if train else 1.0, label=None if train else run)
+    for (split, value), gray in zip(sorted(baselines.items()), ("0.2", "0.55")):
+        ax.axhline(value, color=gray, ls=":", lw=1.5, label=f"constant body, {split}")
+    ax.plot([], [], "k-", label="val (solid)")
+    ax.plot([], [], "k--", alpha=0.6, label="train (dashed)")
     ax.set_ylabel("MPJPE (mm)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, ncol=2)
     if title:
         ax.set_title(title)
     for run, loss in losses.items():
@@ -181,7 +189,7 @@ def plot_learning_curve(curves: dict[str, list[tuple[int, float]]],
         steps_l, values_l = (np.asarray(v, np.float64) for v in zip(*sorted(loss)))
         k = max(1, len(values_l) // 30)
         smooth = np.convolve(values_l, np.ones(k) / k, mode="valid")
-        ax_loss.plot(steps_l[k - 1:], smooth, lw=1, label=run)
+        ax_loss.plot(steps_l[k - 1:], smooth, lw=1, label=run, color=color.get(run))
     if losses:
         ax_loss.set_yscale("log")
         ax_loss.legend(fontsize=7)
