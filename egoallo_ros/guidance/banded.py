@@ -272,8 +272,8 @@ def band_cholesky_solve(D: Tensor, E1: Tensor | None, E2: Tensor | None, rhs: Te
         ab[:, flat.reshape(-1)] = E2[:, :, rows, cols].reshape(B, -1)
     lam = torch.as_tensor(damping, dtype=D.dtype).expand(B)
     ab.view(B, N, L)[:, :, kd] += lam[:, None]
-    bands = ab.numpy()
-    b_np = rhs.reshape(B, N).numpy()
+    bands = ab.detach().numpy()  # not differentiable: the LM solves under no_grad anyway
+    b_np = rhs.detach().reshape(B, N).numpy()
     x = np.full((B, N), np.nan, dtype=bands.dtype)
     pbtrf, pbtrs = get_lapack_funcs(("pbtrf", "pbtrs"), (bands,))
     with _blas_threads().limit(limits=torch.get_num_threads(), user_api="blas"):
