@@ -75,11 +75,21 @@ def test_idle_bringup_uses_little_cpu(body_npz: Path) -> None:
     """No busy polling: with no input, the bringup's processes sleep (< 10 % of a core)."""
     # Eager: backend auto's one-time background ONNX export would be counted as busy.
     with running_bringup(body_npz, "egoallo_estimator:backend:=eager") as (proc, _):
-        time.sleep(1.0)  # discovery settles
         # The pose node's process too (and multiprocessing's resource tracker).
         pids = [proc.pid, *child_pids(proc.pid)]
         assert len(pids) >= 2, pids
+        # Start-up work (discovery, a child still importing) ends within seconds, later on a
+        # loaded machine: measure after the first quiet second. Busy polling never has one,
+        # and is then measured after 20 s all the same.
         cpu0, wall0 = sum(map(_cpu_s, pids)), time.monotonic()
+        deadline = wall0 + 20.0
+        while True:
+            time.sleep(1.0)
+            cpu, wall = sum(map(_cpu_s, pids)), time.monotonic()
+            quiet = (cpu - cpu0) / (wall - wall0) < 0.10
+            cpu0, wall0 = cpu, wall
+            if quiet or wall > deadline:
+                break
         time.sleep(4.0)
         cpu1, wall1 = sum(map(_cpu_s, pids)), time.monotonic()
         proc.terminate()
