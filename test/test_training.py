@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import os
 from pathlib import Path
@@ -29,11 +30,12 @@ import pytest
 import torch
 
 from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
+from egoallo_ros.cli.main import main
 from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, noise_level_weights
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import (matrix_to_quat, quat_multiply, quat_to_matrix, se3_apply,
                                   se3_compose, se3_inverse)
-from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir
+from egoallo_ros.model.checkpoint import load_denoiser, resolve_checkpoint_dir, save_checkpoint
 from egoallo_ros.model.config import TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
@@ -328,6 +330,42 @@ def test_evaluate_on_set_reports_the_baseline(data: Path, body_model: BodyModel)
         evaluate_on_set(denoiser, body_model, data, "val",
                         EvalConfig(length=32, max_windows=1, only="no-such-motion"),
                         mean_pose=mean_pose)
+
+
+@needs_data
+def test_compare_pairs_two_models_on_the_same_windows(tmp_path: Path, data: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    # Two tiny models, two sampler seeds each, through the real `evaluate-set` and `compare`.
+    runs: dict[str, list[str]] = {"a": [], "b": []}
+    for torch_seed, name in ((0, "a"), (1, "b")):
+        torch.manual_seed(torch_seed)
+        ckpt = save_checkpoint(tmp_path / name, 1, EgoDenoiser(TINY))
+        for seed in (0, 1):
+            out = tmp_path / f"{name}_s{seed}.json"
+            assert main(["evaluate-set", "--data", str(data), "--checkpoint", str(ckpt),
+                         "--lengths", "32", "--windows", "3", "--steps", "2", "--guidance",
+                         "off", "--seed", str(seed), "--out", str(out)]) == 0
+            runs[name].append(str(out))
+    capsys.readouterr()
+    assert main(["compare", "--length", "32", "--a", *runs["a"], "--b", *runs["b"]]) == 0
+    result = json.loads(capsys.readouterr().out)
+
+    def per_window(paths: list[str]) -> np.ndarray:
+        return np.mean([json.loads(Path(p).read_text())["32"]["per_window_mpjpe_mm"]
+                        for p in paths], axis=0)
+
+    d = per_window(runs["a"]) - per_window(runs["b"])
+    assert result["windows"] == 3 and result["a_better_windows"] == int((d < 0).sum())
+    assert result["a_minus_b_mm"] == pytest.approx(d.mean())
+    assert result["a_minus_b_sem_mm"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert result["a_beats_b_by_2_se"] == (-d.mean() > 2 * d.std(ddof=1) / np.sqrt(3))
+    # Other windows (here: another first window, seen by its baseline error) are refused.
+    other = json.loads(Path(runs["a"][0]).read_text())
+    other["32"]["per_window_baseline_mpjpe_mm"][0] += 1.0
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    assert main(["compare", "--length", "32", "--a", str(tmp_path / "other.json"),
+                 "--b", runs["b"][0]]) == 2
+    assert "not scored on the same windows" in capsys.readouterr().err
 
 
 def test_deterministic_slices_spread_over_the_split() -> None:

@@ -116,6 +116,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="write the JSON here too")
     p.set_defaults(func=_evaluate_set)
 
+    p = subparsers.add_parser("compare",
+                              help="paired difference of two models' evaluate-set results")
+    p.add_argument("--a", nargs="+", required=True, metavar="JSON",
+                   help="model A's `evaluate-set --out` files (one per sampler seed)")
+    p.add_argument("--b", nargs="+", required=True, metavar="JSON",
+                   help="model B's, on the same slices")
+    p.add_argument("--length", type=int, default=128)
+    p.add_argument("--out", default=None, help="write the JSON here too")
+    p.set_defaults(func=_compare)
+
     p = subparsers.add_parser("mean-pose",
                               help="the constant-body baseline's pose from a training set")
     p.add_argument("--data", required=True, help="training set from `egoallo prepare-data`")
@@ -292,8 +302,46 @@ def _evaluate_set(args: argparse.Namespace) -> int:
                                    guidance_post=args.guidance == "post", mean_pose=mean_pose)
         summary: dict[str, object] = dict(report(per_window, cfg))
         summary["per_window_mpjpe_mm"] = [m["mpjpe_mm"] for m in per_window]
+        # The baseline's error identifies each window: `egoallo compare` checks it matches.
+        summary["per_window_baseline_mpjpe_mm"] = [m["baseline/mpjpe_mm"] for m in per_window]
         results[str(length)] = summary
     text = json.dumps(results, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from egoallo_ros.pipeline.evaluate import paired_difference
+
+    def load(paths: list[str]) -> tuple[np.ndarray, np.ndarray, list[float]]:
+        errors, baselines, means = [], [], []
+        for path in paths:
+            try:
+                result = json.loads(Path(path).read_text())[str(args.length)]
+                errors.append(np.asarray(result["per_window_mpjpe_mm"], dtype=float))
+                baselines.append(np.asarray(result["per_window_baseline_mpjpe_mm"], dtype=float))
+                means.append(float(result["mpjpe_mm"]))
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{path}: not an `evaluate-set --out` file with length "
+                                 f"{args.length} ({type(exc).__name__}: {exc})") from None
+        if len({len(e) for e in errors + baselines}) != 1:
+            raise ValueError(f"{paths}: different numbers of windows")
+        return np.stack(errors), np.stack(baselines), means
+
+    a, base_a, means_a = load(args.a)
+    b, base_b, means_b = load(args.b)
+    if base_a.shape[1] != base_b.shape[1] or not np.allclose(
+            np.concatenate((base_a, base_b)), base_a[0], rtol=1e-5, atol=1e-3):
+        raise ValueError("the files were not scored on the same windows (the baseline's "
+                         "per-window errors differ)")
+    diff = paired_difference(a, b)
+    summary = {"a_mpjpe_mm": means_a, "b_mpjpe_mm": means_b,
+               "a_minus_b_mm": diff.mean_mm, "a_minus_b_sem_mm": diff.sem_mm,
+               "standard_errors": diff.standard_errors, "a_better_windows": diff.better,
+               "windows": diff.windows, "a_beats_b_by_2_se": diff.standard_errors > 2.0}
+    text = json.dumps(summary, indent=2)
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

@@ -35,6 +35,10 @@ from egoallo_ros.geometry import forward_yaw, quat_to_matrix, rot_z
 DEFAULT_MEAN_POSE = Path(__file__).resolve().parents[1] / "assets" / "constant_body.json"
 
 
+#: Windows posed together by `mean_pose_in_cpf_yaw` (a few MB of shaped meshes per batch).
+_MEAN_POSE_BATCH = 64
+
+
 def cpf_yaw_frames(T_world_cpf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Heading-only rotations R (T, 3, 3) and origins p (T, 3) of CPF poses (T, 7) wxyz_xyz."""
     T = torch.as_tensor(np.asarray(T_world_cpf), dtype=torch.float64)
@@ -63,14 +67,23 @@ def mean_pose_in_cpf_yaw(data_path: str | Path, body_model: BodyModel, split: st
 
     data = TrainingSet(data_path, split=split)
     rng = np.random.default_rng(seed)
+    drawn = [data.sample_window(rng, length) for _ in range(windows)]
     total = np.zeros((52, 3))
     count = 0
-    for _ in range(windows):
-        w = data.sample_window(rng, length)
+    # Posed in batches of windows: one call per window spent most of its time in call overhead.
+    for k in range(0, len(drawn), _MEAN_POSE_BATCH):
+        w = {key: np.stack([d[key] for d in drawn[k:k + _MEAN_POSE_BATCH]])
+             for key in ("betas", "T_world_root", "body_quats", "hand_quats", "T_world_cpf",
+                         "mask")}
+        with torch.inference_mode():
+            posed = body_model.with_shape(torch.as_tensor(w["betas"])[:, None]).with_pose(
+                torch.as_tensor(w["T_world_root"]),
+                torch.cat((torch.as_tensor(w["body_quats"]), torch.as_tensor(w["hand_quats"])),
+                          dim=-2))
+            joints = posed.joints_world().numpy().astype(np.float64)  # (B, L, 52, 3)
         m = w["mask"]
-        joints = window_joints(body_model, w, m).astype(np.float64)
         R, p = cpf_yaw_frames(w["T_world_cpf"][m])
-        local = np.einsum("tji,tkj->tki", R, joints - p[:, None])  # Rᵀ (x − p)
+        local = np.einsum("tji,tkj->tki", R, joints[m] - p[:, None])  # Rᵀ (x − p)
         total += local.sum(0)
         count += local.shape[0]
     return total / max(count, 1)

@@ -99,6 +99,37 @@ def summarize(per_window: list[dict[str, float]]) -> dict[str, float]:
     return summary
 
 
+@dataclass(frozen=True)
+class PairedDifference:
+    """Model A minus model B, window by window, on the same slices (negative: A is better)."""
+
+    mean_mm: float
+    sem_mm: float
+    #: Windows where A's error is lower.
+    better: int
+    windows: int
+
+    @property
+    def standard_errors(self) -> float:
+        """How many standard errors A is better by (the shipping rule asks for more than 2)."""
+        return -self.mean_mm / self.sem_mm if self.sem_mm > 0 else 0.0
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray) -> PairedDifference:
+    """A − B from per-window errors (R_a, W) and (R_b, W), each first averaged over its runs.
+
+    Runs are sampler seeds of the same slices: averaging them removes most of the sampling
+    noise, so what is left is the spread over windows.
+    """
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    if a.shape[1] != b.shape[1] or a.shape[1] < 2:
+        raise ValueError(f"need the same windows (at least 2) for both, got {a.shape[1]} "
+                         f"and {b.shape[1]}")
+    d = a.mean(0) - b.mean(0)
+    return PairedDifference(float(d.mean()), float(d.std(ddof=1) / np.sqrt(len(d))),
+                            int((d < 0).sum()), len(d))
+
+
 def evaluate_on_set(denoiser: EgoDenoiser, body_model: BodyModel, data_path: str | Path,
                     split: str = "val", config: EvalConfig = EvalConfig(),
                     guidance_post: bool = True,
