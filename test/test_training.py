@@ -368,6 +368,21 @@ def test_compare_pairs_two_models_on_the_same_windows(tmp_path: Path, data: Path
     assert "not scored on the same windows" in capsys.readouterr().err
 
 
+def test_plan_steps_sizes_a_cycle_from_the_probe(tmp_path: Path) -> None:
+    # The training scripts' planner: 90 % of the budget at the probe's pace after its first row.
+    log = tmp_path / "trainlog.csv"
+    log.write_text("step,loss,elapsed_s\n10,1,20.0\n20,1,23.0\n30,1,26.0\n")
+    tool = Path(__file__).resolve().parents[1] / "tools" / "plan_steps.py"
+    run = [sys.executable, str(tool), str(log)]
+    assert subprocess.run(run + ["10"], capture_output=True, text=True,
+                          check=True).stdout.strip() == str(int(0.9 * 600 / 0.3))
+    assert subprocess.run(run + ["0.1"], capture_output=True, text=True,
+                          check=True).stdout.strip() == "100"  # the floor
+    log.write_text("step,loss,elapsed_s\n10,1,20.0\n")
+    failed = subprocess.run(run + ["10"], capture_output=True, text=True)
+    assert failed.returncode != 0 and "fewer than two logged steps" in failed.stderr
+
+
 def test_deterministic_slices_spread_over_the_split() -> None:
     lengths = np.array([200] * 10 + [50] + [300] * 9)  # 19 long-enough sequences, one short
     few = deterministic_slices(lengths, 128, 4)

@@ -50,7 +50,8 @@ run_train() {
     fi
 }
 COMMON=(--data "$DATA" --config "$CONFIG" --device "$DEVICE" --batch-size "$((BATCH / NGPU))"
-        --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 --ema 0.999)
+        --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 --ema 0.999
+        --joint-loss 4 --noise-weighting uniform)  # the shipped prior's recipe
 [ -n "$INIT" ] && COMMON+=(--init "$INIT")
 ORIGIN=$(python3 - "$INIT" <<'PY'
 import sys
@@ -64,19 +65,10 @@ PY
 rm -rf "$OUT/probe"
 run_train "${COMMON[@]}" --out "$OUT/probe" --warmup-steps 10 --steps "$((ORIGIN + 40))" \
     --checkpoint-every 100000 --val-every 100000
-STEPS=$(python3 - "$OUT/probe/trainlog.csv" "$MINUTES" <<'PY'
-import csv, sys
-rows = list(csv.DictReader(open(sys.argv[1])))
-first, last = rows[0], rows[-1]
-per_step = (float(last["elapsed_s"]) - float(first["elapsed_s"])) / max(
-    int(last["step"]) - int(first["step"]), 1)
 # A tenth of the budget (at most 3 min) is left for the evaluation and the export.
-train_s = 60 * (float(sys.argv[2]) - min(3.0, 0.1 * float(sys.argv[2])))
-print(max(100, int(0.9 * train_s / per_step)))
-PY
-)
-rm -rf "$OUT/probe"
 TRAIN_MINUTES=$(python3 -c "print(max(1.0, $MINUTES - min(3.0, 0.1 * $MINUTES)))")
+STEPS=$(python3 tools/plan_steps.py "$OUT/probe/trainlog.csv" "$TRAIN_MINUTES")
+rm -rf "$OUT/probe"
 echo "gpu_train: $STEPS steps from step $ORIGIN in at most $TRAIN_MINUTES min"
 run_train "${COMMON[@]}" --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" \
     --minutes "$TRAIN_MINUTES" --checkpoint-every 1000 --keep 2 --val-every 1000

@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# One session's training cycle of the motion prior on this project's 2-core CPU machines, from
+# the shipped weights to a shipping decision. `runs/` does not survive from one session to the
+# next here, so a cycle has to be trained, scored and judged inside one session:
+#   1. the training set, if DATA is missing (4-9 minutes);
+#   2. a 30-step probe, then one cosine cycle that ends inside TRAIN_MINUTES at the speed this
+#      machine has today (it has differed 3-4x between sessions): the shipped recipe, two gloo
+#      processes of batch 8 on loopback;
+#   3. the shipped prior and the cycle's last checkpoint scored on the same 64 val windows (one
+#      file per sampler seed in SEEDS, two evaluations at a time), and `egoallo compare`.
+# Ship the candidate only where compare says a_beats_b_by_2_se (README: how to ship).
+# Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
+#
+#   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
+#   env: DATA OUT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+EGOALLO=${EGOALLO:-.venv/bin/egoallo}
+TORCHRUN=${TORCHRUN:-$(dirname "$EGOALLO")/torchrun}
+DATA=${DATA:-runs/bandai_train.h5}
+OUT=${OUT:-runs/cycle}
+TRAIN_MINUTES=${TRAIN_MINUTES:-80}
+LR=${LR:-3e-4}
+SEEDS=${SEEDS:-0 1}
+WINDOWS=${WINDOWS:-64}
+SHIPPED=egoallo_ros/assets/motion_prior
+BANDAI=${BANDAI:-../shared/data/motion/bandai}
+export OMP_NUM_THREADS=1 GLOO_SOCKET_IFNAME=lo MASTER_ADDR=127.0.0.1
+
+if [ ! -f "$DATA" ]; then
+    "$EGOALLO" prepare-data --bvh "$BANDAI/dataset-1" "$BANDAI/dataset-2" --out "$DATA.part" \
+        --seed 0 --augment-shapes 4
+    mv "$DATA.part" "$DATA"
+fi
+
+train() {
+    "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
+        --init "$SHIPPED" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
+        --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 "$@"
+}
+ORIGIN=$(ls -d "$SHIPPED"/checkpoints_* | sed 's/.*_//' | sort -n | tail -1)
+mkdir -p "$OUT"
+if [ ! -f "$OUT/planned_steps" ]; then
+    rm -rf "$OUT/probe"
+    train --out "$OUT/probe" --warmup-steps 10 --steps "$((ORIGIN + 30))" \
+        --checkpoint-every 100000
+    python3 tools/plan_steps.py "$OUT/probe/trainlog.csv" "$TRAIN_MINUTES" > "$OUT/planned_steps"
+    rm -rf "$OUT/probe"
+fi
+STEPS=$(cat "$OUT/planned_steps")
+echo "cpu_cycle: $STEPS steps from step $ORIGIN, at most $TRAIN_MINUTES min ($(date -u +%H:%M))"
+train --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" --minutes "$TRAIN_MINUTES" \
+    --checkpoint-every 200 --keep 2
+
+CANDIDATE=$(ls -d "$OUT"/checkpoints_* | sort -t_ -k2 -n | tail -1)
+NAME=$(basename "$CANDIDATE")
+score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
+    local json="$OUT/eval_$1_s$3.json"
+    [ -f "$json" ] || "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 \
+        --windows "$WINDOWS" --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
+    [ -f "$json" ] || mv "$json.part" "$json"
+}
+for seed in $SEEDS; do
+    score shipped "$SHIPPED" "$seed" &
+    score "$NAME" "$CANDIDATE" "$seed" &
+    wait
+done
+"$EGOALLO" compare --a $(for s in $SEEDS; do echo "$OUT/eval_${NAME}_s$s.json"; done) \
+    --b $(for s in $SEEDS; do echo "$OUT/eval_shipped_s$s.json"; done) --out "$OUT/compare.json"
+echo "cpu_cycle: $CANDIDATE against $SHIPPED in $OUT/compare.json ($(date -u +%H:%M))"
