@@ -39,7 +39,12 @@ train() {
         --init "$SHIPPED" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
         --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 "$@"
 }
-ORIGIN=$(ls -d "$SHIPPED"/checkpoints_* | sed 's/.*_//' | sort -n | tail -1)
+latest() {  # the latest checkpoints_<step> folder of an experiment dir
+    "$(dirname "$EGOALLO")/python" -c "import sys
+from egoallo_ros.model.checkpoint import resolve_checkpoint_dir
+print(resolve_checkpoint_dir(sys.argv[1]))" "$1"
+}
+ORIGIN=$(latest "$SHIPPED" | sed 's/.*_//')
 mkdir -p "$OUT"
 if [ ! -f "$OUT/planned_steps" ]; then
     rm -rf "$OUT/probe"
@@ -53,13 +58,15 @@ echo "cpu_cycle: $STEPS steps from step $ORIGIN, at most $TRAIN_MINUTES min ($(d
 train --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" --minutes "$TRAIN_MINUTES" \
     --checkpoint-every 200 --keep 2
 
-CANDIDATE=$(ls -d "$OUT"/checkpoints_* | sort -t_ -k2 -n | tail -1)
+CANDIDATE=$(latest "$OUT")
 NAME=$(basename "$CANDIDATE")
 score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
     local json="$OUT/eval_$1_s$3.json"
-    [ -f "$json" ] || "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 \
-        --windows "$WINDOWS" --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
-    [ -f "$json" ] || mv "$json.part" "$json"
+    if [ ! -f "$json" ]; then
+        "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 --windows "$WINDOWS" \
+            --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
+        mv "$json.part" "$json"
+    fi
 }
 for seed in $SEEDS; do
     score shipped "$SHIPPED" "$seed" &

@@ -315,7 +315,7 @@ def _evaluate_set(args: argparse.Namespace) -> int:
 def _compare(args: argparse.Namespace) -> int:
     from egoallo_ros.pipeline.evaluate import paired_difference
 
-    def load(paths: list[str]) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    def load(paths: list[str]) -> tuple[list[np.ndarray], list[np.ndarray], list[float]]:
         errors, baselines, means = [], [], []
         for path in paths:
             try:
@@ -326,17 +326,16 @@ def _compare(args: argparse.Namespace) -> int:
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"{path}: not an `evaluate-set --out` file with length "
                                  f"{args.length} ({type(exc).__name__}: {exc})") from None
-        if len({len(e) for e in errors + baselines}) != 1:
-            raise ValueError(f"{paths}: different numbers of windows")
-        return np.stack(errors), np.stack(baselines), means
+        return errors, baselines, means
 
     a, base_a, means_a = load(args.a)
     b, base_b, means_b = load(args.b)
-    if base_a.shape[1] != base_b.shape[1] or not np.allclose(
-            np.concatenate((base_a, base_b)), base_a[0], rtol=1e-5, atol=1e-3):
+    baselines = base_a + base_b
+    if len({len(x) for x in a + b + baselines}) != 1 or not np.allclose(
+            np.stack(baselines), baselines[0], rtol=1e-5, atol=1e-3):
         raise ValueError("the files were not scored on the same windows (the baseline's "
                          "per-window errors differ)")
-    diff = paired_difference(a, b)
+    diff = paired_difference(np.stack(a), np.stack(b))
     summary = {"a_mpjpe_mm": means_a, "b_mpjpe_mm": means_b,
                "a_minus_b_mm": diff.mean_mm, "a_minus_b_sem_mm": diff.sem_mm,
                "standard_errors": diff.standard_errors, "a_better_windows": diff.better,

@@ -51,9 +51,10 @@ def window_joints(body_model: BodyModel, window: dict[str, np.ndarray],
     """Ground-truth joints (n, 52, 3) of a training-set window's `frames`.
 
     Posed from the window's stored root, rotations and betas, as evaluation scores them.
+    Windows stacked along a leading axis (betas (B, 16), frames (B, L, …)) give (B, n, 52, 3).
     """
     with torch.inference_mode():
-        posed = body_model.with_shape(torch.as_tensor(window["betas"])[None]).with_pose(
+        posed = body_model.with_shape(torch.as_tensor(window["betas"])[..., None, :]).with_pose(
             torch.as_tensor(window["T_world_root"][frames]),
             torch.cat((torch.as_tensor(window["body_quats"][frames]),
                        torch.as_tensor(window["hand_quats"][frames])), dim=-2))
@@ -75,12 +76,7 @@ def mean_pose_in_cpf_yaw(data_path: str | Path, body_model: BodyModel, split: st
         w = {key: np.stack([d[key] for d in drawn[k:k + _MEAN_POSE_BATCH]])
              for key in ("betas", "T_world_root", "body_quats", "hand_quats", "T_world_cpf",
                          "mask")}
-        with torch.inference_mode():
-            posed = body_model.with_shape(torch.as_tensor(w["betas"])[:, None]).with_pose(
-                torch.as_tensor(w["T_world_root"]),
-                torch.cat((torch.as_tensor(w["body_quats"]), torch.as_tensor(w["hand_quats"])),
-                          dim=-2))
-            joints = posed.joints_world().numpy().astype(np.float64)  # (B, L, 52, 3)
+        joints = window_joints(body_model, w, slice(None)).astype(np.float64)  # (B, L, 52, 3)
         m = w["mask"]
         R, p = cpf_yaw_frames(w["T_world_cpf"][m])
         local = np.einsum("tji,tkj->tki", R, joints[m] - p[:, None])  # Rᵀ (x − p)
