@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One session's training cycle of the motion prior on this project's 2-core CPU machines, from
-# the shipped weights to a shipping decision. `runs/` does not survive from one session to the
+# the shipped weights (or INIT, e.g. an earlier cycle's end that is still on disk) to a shipping
+# decision. `runs/` does not survive from one session to the
 # next here, so a cycle has to be trained, scored and judged inside one session:
 #   1. the training set, if DATA is missing (4-9 minutes);
 #   2. a 30-step probe, then one cosine cycle that ends inside TRAIN_MINUTES at the speed this
@@ -12,7 +13,7 @@
 # Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
 #
 #   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
-#   env: DATA OUT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO
+#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,6 +26,7 @@ LR=${LR:-3e-4}
 SEEDS=${SEEDS:-0 1}
 WINDOWS=${WINDOWS:-64}
 SHIPPED=egoallo_ros/assets/motion_prior
+INIT=${INIT:-$SHIPPED}
 BANDAI=${BANDAI:-../shared/data/motion/bandai}
 export OMP_NUM_THREADS=1 GLOO_SOCKET_IFNAME=lo MASTER_ADDR=127.0.0.1
 
@@ -36,7 +38,7 @@ fi
 
 train() {
     "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
-        --init "$SHIPPED" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
+        --init "$INIT" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
         --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 "$@"
 }
 latest() {  # the latest checkpoints_<step> folder of an experiment dir
@@ -44,7 +46,7 @@ latest() {  # the latest checkpoints_<step> folder of an experiment dir
 from egoallo_ros.model.checkpoint import resolve_checkpoint_dir
 print(resolve_checkpoint_dir(sys.argv[1]))" "$1"
 }
-ORIGIN=$(latest "$SHIPPED" | sed 's/.*_//')
+ORIGIN=$(latest "$INIT" | sed 's/.*_//')
 mkdir -p "$OUT"
 if [ ! -f "$OUT/planned_steps" ]; then
     rm -rf "$OUT/probe"
