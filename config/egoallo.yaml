@@ -48,6 +48,7 @@
     mps_wrist_topic: /aria/mps/wrist_and_palm
     hands_topic: egoallo/hands
     hand_guidance_mode: hamer_wrist   # or hamer_reproj2 (+ keypoint reprojection)
+    hand_wait_s: 0.0                  # hold poses this long for late hands (replays: 10)
     cpf_frame: aria_cpf               # /tf_static frame for the CPF → camera extrinsic
     checkpoint: ""                    # "" = shipped default checkpoint
     body_model: ""                    # "" = shipped default body model
@@ -75,4 +76,5 @@
     camera_info_topic: /aria/camera_rgb/camera_info
     min_score: 0.5                    # live
     max_pixels: 16000000              # larger images are dropped before decoding
+    image_queue: 1                    # images waiting for the detector (1: the newest only)
     diagnostics_period_s: 1.0

@@ -354,12 +354,6 @@ def test_truncated_or_corrupt_bags_give_clear_errors(tmp_path: Path, ros_context
 # --- hands: image node → estimator ----------------------------------------------------------
 
 
-#: Hop of the hands runs: the first window then waits for 64 poses (2.1 s at real time), so
-#: the detections of the first frames are in before it, however busy the CPU is (a window
-#: pins the frames it emits: a later detection cannot change them).
-HANDS_HOP = 64
-
-
 @pytest.fixture(scope="module")
 def hands_runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Iterator[list[Run]]:
     """The demo bag with post guidance, with and without the image node's hands (use_hands)."""
@@ -373,7 +367,7 @@ def hands_runs(tmp_path_factory: pytest.TempPathFactory, checkpoint: str) -> Ite
         for hands in (True, False):
             path = tmp_path_factory.mktemp("e2e_hands") / "estimate.mcap"
             result = replay.run_replay(DEMO_BAG, record=path, checkpoint=checkpoint, steps=2,
-                                       seed=5, hop=HANDS_HOP, rate=1.0, timeout_s=180.0,
+                                       seed=5, rate=1.0, timeout_s=180.0,
                                        guidance="post", hands=hands)
             out.append(Run(result, path, Estimate.from_frames(result.frames).to_npz_dict()))
         yield out
@@ -394,15 +388,13 @@ def test_image_hands_guide_the_estimator(hands_runs: list[Run]) -> None:
     hands_run, plain = hands_runs
     res = hands_run.result
     img, est = res.image_counts, res.estimator_counts
-    assert img["received"] == 8 and img["processed"] >= 1 and img["left"] >= 1
-    # Every image ends in one outcome; one may beat the latched CameraInfo on a busy machine.
-    outcomes = ("processed", "dropped_busy", "skipped_no_camera_info", "skipped_no_detector",
-                "decode_errors", "detector_errors")
-    assert img["received"] == sum(img[k] for k in outcomes)
-    assert img["skipped_no_detector"] == img["decode_errors"] == img["detector_errors"] == 0
+    # A replay queues every frame for the detector (replay.IMAGE_QUEUE), each after the
+    # CameraInfo, so the detections do not depend on the machine's load.
+    assert img["received"] == img["processed"] == 8 and img["left"] >= 1, img
     hands = hands_run.messages("/egoallo/hands/left")
     assert len(hands) == img["left"] and est["hands_received"] == img["left"] + img["right"]
-    assert est["hands_used"] == est["hands_received"]
+    # Each pose is held (replay.HAND_WAIT_S) until its frame's detections are in.
+    assert est["hands_used"] == est["hands_received"] and est["hands_late"] == 0, est
     assert est["hands_dropped_invalid"] == est["hands_dropped_no_extrinsic"] == 0
     assert len(res.frames) == len(plain.result.frames) and est["resets"] == 0
     assert not plain.result.image_counts and "hands_received" not in plain.result.estimator_counts
@@ -423,6 +415,6 @@ def test_image_hands_guide_the_estimator(hands_runs: list[Run]) -> None:
             seen = se3_compose(se3_compose(T_world_cpf, T_cpf_camera), T_camera_wrist)[4:]
             wrist = run.npz["joints_world"][0, k, 20]  # left wrist, 52-joint indexing
             errors[name].append(float(np.linalg.norm(wrist - seen)))
-    # Measured: 0.07 m with the hands, 0.40 m without (one left-hand detection in the frames),
-    # both with post guidance and the same hop.
+    # Measured: 0.12 and 0.07 m with the hands, 0.35 and 0.41 m without (the two left-hand
+    # detections of the frames), both with post guidance and the same hop.
     assert np.mean(errors["hands"]) < 0.5 * np.mean(errors["none"]), errors

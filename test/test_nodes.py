@@ -531,17 +531,12 @@ def test_stopping_mid_export_leaves_no_export_process(
     assert not list((tmp_path / "onnx").glob("denoiser_*.onnx"))
 
 
-def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_npz: Path) -> None:
-    """Hand PoseArrays + /tf_static extrinsics → the estimator's wrist goes to the observation.
+def _publish_hand_extrinsics(graph: Graph, body_npz: Path) -> tuple[Any, np.ndarray, np.ndarray]:
+    """/tf_static as `aria-to-bag` writes it (the demo recording's values) and a reachable hand.
 
-    The observation is the rest pose's left wrist (reachable by construction) seen from the RGB
-    camera, whose extrinsic comes from /tf_static as `aria-to-bag` writes it (the real demo
-    recording's values). A malformed message is a counted drop; one from a camera with no
-    extrinsic is held until /tf_static gives one (here never).
+    Returns the probe's left-hand publisher, the rest pose's left wrist in the CPF frame and
+    as the RGB camera sees it (mean shape, identity rotations: reachable by construction).
     """
-    pose, est = make_pipeline(graph, body_npz, guidance="post", use_hands=True)
-    wrists = graph.collect(PoseStamped, "teleop/left_wrist_pose")
-    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
     T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
     T_device_camera = np.array([0.9433, 0.3278, 0.0384, 0.0337, -0.0046, -0.0117, -0.0049])
     T_device_camera[:4] /= np.linalg.norm(T_device_camera[:4])
@@ -555,8 +550,6 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
         r.w, r.x, r.y, r.z = (float(v) for v in T[:4])
         edges.append(t)
     tf_pub.publish(TFMessage(transforms=edges))
-
-    # The rest pose (mean shape, identity rotations): its left wrist in the CPF frame.
     rest = BodyModel.load(body_npz).with_shape(torch.zeros(16)).with_pose(
         torch.tensor([1.0, 0, 0, 0, 0, 0, 0]), torch.tensor([1.0, 0, 0, 0]).repeat(51, 1))
     T_world_wrist = rest.Ts_world_joint[LEFT_WRIST].numpy()
@@ -567,18 +560,52 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
     hand_pub = graph.probe.create_publisher(PoseArray, "egoallo/hands/left", BURST_QOS)
     wait_for(lambda: hand_pub.get_subscription_count() and tf_pub.get_subscription_count(),
              10, "estimator hand subscriptions")
-    n_cpf = 60
+    return hand_pub, T_cpf_wrist, T_camera_wrist
+
+
+def _publish_hands(hand_pub: Any, T_camera_wrist: np.ndarray, n: int) -> None:
+    """The observed left hand at each of the first `n` CPF stamps."""
     keypoints = np.tile(T_camera_wrist[4:], (21, 1))
-    for k in range(n_cpf):
+    for k in range(n):
         msg = hand_to_pose_array(None, keypoints, T_camera_wrist[:4], np.tile(
             [1.0, 0, 0, 0], (15, 1)))
         msg.header.stamp = ns_to_stamp(BASE_NS + round(k * PERIOD_NS))
         msg.header.frame_id = "aria_camera_rgb_optical"
         hand_pub.publish(msg)
         time.sleep(0.002)
-    bad = hand_to_pose_array(None, keypoints[:20], T_camera_wrist[:4], None)
+
+
+def _wrist_errors(wrists: list[PoseStamped], T_cpf_wrist: np.ndarray) -> list[float]:
+    """Published left wrist → the observed one, in metres, per frame."""
+    T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+    errors = []
+    for m in wrists:
+        s = stamp_to_ns(m.header.stamp)
+        T_world_cpf = numpy_se3.se3_compose(T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)
+        target = numpy_se3.se3_compose(T_world_cpf, T_cpf_wrist)[4:]
+        p = m.pose.position
+        errors.append(float(np.linalg.norm(np.array([p.x, p.y, p.z]) - target)))
+    return errors
+
+
+def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_npz: Path) -> None:
+    """Hand PoseArrays + /tf_static extrinsics → the estimator's wrist goes to the observation.
+
+    The observation is the rest pose's left wrist seen from the RGB camera, whose extrinsic
+    comes from /tf_static. A malformed message is a counted drop; one from a camera with no
+    extrinsic is held until /tf_static gives one (here never).
+    """
+    pose, est = make_pipeline(graph, body_npz, guidance="post", use_hands=True)
+    wrists = graph.collect(PoseStamped, "teleop/left_wrist_pose")
+    diags = graph.collect(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
+    hand_pub, T_cpf_wrist, T_camera_wrist = _publish_hand_extrinsics(graph, body_npz)
+    n_cpf = 60
+    _publish_hands(hand_pub, T_camera_wrist, n_cpf)
+    bad = hand_to_pose_array(None, np.tile(T_camera_wrist[4:], (20, 1)), T_camera_wrist[:4],
+                             None)
     bad.header.frame_id = "aria_camera_rgb_optical"
-    unknown = hand_to_pose_array(None, keypoints, T_camera_wrist[:4], None)
+    unknown = hand_to_pose_array(None, np.tile(T_camera_wrist[4:], (21, 1)),
+                                 T_camera_wrist[:4], None)
     unknown.header.frame_id = "some_other_camera"
     hand_pub.publish(bad)
     hand_pub.publish(unknown)
@@ -592,20 +619,45 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
     c = est.counts
     assert c["hands_dropped_invalid"] == 1 and c["hands_dropped_no_extrinsic"] == 0, c
     assert len(est._hands_waiting) == 1 and est._hands_waiting[0][0] == "some_other_camera"
-    assert c["hands_used"] == n_cpf, c
+    assert c["hands_used"] == n_cpf and c["hands_late"] == 0, c
     wait_for(lambda: any(int(d.get("window_hand_frames", 0)) > 0
                          for d in diag_values(diags, "estimator")), 5, "window_hand_frames")
-
-    errors = []
-    for m in wrists:
-        s = stamp_to_ns(m.header.stamp)
-        T_world_cpf = numpy_se3.se3_compose(T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)
-        target = numpy_se3.se3_compose(T_world_cpf, T_cpf_wrist)[4:]
-        p = m.pose.position
-        errors.append(float(np.linalg.norm(np.array([p.x, p.y, p.z]) - target)))
+    errors = _wrist_errors(wrists, T_cpf_wrist)
     # Measured: 0.15 m with the observations, 0.37 m when they go to an unknown camera (the
     # random denoiser's priors and the post phase's 20 iterations leave part of the way).
     assert np.mean(errors) < 0.25, errors
+
+
+@pytest.mark.parametrize("hand_wait_s", [0.0, 5.0])
+def test_hand_wait_holds_poses_until_their_hands_are_in(graph: Graph, body_npz: Path,
+                                                        hand_wait_s: float) -> None:
+    """Hands that come after their poses (a slow detector) guide those frames only if held.
+
+    The hands of all 60 frames are sent once the estimator has every pose (2 s of them):
+    held 5 s, no frame is published before its hand is in (none late, every wrist guided);
+    not held, the hops already published cannot use theirs, and `hands_late` counts them.
+    """
+    pose, est = make_pipeline(graph, body_npz, guidance="post", use_hands=True,
+                              hand_wait_s=hand_wait_s)
+    wrists = graph.collect(PoseStamped, "teleop/left_wrist_pose")
+    hand_pub, T_cpf_wrist, T_camera_wrist = _publish_hand_extrinsics(graph, body_npz)
+    pub = input_publisher(graph)
+    n_cpf = 60
+    play(pub, [BASE_NS + i * 1_000_000 for i in range(2000)])
+    wait_for(lambda: est.counts["received"] == n_cpf, 30, "every CPF pose")
+    if not hand_wait_s:
+        wait_for(lambda: est.counts["frames_published"] >= 16, 30, "the first hop")
+    _publish_hands(hand_pub, T_camera_wrist, n_cpf)
+    wait_for(lambda: est.counts["hands_received"] == n_cpf, 10, "the hand observations")
+    wait_for(lambda: est.counts["idle_flushes"] == 1, 180, "every frame (the idle flush)")
+    time.sleep(0.2)
+    c = est.counts
+    assert len(wrists) == n_cpf - 1 and c["hands_used"] == n_cpf, c
+    if hand_wait_s:
+        assert c["hands_late"] == 0, c
+        assert np.mean(_wrist_errors(wrists, T_cpf_wrist)) < 0.25
+    else:
+        assert c["hands_late"] >= 16, c  # at least the first hop went out without its hands
 
 
 def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
@@ -823,7 +875,7 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
                 break
             except AssertionError:
                 continue
-        wait_for(lambda: target._slot is None, 5, "the image to be handled")
+        wait_for(lambda: not target._waiting, 5, "the image to be handled")
 
     jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
     for data in (b"", b"not an image at all", _png_header(5000, 5000),
@@ -1017,7 +1069,7 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
         time.sleep(0.01)
     c = node.counts
     # Handled: nothing in the mailbox, and the image the worker holds is finished (counted).
-    wait_for(lambda: c["received"] >= 30 and node._slot is None and c["received"] == (
+    wait_for(lambda: c["received"] >= 30 and not node._waiting and c["received"] == (
         c["processed"] + c["dropped_busy"] + c["skipped_no_camera_info"]), 5, "images handled")
     time.sleep(0.1)
     assert c["processed"] >= 3 and c["dropped_busy"] >= 5
@@ -1035,6 +1087,48 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
     assert all(p.orientation.w == 1.0 for p in arr.poses[16:])
     kinds = {m.type for m in hand_markers[-1].markers}
     assert kinds == {Marker.SPHERE_LIST, Marker.LINE_LIST}
+
+
+def test_image_node_queue_keeps_every_image_in_order_after_the_camera_info(graph: Graph) -> None:
+    """image_queue > 1 (a replay): images before any CameraInfo wait, then all go, oldest first."""
+    stamps: list[int] = []
+
+    def detector(rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:
+        time.sleep(0.04)  # slower than the images come
+        kp = np.array([[0.1 + 0.01 * k, 0.05, 0.4] for k in range(21)])
+        return [HandObservation("left", kp, np.array([1.0, 0.0, 0.0, 0.0]), 0.9)]
+
+    node = graph.add(ImageNode(context=graph.context, detector=detector, parameter_overrides=[
+        Parameter("image_queue", value=64)]))
+    left = graph.collect(PoseArray, "egoallo/hands/left")
+    sensor = best_effort_qos(50)
+    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
+                                           sensor)
+    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
+    wait_for(lambda: img_pub.get_subscription_count() and info_pub.get_subscription_count(),
+             10, "image node subscriptions")
+    import cv2
+
+    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
+    for i in range(20):
+        msg = CompressedImage(format="jpeg", data=jpeg)
+        msg.header.stamp = ns_to_stamp(BASE_NS + i * 10_000_000)
+        msg.header.frame_id = "camera_rgb_optical"
+        img_pub.publish(msg)
+        stamps.append(BASE_NS + i * 10_000_000)
+        time.sleep(0.01)
+    wait_for(lambda: node.counts["received"] == 20, 5, "the images")
+    time.sleep(0.1)
+    assert node.counts["processed"] == 0 and len(node._waiting) == 20  # no CameraInfo yet
+    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
+    info.header.frame_id = "camera_rgb_optical"
+    for _ in range(3):  # best effort
+        info_pub.publish(info)
+        time.sleep(0.05)
+    wait_for(lambda: len(left) == 20, 10, "every image's hand")
+    c = node.counts
+    assert c["processed"] == 20 and c["dropped_busy"] == c["skipped_no_camera_info"] == 0, c
+    assert [stamp_to_ns(m.header.stamp) for m in left] == stamps
 
 
 def test_image_node_without_hands_extra_still_runs(ros_context: Any) -> None:

@@ -52,10 +52,12 @@ With `use_hands`, the image node's hand observations (`egoallo/hands/{left,right
 `hand_msgs`) join each window's guidance (`hand_guidance_mode`); the CPF → camera extrinsic
 comes from `/tf_static` (`cpf_frame` and the observations' frame must be connected there, as
 `aria-to-bag` writes them: both children of `aria_device`). Observations are queued like poses,
-so a window uses every one that arrived before it ran. `hand_source` says which observations:
-the image node's (`images`, the default), the Aria MPS wrists and palms on `mps_wrist_topic`
-(`mps`: std_msgs/Float64MultiArray rows as `aria-to-bag` writes them, device frame, with the
-`aria_device` → `cpf_frame` extrinsic from `/tf_static`), or `both`.
+so a window uses every one that arrived before it ran; `hand_wait_s` holds each pose that
+long first, so the hands of its frame (later by the detector's time) are in before the frame
+is published, and `hands_late` counts the ones that came after it. `hand_source` says which
+observations: the image node's (`images`, the default), the Aria MPS wrists and palms on
+`mps_wrist_topic` (`mps`: std_msgs/Float64MultiArray rows as `aria-to-bag` writes them, device
+frame, with the `aria_device` → `cpf_frame` extrinsic from `/tf_static`), or `both`.
 
 `stream_mode` picks the streaming preset (`stream.STREAM_PRESETS`): `windowed` (hop 16 over 128
 frames, bursts of 16, no guidance) or `low_latency` (`stream.LOW_LATENCY`: two frames every
@@ -268,8 +270,9 @@ class EstimatorNode(Node):
                        "windows_skipped": 0, "gaps_bridged": 0, "input_gaps": 0,
                        "input_missing": 0}
         if self.use_hands and self.hand_source != "mps":
-            self.counts |= {"hands_received": 0, "hands_used": 0, "hands_dropped_invalid": 0,
-                            "hands_dropped_no_extrinsic": 0, "hands_dropped_queue_full": 0}
+            self.counts |= {"hands_received": 0, "hands_used": 0, "hands_late": 0,
+                            "hands_dropped_invalid": 0, "hands_dropped_no_extrinsic": 0,
+                            "hands_dropped_queue_full": 0}
         if self._use_wrists:
             self.counts |= {"wrists_received": 0, "wrists_used": 0, "wrists_dropped_invalid": 0,
                             "wrists_dropped_queue_full": 0}
@@ -278,6 +281,10 @@ class EstimatorNode(Node):
         self._hands_waiting: deque[tuple[str, Any]] = deque(maxlen=256)
         self._camera_frame: str | None = None
         self._hand_frames = 0
+        #: Poses the worker holds for `hand_wait_s` (worker-only): ((stamp, T, recv), bridge).
+        self._held: deque[tuple[tuple[int, np.ndarray, float], bool]] = deque()
+        #: Stamp of the newest published frame (a hand older than it is late), per stream.
+        self._last_published: int | None = None
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
         self._window_s = deque(maxlen=50)
         self._latency_s = 0.0
@@ -432,6 +439,12 @@ class EstimatorNode(Node):
             "Guidance of windows with hands: hamer_wrist (hand pose + wrist) or "
             "hamer_reproj2 (+ keypoint reprojection).", choices=("hamer_wrist", "hamer_reproj2"),
             live=True)
+        self.hand_wait_s: float = declare(
+            self, "hand_wait_s", 0.0,
+            "With use_hands: hold each CPF pose this long after it arrives before a window may "
+            "use it, so the hand observations of its frame (later by the detector's time) are "
+            "in before the frame is published; adds this much latency (replays with hands "
+            "hold; live teleop keeps 0 and counts hands_late).", float_range=(0.0, 60.0))
         self.cpf_frame: str = check_frame_id(self, "cpf_frame", declare(
             self, "cpf_frame", "aria_cpf", "CPF frame in /tf_static (for the camera extrinsic)."))
         self.checkpoint: str = declare(
@@ -667,6 +680,9 @@ class EstimatorNode(Node):
             if self.idle_flush_s > 0 and self._last_recv is not None and (
                     getattr(self.estimator, "pending_frames", 0) or self._gate.held):
                 timeout = max(0.0, self._last_recv + self.idle_flush_s - time.monotonic())
+            if self._held:
+                release = max(0.0, self._held[0][0][2] + self._hold_s - time.monotonic())
+                timeout = release if timeout is None else min(timeout, release)
             self._wake.wait(timeout)
             self._wake.clear()
             if self._stopping:
@@ -679,15 +695,17 @@ class EstimatorNode(Node):
     def _work(self) -> None:
         """Feed queued poses to the estimator; run (and publish) every window that is due.
 
-        Runs when an input arrives and when an idle flush is due. With the queue
-        empty and no pose for `idle_flush_s`, the frames short of a hop are emitted too (a
-        later pose continues from them, as from any window). `worker_busy_s` adds up the time
-        each input and flush took, as it goes (a worker that is behind never returns).
+        Runs when an input arrives, when a held pose is due (`hand_wait_s`: the inputs behind
+        a held pose go first, so its frame's hands are in before it) and when an idle flush is
+        due. With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
+        emitted too (a later pose continues from them, as from any window). `worker_busy_s`
+        adds up the time each input and flush took, as it goes (a worker that is behind never
+        returns).
         """
         while True:
             with self._lock:
                 if not self._queue:
-                    idle = (self._last_recv is not None
+                    idle = (self._last_recv is not None and not self._held
                             and time.monotonic() - self._last_recv >= self.idle_flush_s)
                     break
                 kind, item = self._queue.popleft()
@@ -695,14 +713,35 @@ class EstimatorNode(Node):
                 bridge = kind == "pose" and self._bridge
                 self._bridge = self._bridge and not bridge
             t0 = time.perf_counter()
-            self._handle(kind, item, behind, bridge)
+            if kind == "pose" and self._hold_s > 0:
+                self._held.append((item, bridge))
+            else:
+                self._handle(kind, item, behind, bridge)
+            self._release_held()
             self.worker_busy_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self._release_held()
+        self.worker_busy_s += time.perf_counter() - t0
         if idle and self.idle_flush_s > 0:
             t0 = time.perf_counter()
             self._count_drops(self._gate.expire())  # a break nothing confirmed
             if self._guarded(self._flush):
                 self.counts["idle_flushes"] += 1
             self.worker_busy_s += time.perf_counter() - t0
+
+    @property
+    def _hold_s(self) -> float:
+        """Seconds each pose is held (`hand_wait_s`; only where hands come)."""
+        return self.hand_wait_s if self.use_hands else 0.0
+
+    def _release_held(self) -> None:
+        """Offer the held poses whose `hand_wait_s` is over, oldest first."""
+        now = time.monotonic()
+        while self._held and self._held[0][0][2] + self._hold_s <= now:
+            item, bridge = self._held.popleft()
+            with self._lock:
+                queued = any(k == "pose" for k, _ in self._queue)
+            self._offer(*item, behind=bool(self._held) or queued, bridge=bridge)
 
     def _handle(self, kind: str, item: Any, behind: bool, bridge: bool) -> None:
         """Take one queued input (`_work`); `behind`/`bridge` as `_offer` takes them."""
@@ -827,6 +866,10 @@ class EstimatorNode(Node):
             self.get_logger().warn(f"dropping hand: {exc}", throttle_duration_sec=5.0)
             return
         self.counts["hands_used"] += 1
+        if self._last_published is not None and hand.stamp_ns <= self._last_published:
+            self.counts["hands_late"] += 1
+            self.get_logger().warn("a hand came after its frame was published (hand_wait_s "
+                                   "holds poses for the detector)", throttle_duration_sec=5.0)
 
     def _add_wrist(self, row: tuple[Any, ...]) -> None:
         """Hand one MPS row to the estimator (it needs the extrinsic only when a window runs)."""
@@ -850,6 +893,7 @@ class EstimatorNode(Node):
         self.get_logger().warn(f"resetting the estimator: {why}")
         self.estimator.reset()
         self._recv_wall.clear()
+        self._last_published = None
         if self.publish_markers:
             self._send("markers", rc.delete_all_markers(self.get_clock().now().nanoseconds,
                                                         self.world_frame))
@@ -920,7 +964,7 @@ class EstimatorNode(Node):
                                       markers=self.publish_markers)
             stamp, recv = f.timestamp_ns, self._recv_wall.get(f.timestamp_ns)
             self._pacer.put(lambda o=outputs, s=stamp, r=recv: self._emit(o, s, r), frame=True)
-        newest = frames[-1].timestamp_ns
+        newest = self._last_published = frames[-1].timestamp_ns
         for s in [s for s in self._recv_wall if s <= newest]:
             del self._recv_wall[s]
 
@@ -931,12 +975,12 @@ class EstimatorNode(Node):
 
     @property
     def frames_behind(self) -> int:
-        """Poses whose frame is not published yet: queued, buffered or waiting in the pacer.
+        """Poses whose frame is not published yet: queued, held, buffered or in the pacer.
 
         On /diagnostics; the soak samples it.
         """
         with self._lock:
-            queued_poses = sum(kind == "pose" for kind, _ in self._queue)
+            queued_poses = sum(kind == "pose" for kind, _ in self._queue) + len(self._held)
         return queued_poses + self.estimator.pending_frames + self._pacer.frames_waiting
 
     def publish_diagnostics(self, reset_reason: str = "") -> None:

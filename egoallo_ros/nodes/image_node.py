@@ -15,11 +15,14 @@
 """Image node: RGB frames in, per-side 3D hand observations out (PoseArray + markers).
 
 Why it drops frames: hand detection is slower than the camera. The subscription (sensor-data
-QoS) only parks the newest frame in a one-slot mailbox and triggers a guard condition; its
-callback, the worker, in its own MutuallyExclusiveCallbackGroup, takes it (nothing polls: an
-idle node wakes only for /diagnostics). A frame that arrives while one is still waiting
-replaces it and is counted as `dropped_busy`, so the node always works on the newest image and
-never builds a backlog.
+QoS) only parks the frame in a mailbox of `image_queue` slots and triggers a guard condition;
+its callback, the worker, in its own MutuallyExclusiveCallbackGroup, takes them in order
+(nothing polls: an idle node wakes only for /diagnostics). A frame that arrives with the
+mailbox full pushes out the oldest waiting one, counted as `dropped_busy`: with the default one
+slot the node always works on the newest image and never builds a backlog (live); a replay
+gives it room for every frame, and its frames then also wait for the first CameraInfo rather
+than being skipped (`skipped_no_camera_info`), so a recording's detections do not depend on
+the machine's load.
 
 The detector is a constructor argument (`HandDetector`), so the node has no hard dependency on
 the hands extra: with `detector=None` it tries `egoallo_ros.hands.detector.make_detector()`;
@@ -35,6 +38,7 @@ order, the wrist orientation and the fitted hand joint rotations; the layout is 
 
 from __future__ import annotations
 
+from collections import deque
 import io
 import threading
 import time
@@ -127,7 +131,7 @@ def decode_image(msg: Image | CompressedImage, max_pixels: int) -> np.ndarray:
 
 
 class ImageNode(Node):
-    """Detect hands in the newest camera frame; publish per-side observations."""
+    """Detect hands in camera frames (live: the newest); publish per-side observations."""
 
     def __init__(self, *, node_name: str = "egoallo_image", detector: HandDetector | None = None,
                  **kwargs: Any) -> None:
@@ -149,6 +153,11 @@ class ImageNode(Node):
             self, "max_pixels", 16_000_000,
             "Images with more pixels are dropped before decoding (a bound on memory).",
             int_range=(1, 1_000_000_000))
+        self.image_queue: int = declare(
+            self, "image_queue", 1,
+            "Images kept waiting for the detector; one more pushes out the oldest "
+            "(dropped_busy). 1: only the newest, no backlog (live); more (a replay): they also "
+            "wait for the first CameraInfo.", int_range=(1, 100_000))
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
@@ -162,7 +171,8 @@ class ImageNode(Node):
                 self.get_logger().warn(self.detector_note)
         self.detector = detector
         self._lock = threading.Lock()
-        self._slot: Any = None
+        #: Images waiting for the worker, oldest first (at most `image_queue`).
+        self._waiting: deque[Any] = deque()
         self._K: np.ndarray | None = None
         self.counts = {"received": 0, "processed": 0, "dropped_busy": 0,
                        "skipped_no_detector": 0, "skipped_no_camera_info": 0,
@@ -191,21 +201,30 @@ class ImageNode(Node):
     def _on_info(self, msg: CameraInfo) -> None:
         K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
         if np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0:
-            self._K = K
+            first, self._K = self._K is None, K
+            if first and self._waiting:
+                self._wake.trigger()  # images queued for it
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
         with self._lock:
             self.counts["received"] += 1
-            if self._slot is not None:
+            if len(self._waiting) >= self.image_queue:
+                self._waiting.popleft()
                 self.counts["dropped_busy"] += 1
-            self._slot = msg
+            self._waiting.append(msg)
         self._wake.trigger()
 
     def _work(self) -> None:
-        with self._lock:
-            msg, self._slot = self._slot, None
-        if msg is None:
-            return
+        """Handle the waiting images, oldest first (queued ones wait for a CameraInfo)."""
+        while True:
+            with self._lock:
+                if not self._waiting or (self._K is None and self.image_queue > 1
+                                         and self.detector is not None):
+                    return
+                msg = self._waiting.popleft()
+            self._handle(msg)
+
+    def _handle(self, msg: Image | CompressedImage) -> None:
         if self.detector is None:
             self.counts["skipped_no_detector"] += 1
             return

@@ -55,6 +55,14 @@ from egoallo_ros.nodes.recorder import Recorder
 
 #: The pose node's output as the recorder names it.
 CPF_TOPIC = "/egoallo/cpf_pose"
+#: Seconds the estimator holds each pose in a replay with hands (`hand_wait_s`): the detector
+#: takes the images one at a time (its first detection took 2.9 s on a loaded 2-core machine),
+#: and a replay wants every detection in the frames it renders, not low latency: the replay
+#: takes about this much longer (less where the estimator is behind the poses anyway).
+HAND_WAIT_S = 10.0
+#: Images a replay's image node keeps waiting for the detector (`image_queue`): every frame of a
+#: recording's few seconds of hands (about 77 MB of 300 KB JPEGs), not only the newest.
+IMAGE_QUEUE = 256
 
 
 # --- the bag ------------------------------------------------------------------------------------
@@ -170,8 +178,8 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
     into as messages arrive (`nodes/recorder.py`; closed when the replay ends, its counts in
     `ReplayResult.recorded`), or None. `guidance`: the estimator's (off, post, inner).
     `hands`: also run the image node (MediaPipe on the bag's RGB frames) and let the
-    estimator guide with its hands
-    (`use_hands`; guidance "off" then means "post"). `mps_hands`: the estimator guides with the
+    estimator guide with its hands (`use_hands`, each pose held `HAND_WAIT_S` for the
+    detector; guidance "off" then means "post"). `mps_hands`: the estimator guides with the
     bag's Aria MPS wrists too (`hand_source` mps, or both with `hands`; the bag must have the
     topic, as aria-to-bag writes it). The DDS environment must already be
     loopback-only (`nodes/dds_env.py`: tools/ros_env.sh, the test conftest, `egoallo demo`).
@@ -238,12 +246,14 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
             Parameter("guidance", value="post" if (hands or mps_hands) and guidance == "off"
                       else guidance),
             Parameter("use_hands", value=hands or mps_hands),
+            Parameter("hand_wait_s", value=HAND_WAIT_S if hands else 0.0),
             Parameter("hand_source", value=("both" if hands else "mps") if mps_hands
                       else "images")])
         nodes.append(est)
         image = None
         if hands:
-            image = ImageNode(context=context)
+            image = ImageNode(context=context, parameter_overrides=[
+                Parameter("image_queue", value=IMAGE_QUEUE)])
             if image.detector is None:
                 raise ValueError(f"hands requested, but {image.detector_note}")
             nodes.append(image)
