@@ -8,7 +8,10 @@
 #      machine has today (it has differed 3-4x between sessions): the shipped recipe, two gloo
 #      processes of batch 8 on loopback;
 #   3. the shipped prior and the cycle's last checkpoint scored on the same 64 val windows (one
-#      file per sampler seed in SEEDS, two evaluations at a time), and `egoallo compare`.
+#      file per sampler seed in SEEDS), and `egoallo compare`. The shipped prior is scored at
+#      nice 19 beside the training, on what its two processes leave idle (about 9 % of a core,
+#      30-35 minutes per seed, no measurable cost to the training), so only the candidate's
+#      seeds are left at the end, all at once (3 minutes each on a quiet machine).
 # Ship the candidate only where compare says a_beats_b_by_2_se (README: how to ship).
 # Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
 #
@@ -36,6 +39,14 @@ if [ ! -f "$DATA" ]; then
     mv "$DATA.part" "$DATA"
 fi
 
+score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
+    local json="$OUT/eval_$1_s$3.json"
+    if [ ! -f "$json" ]; then
+        "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 --windows "$WINDOWS" \
+            --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
+        mv "$json.part" "$json"
+    fi
+}
 train() {
     "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
         --init "$INIT" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
@@ -48,6 +59,10 @@ print(resolve_checkpoint_dir(sys.argv[1]))" "$1"
 }
 ORIGIN=$(latest "$INIT" | sed 's/.*_//')
 mkdir -p "$OUT"
+(   # the shipped prior's scores, in the training's idle time (children inherit the nice)
+    renice -n 19 -p "$BASHPID" > /dev/null
+    for seed in $SEEDS; do score shipped "$SHIPPED" "$seed"; done
+) &
 if [ ! -f "$OUT/planned_steps" ]; then
     rm -rf "$OUT/probe"
     train --out "$OUT/probe" --warmup-steps 10 --steps "$((ORIGIN + 30))" \
@@ -62,19 +77,8 @@ train --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" --minutes "$
 
 CANDIDATE=$(latest "$OUT")
 NAME=$(basename "$CANDIDATE")
-score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
-    local json="$OUT/eval_$1_s$3.json"
-    if [ ! -f "$json" ]; then
-        "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 --windows "$WINDOWS" \
-            --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
-        mv "$json.part" "$json"
-    fi
-}
-for seed in $SEEDS; do
-    score shipped "$SHIPPED" "$seed" &
-    score "$NAME" "$CANDIDATE" "$seed" &
-    wait
-done
+for seed in $SEEDS; do score "$NAME" "$CANDIDATE" "$seed" & done
+wait  # the candidate's seeds and the shipped prior's
 "$EGOALLO" compare --a $(for s in $SEEDS; do echo "$OUT/eval_${NAME}_s$s.json"; done) \
     --b $(for s in $SEEDS; do echo "$OUT/eval_shipped_s$s.json"; done) --out "$OUT/compare.json"
 echo "cpu_cycle: $CANDIDATE against $SHIPPED in $OUT/compare.json ($(date -u +%H:%M))"
