@@ -440,7 +440,8 @@ class StreamConfig:
 #: window over up to 64 frames, the seam carried over (seam_decay 0.9); live guidance with the
 #: height-gated "streamed" skating term and one LM iteration (a second changed nothing
 #: measurable). On 32 held-out 128-frame slices (step 31,785): 67.9 mm, foot skate 0.27
-#: (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); with step 27,785 the gate brought
+#: (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); step 36,993: 70.2 mm, 0.28 (offline
+#: 35.2, 0.33); with step 27,785 the gate brought
 #: 74.8 mm and 0.49 (ungated, weight 25) to 73.0 and 0.23 (weight 80) (README, Known limits).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
