@@ -788,9 +788,10 @@ def test_clock_stepping_back_restarts_the_stream(graph: Graph, body_npz: Path) -
     """A clock that steps back and stays (`play --loop`, a device reboot) restarts cleanly.
 
     One reset in each node; the second pass gives all its frames, its first window from the
-    stream itself (not from an idle flush).
+    stream itself (not from an idle flush). The idle flush waits 3 s, so the one flush counted
+    is the end's, not a publisher starved of CPU for a second mid-stream (seen in a full run).
     """
-    pose, est = make_pipeline(graph, body_npz)
+    pose, est = make_pipeline(graph, body_npz, idle_flush_s=3.0)
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     pub = input_publisher(graph)
     stamps = [BASE_NS + i * 1_000_000 for i in range(1500)]
