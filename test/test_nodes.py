@@ -1033,6 +1033,41 @@ def test_bringup_per_node_overrides_hold_under_a_namespace(ros_context: Any) -> 
 
 
 # -- image node -------------------------------------------------------------------------------
+def _rgb_publishers(graph: Graph, depth: int) -> tuple[Any, Any]:
+    """Compressed RGB frame and CameraInfo publishers, matched by the image node (QoS `depth`)."""
+    sensor = best_effort_qos(depth)
+    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
+                                           sensor)
+    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
+    wait_for(lambda: img_pub.get_subscription_count() and info_pub.get_subscription_count(),
+             10, "image node subscriptions")
+    return img_pub, info_pub
+
+
+def _publish_camera_info(info_pub: Any) -> None:
+    """A 64 × 48 camera's CameraInfo, three times (best effort)."""
+    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
+    info.header.frame_id = "camera_rgb_optical"
+    for _ in range(3):
+        info_pub.publish(info)
+        time.sleep(0.05)
+
+
+def _publish_grey_jpegs(img_pub: Any, n: int) -> list[int]:
+    """n grey 64 × 48 JPEG frames, 10 ms apart in stamp and in time; their stamps."""
+    import cv2
+
+    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
+    stamps = [BASE_NS + i * 10_000_000 for i in range(n)]
+    for stamp in stamps:
+        msg = CompressedImage(format="jpeg", data=jpeg)
+        msg.header.stamp = ns_to_stamp(stamp)
+        msg.header.frame_id = "camera_rgb_optical"
+        img_pub.publish(msg)
+        time.sleep(0.01)
+    return stamps
+
+
 def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
     """Compressed images at 100 Hz into a 40 ms detector: newest frames processed, rest counted."""
     def detector(rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:
@@ -1048,26 +1083,9 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
     left = graph.collect(PoseArray, "egoallo/hands/left")
     right = graph.collect(PoseArray, "egoallo/hands/right")
     hand_markers = graph.collect(MarkerArray, "egoallo/hands/markers")
-    sensor = best_effort_qos(5)
-    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
-                                           sensor)
-    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
-    wait_for(lambda: img_pub.get_subscription_count() and info_pub.get_subscription_count(),
-             10, "image node subscriptions")
-    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
-    info.header.frame_id = "camera_rgb_optical"
-    import cv2
-
-    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
-    for _ in range(3):
-        info_pub.publish(info)
-        time.sleep(0.05)
-    for i in range(40):
-        msg = CompressedImage(format="jpeg", data=jpeg)
-        msg.header.stamp = ns_to_stamp(BASE_NS + i * 10_000_000)
-        msg.header.frame_id = "camera_rgb_optical"
-        img_pub.publish(msg)
-        time.sleep(0.01)
+    img_pub, info_pub = _rgb_publishers(graph, 5)
+    _publish_camera_info(info_pub)
+    _publish_grey_jpegs(img_pub, 40)
     c = node.counts
     # Handled: nothing in the mailbox, and the image the worker holds is finished (counted).
     wait_for(lambda: c["received"] >= 30 and not node._waiting and c["received"] == (
@@ -1092,8 +1110,6 @@ def test_image_node_publishes_hands_and_drops_when_busy(graph: Graph) -> None:
 
 def test_image_node_queue_keeps_every_image_in_order_after_the_camera_info(graph: Graph) -> None:
     """image_queue > 1 (a replay): images before any CameraInfo wait, then all go, oldest first."""
-    stamps: list[int] = []
-
     def detector(rgb: np.ndarray, K: np.ndarray) -> list[HandObservation]:
         time.sleep(0.04)  # slower than the images come
         kp = np.array([[0.1 + 0.01 * k, 0.05, 0.4] for k in range(21)])
@@ -1102,30 +1118,12 @@ def test_image_node_queue_keeps_every_image_in_order_after_the_camera_info(graph
     node = graph.add(ImageNode(context=graph.context, detector=detector, parameter_overrides=[
         Parameter("image_queue", value=64)]))
     left = graph.collect(PoseArray, "egoallo/hands/left")
-    sensor = best_effort_qos(50)
-    img_pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
-                                           sensor)
-    info_pub = graph.probe.create_publisher(CameraInfo, "/aria/camera_rgb/camera_info", sensor)
-    wait_for(lambda: img_pub.get_subscription_count() and info_pub.get_subscription_count(),
-             10, "image node subscriptions")
-    import cv2
-
-    jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
-    for i in range(20):
-        msg = CompressedImage(format="jpeg", data=jpeg)
-        msg.header.stamp = ns_to_stamp(BASE_NS + i * 10_000_000)
-        msg.header.frame_id = "camera_rgb_optical"
-        img_pub.publish(msg)
-        stamps.append(BASE_NS + i * 10_000_000)
-        time.sleep(0.01)
+    img_pub, info_pub = _rgb_publishers(graph, 50)
+    stamps = _publish_grey_jpegs(img_pub, 20)
     wait_for(lambda: node.counts["received"] == 20, 5, "the images")
     time.sleep(0.1)
     assert node.counts["processed"] == 0 and len(node._waiting) == 20  # no CameraInfo yet
-    info = CameraInfo(width=64, height=48, k=[50.0, 0, 32, 0, 50.0, 24, 0, 0, 1])
-    info.header.frame_id = "camera_rgb_optical"
-    for _ in range(3):  # best effort
-        info_pub.publish(info)
-        time.sleep(0.05)
+    _publish_camera_info(info_pub)
     wait_for(lambda: len(left) == 20, 10, "every image's hand")
     c = node.counts
     assert c["processed"] == 20 and c["dropped_busy"] == c["skipped_no_camera_info"] == 0, c
