@@ -153,13 +153,16 @@ def test_low_latency_mode_streams_frame_by_frame_with_latency_on_diagnostics(
     """stream_mode low_latency over DDS: ≤ 2 frames per window, latency and loss on /diagnostics.
 
     CPF poses at their 30 Hz pace; three of them never sent (as DDS would lose them): the
-    estimator counts one gap of three missing poses.
+    estimator counts one gap of three missing poses. The idle flush waits 5 s, not 1 s: a
+    loaded CI machine once stalled this process for over a second after the fourth pose, and
+    the (correct) idle flush then broke the start-up window this test counts.
     """
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in {
             "checkpoint": "random:tiny", "backend": "eager",
             "body_model": str(body_npz), "stream_mode":
-            "low_latency", "back_pressure": False, "diagnostics_period_s": 0.2}.items()]))
+            "low_latency", "back_pressure": False, "diagnostics_period_s": 0.2,
+            "idle_flush_s": 5.0}.items()]))
     assert (est.hop, est.lookahead, est.estimator.config.guidance) == (
         LOW_LATENCY.hop, LOW_LATENCY.lookahead, "live")
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
