@@ -239,9 +239,11 @@ def make_pipeline(graph: Graph, body_npz: Path, pose_params: dict[str, Any] | No
     # would make depend on the machine's load (back-pressure has its own test_live_load.py).
     # Windowed: these tests count hop-16 windows (the low-latency default has its own tests).
     # Eager PyTorch: "auto" would swap to ONNX Runtime mid-test (its own test below).
+    # A 3 s idle flush: the tests count one, the end's, and a loaded machine (CI) has stalled
+    # a test process for over a second mid-stream.
     params = {"checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
               "steps": 2, "stream_mode": "windowed", "diagnostics_period_s": 0.2,
-              "back_pressure": False, **estimator}
+              "back_pressure": False, "idle_flush_s": 3.0, **estimator}
     est = graph.add(EstimatorNode(context=graph.context, parameter_overrides=[
         Parameter(k, value=v) for k, v in params.items()]))
     return pose, est
@@ -324,10 +326,7 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     Also: TF and JointState agree (joint values drive the URDF to the published pose), the head
     pose equals the input CPF pose, the URDF is latched, and window boundaries are continuous.
     """
-    # The idle flush waits 3 s, not 1: a publisher starved of CPU for a second mid-stream (a
-    # loaded CI machine) would otherwise flush a short window, and the window count below
-    # would follow the machine's load.
-    pose, est = make_pipeline(graph, body_npz, idle_flush_s=3.0)
+    pose, est = make_pipeline(graph, body_npz)
     cpf = graph.collect(PoseStamped, "egoallo/cpf_pose")
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     tfs = graph.collect(TFMessage, "/tf")
@@ -788,10 +787,9 @@ def test_clock_stepping_back_restarts_the_stream(graph: Graph, body_npz: Path) -
     """A clock that steps back and stays (`play --loop`, a device reboot) restarts cleanly.
 
     One reset in each node; the second pass gives all its frames, its first window from the
-    stream itself (not from an idle flush). The idle flush waits 3 s, so the one flush counted
-    is the end's, not a publisher starved of CPU for a second mid-stream (seen in a full run).
+    stream itself (not from an idle flush).
     """
-    pose, est = make_pipeline(graph, body_npz, idle_flush_s=3.0)
+    pose, est = make_pipeline(graph, body_npz)
     joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
     pub = input_publisher(graph)
     stamps = [BASE_NS + i * 1_000_000 for i in range(1500)]
@@ -869,10 +867,10 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
 
     def send(pub: Any, target: ImageNode, msg: Any) -> None:
         n = target.counts["received"]
-        for _ in range(50):  # best effort: resend until it arrives
-            pub.publish(msg)
+        for _ in range(10):  # best effort: resend until it arrives (not sooner: a late
+            pub.publish(msg)  # first copy on a loaded machine would be counted twice)
             try:
-                wait_for(lambda: target.counts["received"] > n, 0.2, "the image")
+                wait_for(lambda: target.counts["received"] > n, 2.0, "the image")
                 break
             except AssertionError:
                 continue
