@@ -240,6 +240,9 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
             pose_process.stop()
         for ex in (single, multi):
             ex.shutdown(timeout_sec=5.0)
+        for t in threads:  # before their nodes go (a node under a spinning executor fails it)
+            if t.is_alive():
+                t.join(timeout=5.0)
         for node in reversed(nodes):
             node.destroy_node()
         rclpy.shutdown(context=context)
@@ -346,6 +349,7 @@ def _world(pipe: Any) -> None:
                 pipe.send((list(received), [bodies[s] for s in sorted(bodies)]))
     finally:
         executor.shutdown(timeout_sec=5.0)
+        spin.join(timeout=5.0)
         node.destroy_node()
         rclpy.shutdown(context=context)
 

@@ -339,8 +339,8 @@ def test_player_delivers_every_message(ros_context: object,
     finally:
         player.destroy_node()
         executor.shutdown()
+        thread.join(timeout=5)  # before the node goes: a spinning executor would fail
         node.destroy_node()
-        thread.join(timeout=5)
 
 
 def test_player_topic_filter_and_start_offset(ros_context: object,
@@ -374,8 +374,8 @@ def test_player_topic_filter_and_start_offset(ros_context: object,
     finally:
         player.destroy_node()
         executor.shutdown()
+        thread.join(timeout=5)  # before the node goes: a spinning executor would fail
         node.destroy_node()
-        thread.join(timeout=5)
 
 
 # --- offline processing -----------------------------------------------------------------------

@@ -250,8 +250,10 @@ def test_hostile_cpf_poses_and_floors_over_dds(graph: Graph, body_npz: Path,
             Parameter(k, value=v) for k, v in {
                 "checkpoint": "random:tiny", "backend": "eager",
                 "body_model": str(body_npz), "steps": 2,
-                "stream_mode": "windowed", "idle_flush_s": 0.3,
-                "back_pressure": False}.items()]))
+                "stream_mode": "windowed", "back_pressure": False,
+                # Not shorter: a process stalled for longer than this (a loaded machine)
+                # between a segment's first poses expires the one held for the restart.
+                "idle_flush_s": 2.0}.items()]))
         graph.joints = graph.collect(JointState, "/humans/bodies/wearer/joint_states")
         graph.pub = graph.probe.create_publisher(PoseStamped, "egoallo/cpf_pose",
                                                  CPF_STREAM_QOS)

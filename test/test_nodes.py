@@ -164,6 +164,8 @@ class Graph:
     def close(self) -> None:
         for ex in (self.single, self.multi):
             ex.shutdown(timeout_sec=5.0)
+        for t in self._threads:  # before the nodes go: a spinning executor would fail
+            t.join(timeout=5.0)
         for node in self.nodes:
             node.destroy_node()
 

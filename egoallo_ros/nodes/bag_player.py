@@ -201,17 +201,20 @@ def run_player(args: list[str] | None = None,
     rclpy.init(args=args)
     node = None
     executor = SingleThreadedExecutor()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
     n = 0
     try:
         node = BagPlayer(parameter_overrides=overrides or [])
         executor.add_node(node)
-        threading.Thread(target=executor.spin, daemon=True).start()
+        spinner.start()
         n = node.play()
         time.sleep(0.5)  # let reliable deliveries finish before the publishers go
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         executor.shutdown()
+        if spinner.is_alive():  # it ends before the node goes (a node under a spin fails it)
+            spinner.join(timeout=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -325,13 +325,15 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
                               image_counts={} if image is None else dict(image.counts),
                               window_stamps=list(est.window_first_stamps))
     finally:
+        # The spin threads end before their nodes go: a node destroyed under a spinning
+        # executor fails its wait set (seen on a loaded machine).
         for ex in executors:
             ex.shutdown(timeout_sec=5.0)
+        for thread in threads:
+            thread.join(timeout=5.0)
         for node in reversed(nodes):
             node.destroy_node()
         context.try_shutdown()
-        for thread in threads:
-            thread.join(timeout=5.0)
         for rec in opened:
             recorded = rec.close()
     result.recorded = recorded
