@@ -56,12 +56,13 @@ class SkatingTerm(NamedTuple):
 #: frames next to held published ones (`pipeline.stream`'s "live"): there each frame's feet are
 #: pulled towards frames that can no longer move, so a contact the prior predicts on a foot it
 #: lifts drags the leg (the reference's term froze the feet on locomotion: 129 mm vs 57
-#: unguided on a held-out walk). Gated by height, a lifted foot is let go, so the term can be
-#: strong on the feet that stand (README, Known limits).
+#: unguided on a held-out walk). Gated by height, a lifted foot is let go; still, each frame
+#: held to the last drags a walk that the prior has right, so the weight is the lightest that
+#: keeps the stream's skating well under the mocap's (30: README, Known limits).
 SKATING: dict[str, SkatingTerm] = {
     "reference": SkatingTerm(30.0, 1.0),
     "horizontal": SkatingTerm(130.0, 30.0 / 130.0),
-    "streamed": SkatingTerm(100.0, 0.3, height_gate=True),
+    "streamed": SkatingTerm(30.0, 0.3, height_gate=True),
 }
 
 

@@ -69,7 +69,9 @@ floor, so only the feet that stand are held to the published ones. Ungated, the 
 lifts were dragged back wherever it predicted contact: at the post phase's weight they froze on
 locomotion (607 vs 57 mm on a held-out walk), and at the lightest weight that skated no more
 than offline post guidance (25) the legs were 88 mm off against 84 gated at 80
-(step 27,785).
+(step 27,785). With the better prior of step 36,993 even the gated term at 100 dragged the walks
+the prior had right (66.5 mm against 59.6 unguided on 24 held-out slices); at 30 the stream is
+as accurate as unguided (60.0) and skates 0.59 against unguided 1.89 and the mocap's 0.81.
 """
 
 from __future__ import annotations
@@ -439,10 +441,10 @@ class StreamConfig:
 #: poses late, never a burst (module docstring). One network call from t = 1000 every second
 #: window over up to 64 frames, the seam carried over (seam_decay 0.9); live guidance with the
 #: height-gated "streamed" skating term and one LM iteration (a second changed nothing
-#: measurable). On 32 held-out 128-frame slices (step 31,785): 67.9 mm, foot skate 0.27
-#: (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); step 36,993: 70.2 mm, 0.28 (offline
-#: 35.2, 0.33); with step 27,785 the gate brought
-#: 74.8 mm and 0.49 (ungated, weight 25) to 73.0 and 0.23 (weight 80) (README, Known limits).
+#: measurable). On 32 held-out 128-frame slices (step 31,785, skating weight 100): 67.9 mm,
+#: foot skate 0.27 (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); step 36,993: 70.2 mm,
+#: 0.28 (offline 35.2, 0.33); on 24 slices with step 36,993, weight 30 (now): 60.0 mm, 0.59
+#: against weight 100's 66.5, 0.22 (unguided 59.6, 1.89; mocap 0.81) (README, Known limits).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.9, sample_every=2,
                            guidance="live", guidance_iters=1)
