@@ -133,6 +133,7 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
 
     from egoallo_ros.geometry import pose_to_wxyz_xyz
     from egoallo_ros.nodes.bag_player import message_class
+    from egoallo_ros.nodes.common import stop_spinning
     from egoallo_ros.nodes.estimator_node import EstimatorNode
     from egoallo_ros.nodes.pose_node import PoseNode
     from egoallo_ros.nodes.pose_process import node_status, PoseProcess
@@ -238,13 +239,7 @@ def run_soak(seconds: float, bag: str, device_csv: str | None = None, interval_s
             world.terminate()
         if pose_process is not None:
             pose_process.stop()
-        for ex in (single, multi):
-            ex.shutdown(timeout_sec=5.0)
-        for t in threads:  # before their nodes go (a node under a spinning executor fails it)
-            if t.is_alive():
-                t.join(timeout=5.0)
-        for node in reversed(nodes):
-            node.destroy_node()
+        stop_spinning((single, multi), threads, reversed(nodes))
         rclpy.shutdown(context=context)
     report = _report(seconds, stamps, sent_wall, start, end_input, got, rss, counts, interval_s,
                      warmup_s, load)
@@ -289,7 +284,8 @@ def _world(pipe: Any) -> None:
 
     from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
     from egoallo_ros.nodes.bag_player import message_class
-    from egoallo_ros.nodes.common import BURST_QOS, LATCHED_QOS, ns_to_stamp, TF_STATIC_QOS
+    from egoallo_ros.nodes.common import (BURST_QOS, LATCHED_QOS, ns_to_stamp, stop_spinning,
+                                          TF_STATIC_QOS)
 
     job = pipe.recv()
     context = rclpy.Context()
@@ -348,9 +344,7 @@ def _world(pipe: Any) -> None:
             with lock:
                 pipe.send((list(received), [bodies[s] for s in sorted(bodies)]))
     finally:
-        executor.shutdown(timeout_sec=5.0)
-        spin.join(timeout=5.0)
-        node.destroy_node()
+        stop_spinning([executor], [spin], [node])
         rclpy.shutdown(context=context)
 
 

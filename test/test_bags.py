@@ -309,6 +309,7 @@ def test_player_delivers_every_message(ros_context: object,
     from rclpy.parameter import Parameter
 
     from egoallo_ros.nodes.bag_player import BagPlayer
+    from egoallo_ros.nodes.common import stop_spinning
 
     path, _ = aria_bag
     summary = bags.bag_summary(path)
@@ -338,9 +339,7 @@ def test_player_delivers_every_message(ros_context: object,
             "aria_cpf", "aria_camera_rgb_optical")
     finally:
         player.destroy_node()
-        executor.shutdown()
-        thread.join(timeout=5)  # before the node goes: a spinning executor would fail
-        node.destroy_node()
+        stop_spinning([executor], [thread], [node], timeout_s=None)
 
 
 def test_player_topic_filter_and_start_offset(ros_context: object,
@@ -348,7 +347,7 @@ def test_player_topic_filter_and_start_offset(ros_context: object,
     from rclpy.parameter import Parameter
 
     from egoallo_ros.nodes.bag_player import BagPlayer
-    from egoallo_ros.nodes.common import ParameterValueError
+    from egoallo_ros.nodes.common import ParameterValueError, stop_spinning
 
     path, _ = aria_bag
     topics = [bags.CPF_POSE, bags.TF_STATIC]
@@ -373,9 +372,7 @@ def test_player_topic_filter_and_start_offset(ros_context: object,
                 Parameter("topics", Parameter.Type.STRING_ARRAY, ["/nope"])])
     finally:
         player.destroy_node()
-        executor.shutdown()
-        thread.join(timeout=5)  # before the node goes: a spinning executor would fail
-        node.destroy_node()
+        stop_spinning([executor], [thread], [node], timeout_s=None)
 
 
 # --- offline processing -----------------------------------------------------------------------

@@ -73,6 +73,7 @@ from egoallo_ros.nodes.common import (  # noqa: E402
     ns_to_stamp,
     ParameterValueError,
     stamp_to_ns,
+    stop_spinning,
     TF_STATIC_QOS,
 )
 from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
@@ -162,12 +163,7 @@ class Graph:
         return msgs
 
     def close(self) -> None:
-        for ex in (self.single, self.multi):
-            ex.shutdown(timeout_sec=5.0)
-        for t in self._threads:  # before the nodes go: a spinning executor would fail
-            t.join(timeout=5.0)
-        for node in self.nodes:
-            node.destroy_node()
+        stop_spinning((self.single, self.multi), self._threads, self.nodes)
 
 
 @pytest.fixture

@@ -42,7 +42,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from egoallo_ros.io.bags import is_latched, iter_messages, open_bag
-from egoallo_ros.nodes.common import declare, ns_to_stamp, reject
+from egoallo_ros.nodes.common import declare, ns_to_stamp, reject, stop_spinning
 
 
 def message_class(msgtype: str) -> type:
@@ -212,11 +212,7 @@ def run_player(args: list[str] | None = None,
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
-        if spinner.is_alive():  # it ends before the node goes (a node under a spin fails it)
-            spinner.join(timeout=5.0)
-        if node is not None:
-            node.destroy_node()
+        stop_spinning([executor], [spinner], [] if node is None else [node], timeout_s=None)
         rclpy.try_shutdown()
     return n
 

@@ -300,6 +300,22 @@ def shutdown_quietly() -> None:
         pass
 
 
+def stop_spinning(executors: Iterable[Executor], threads: Iterable[threading.Thread],
+                  nodes: Iterable[Node], timeout_s: float | None = 5.0) -> None:
+    """Shut the executors down, wait for the threads that spin them, then destroy `nodes`.
+
+    In that order: a node destroyed while an executor still spins it in another thread fails
+    that executor's wait set ('NoneType' has no attribute 'handle', seen on a loaded machine).
+    """
+    for executor in executors:
+        executor.shutdown(timeout_sec=timeout_s)
+    for thread in threads:
+        if thread.is_alive():
+            thread.join(timeout=timeout_s)
+    for node in nodes:
+        node.destroy_node()
+
+
 def spin_alone(make_node: Callable[[], Node], make_executor: Callable[[], Executor],
                args: list[str] | None = None) -> None:
     """Run one node until SIGINT/SIGTERM and shut down cleanly (the nodes' console scripts).

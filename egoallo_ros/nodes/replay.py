@@ -48,6 +48,7 @@ from egoallo_ros.io import bags
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.demo_data import DEMO_BAG
 from egoallo_ros.nodes.bag_player import BagPlayer
+from egoallo_ros.nodes.common import stop_spinning
 from egoallo_ros.nodes.estimator_node import default_estimator_factory, EstimatorNode
 from egoallo_ros.nodes.image_node import ImageNode
 from egoallo_ros.nodes.pose_node import PoseNode
@@ -325,14 +326,7 @@ def run_replay(bag: Path | str = DEMO_BAG, *, record: Path | str | None = None,
                               image_counts={} if image is None else dict(image.counts),
                               window_stamps=list(est.window_first_stamps))
     finally:
-        # The spin threads end before their nodes go: a node destroyed under a spinning
-        # executor fails its wait set (seen on a loaded machine).
-        for ex in executors:
-            ex.shutdown(timeout_sec=5.0)
-        for thread in threads:
-            thread.join(timeout=5.0)
-        for node in reversed(nodes):
-            node.destroy_node()
+        stop_spinning(executors, threads, reversed(nodes))
         context.try_shutdown()
         for rec in opened:
             recorded = rec.close()

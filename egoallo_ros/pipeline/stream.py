@@ -70,8 +70,7 @@ lifts were dragged back wherever it predicted contact: at the post phase's weigh
 locomotion (607 vs 57 mm on a held-out walk), and at the lightest weight that skated no more
 than offline post guidance (25) the legs were 88 mm off against 84 gated at 80
 (step 27,785). With the better prior of step 36,993 even the gated term at 100 dragged the walks
-the prior had right (66.5 mm against 59.6 unguided on 24 held-out slices); at 30 the stream is
-as accurate as unguided (60.0) and skates 0.59 against unguided 1.89 and the mocap's 0.81.
+the prior had right, so its weight is now 30 (numbers at `LOW_LATENCY`).
 """
 
 from __future__ import annotations
