@@ -406,7 +406,9 @@ def test_data_parallel_training_on_two_cpu_processes(tmp_path: Path, data: Path)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1",
            "GLOO_SOCKET_IFNAME": "lo"}  # loopback only
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # torchrun's own summary fills the last 2,000 characters; the failing rank's message is
+    # before it (a one-off SIGABRT of rank 1 was cut off).
+    assert proc.returncode == 0, proc.stderr[-8000:]
     step = int(resolve_checkpoint_dir(out).name.split("_")[-1])
     assert step > 0
     assert resolve_checkpoint_dir(out / EMA_DIR).name == f"checkpoints_{step}"
