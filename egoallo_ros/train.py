@@ -308,6 +308,7 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         stop["requested"] = True
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+    stopped_together = False
     try:
         while not _any_rank(step >= config.max_steps or stop["requested"]
                             or (time.time() - start) / 60 >= config.max_minutes, ddp, device):
@@ -343,6 +344,7 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
                 bar.set_postfix(loss=f"{loss.item():.4f}")
             if rank == 0 and step % config.checkpoint_every == 0:
                 _checkpoint(out_dir, step, model, optimizer, ema, config.keep_checkpoints)
+        stopped_together = True  # every rank agreed to stop at this step
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -352,6 +354,11 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
             log_file.close()
         bar.close()
         if ddp:
+            if stopped_together:
+                # No rank tears gloo down while rank 0 still writes the final checkpoint (a
+                # suspected cause of a one-off SIGABRT of rank 1); after an error the other
+                # ranks are not at this barrier, so it is skipped.
+                torch.distributed.barrier()
             torch.distributed.destroy_process_group()
     return out_dir
 
