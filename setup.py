@@ -24,8 +24,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*", "bench", "tools"]),
-    package_data={PACKAGE: ["assets/*.npz", "assets/*.md", "assets/*.json", "assets/*/*.yaml",
-                            "assets/*/*/*.safetensors", "assets/*/*.md"]},
+    # Every asset (the code reads each of them by path; test_packaging builds the wheel).
+    package_data={PACKAGE: ["assets/**/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
