@@ -59,6 +59,7 @@
     publish_tf: true                  # false: no /tf at all
     publish_joint_tf: true            # false: only world -> body_<id> and the teleop frames
                                       # (robot_state_publisher does the joints)
+    robot_state_publisher: ""         # with publish_joint_tf false: the node to give each URDF
     publish_markers: true
     urdf_beta_tolerance: 0.05
     max_queue: 4096
@@ -77,4 +78,6 @@
     min_score: 0.5                    # live
     max_pixels: 16000000              # larger images are dropped before decoding
     image_queue: 1                    # images waiting for the detector (1: the newest only)
+    image_rate_hz: 0.0                # camera rate for counting lost images (0: learned)
+    max_gap_s: 1.0                    # a longer image stamp step is a pause, not lost images
     diagnostics_period_s: 1.0

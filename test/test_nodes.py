@@ -910,12 +910,17 @@ def test_image_node_drops_undecodable_images_and_goes_on(graph: Graph) -> None:
      rf"'lookahead' = {LOW_LATENCY.window - LOW_LATENCY.hop + 1} must not exceed window - hop "
      rf"\({LOW_LATENCY.window - LOW_LATENCY.hop}\)"),
     (EstimatorNode, {"checkpoint": "random:huge"}, r"'checkpoint'.*names no config"),
+    (EstimatorNode, {"robot_state_publisher": "rsp node"},
+     r"'robot_state_publisher' = 'rsp node' is not a usable node name"),
     (EstimatorNode, {"stream_mode": "windowed", "use_hands": True},
      r"'use_hands'.*needs guidance post, inner or live"),
     (EstimatorNode, {"guidance": "post", "hand_guidance_mode": "no_hands"},
      r"'hand_guidance_mode'.*hamer_wrist.*hamer_reproj2"),
     (ImageNode, {"image_transport": "jpeg"}, r"'image_transport' must be one of"),
     (ImageNode, {"camera_info_topic": ""}, r"'camera_info_topic' = '' must not be empty"),
+    (ImageNode, {"image_rate_hz": 1.0, "max_gap_s": 1.5},
+     r"'max_gap_s' = 1.5 must exceed 1.5 image periods"),
+    (ImageNode, {"image_rate_hz": -1.0}, r"'image_rate_hz' rejected"),
 ])
 def test_bad_parameters_rejected(ros_context: Any, cls: type, params: dict, match: str) -> None:
     """Bad values fail at construction with a message naming the parameter."""
@@ -989,6 +994,31 @@ def test_live_parameters_over_the_parameter_service(graph: Graph, body_npz: Path
     assert ET.fromstring(text).get("name") == "body_wearer"
     result = set_one("human_description_wearer", "<robot/>")
     assert not result.successful and "written by the node" in result.reason
+
+
+def test_urdf_reaches_a_robot_state_publisher_that_starts_late(graph: Graph,
+                                                               body_npz: Path) -> None:
+    """TF mode (b): the latched URDF becomes robot_state_publisher's robot_description.
+
+    Sent over that node's parameter service once it is up, here after the URDF was latched.
+    robot_state_publisher is C++ (no PyPI wheel): a node of its name declaring its parameter
+    stands in, answering with rclpy's own parameter service over DDS.
+    """
+    pose, est = make_pipeline(graph, body_npz, publish_joint_tf=False,
+                              robot_state_publisher="robot_state_publisher")
+    urdfs = graph.collect(String, "/humans/bodies/wearer/urdf", LATCHED_QOS)
+    diags = graph.collect(DiagnosticArray, "/diagnostics")
+    play(input_publisher(graph), [BASE_NS + i * 1_000_000 for i in range(1200)])
+    wait_for(lambda: urdfs, 60, "the latched URDF")
+    rsp = graph.add(Node("robot_state_publisher", context=graph.context))
+    rsp.declare_parameter("robot_description", "")
+    wait_for(lambda: rsp.get_parameter("robot_description").value == urdfs[-1].data, 20,
+             "the URDF as robot_state_publisher's robot_description")
+    assert ET.fromstring(urdfs[-1].data).get("name") == "body_wearer"
+    wait_for(lambda: any(d.get("description_sent") == "1"
+                         for d in diag_values(diags, "estimator")), 10, "description_sent 1")
+    last = diag_values(diags, "estimator")[-1]
+    assert last["description_refused"] == "0" and len(urdfs) == 1, last
 
 
 def test_pose_node_says_once_what_it_waits_for(graph: Graph,

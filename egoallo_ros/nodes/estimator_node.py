@@ -35,7 +35,8 @@ does not flush mid-stream).
 Every emitted frame is stamped with its input CPF stamp and published as: joint states (three
 revolute DOF per SMPL-H ball joint, matching the latched URDF), TF (world → body_<id> →
 every URDF link, or with `publish_joint_tf: false` only world → body_<id> and the teleop
-frames, leaving the joints to robot_state_publisher), root/head/teleop poses, markers, foot
+frames, leaving the joints to a robot_state_publisher that `nodes/description_push.py` gives
+each latched URDF), root/head/teleop poses, markers, foot
 contacts, `/humans/bodies/tracked`; URDF, β and height are latched (and the URDF is also the
 `human_description_<id>` parameter). The publishers are made from `ros_convert.OUTPUT_KEYS`
 and the messages come from `egoallo_ros.io.ros_convert` (the builders `process-bag` writes
@@ -84,6 +85,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import replace
+from functools import partial
 import importlib
 import threading
 import time
@@ -105,6 +107,7 @@ from egoallo_ros.geometry import pose_to_wxyz_xyz
 from egoallo_ros.io import ros_convert as rc
 from egoallo_ros.io.bags import DEVICE_FRAME, MPS_WRIST_PALM
 from egoallo_ros.io.tf_tree import StaticTfTree
+from egoallo_ros.model.backends import Denoiser
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.onnx import export_in_subprocess, onnx_available, OnnxDenoiser
 from egoallo_ros.nodes.common import (
@@ -125,6 +128,7 @@ from egoallo_ros.nodes.common import (
     TF_QOS,
     TF_STATIC_QOS,
 )
+from egoallo_ros.nodes.description_push import DescriptionPush
 from egoallo_ros.nodes.hand_msgs import pose_array_to_hand
 from egoallo_ros.nodes.pacer import OutputPacer
 from egoallo_ros.pipeline.stream import (
@@ -210,6 +214,7 @@ def default_estimator_factory(settings: Any) -> Any:
         from egoallo_ros.model.checkpoint import load_denoiser
 
         denoiser = load_denoiser(settings.checkpoint)
+    backend: Denoiser | None = denoiser
     if settings.backend == "onnx" or (settings.backend == "auto" and onnx_available()):
         from egoallo_ros.model.backends import BackendOptions, open_denoiser
         from egoallo_ros.pipeline.estimate import load_default_denoiser
@@ -217,16 +222,16 @@ def default_estimator_factory(settings: Any) -> Any:
         eager = denoiser if denoiser is not None else load_default_denoiser()
         # "auto" takes a cached export only; without one the node exports in the background.
         try:
-            denoiser = open_denoiser("onnx", eager, BackendOptions(
+            backend = open_denoiser("onnx", eager, BackendOptions(
                 threads=max(settings.threads, 1), export=settings.backend == "onnx"))
         except FileNotFoundError:
-            denoiser = eager
+            backend = eager
     body_model = None
     if settings.body_model:
         from egoallo_ros.body.model import BodyModel
 
         body_model = BodyModel.load(settings.body_model)
-    return StreamingEstimator(denoiser, body_model, config)
+    return StreamingEstimator(backend, body_model, config)
 
 
 class EstimatorNode(Node):
@@ -286,7 +291,7 @@ class EstimatorNode(Node):
         #: Stamp of the newest published frame (a hand older than it is late), per stream.
         self._last_published: int | None = None
         self.window_first_stamps: deque[int] = deque(maxlen=1000)
-        self._window_s = deque(maxlen=50)
+        self._window_s: deque[float] = deque(maxlen=50)
         self._latency_s = 0.0
         #: (monotonic publish time, latency s) of the frames of the last `LATENCY_HORIZON_S`.
         self._recent_latency: deque[tuple[float, float]] = deque()
@@ -318,7 +323,7 @@ class EstimatorNode(Node):
             for side in ("left", "right"):
                 self.create_subscription(
                     PoseArray, f"{self.hands_topic}/{side}",
-                    lambda msg, side=side: self._on_hand(msg, side), BURST_QOS,
+                    partial(self._on_hand, side=side), BURST_QOS,
                     callback_group=self._io_group)
         if self._use_wrists:
             self.create_subscription(Float64MultiArray, self.mps_wrist_topic, self._on_wrist,
@@ -328,6 +333,14 @@ class EstimatorNode(Node):
                                      TF_STATIC_QOS, callback_group=self._io_group)
         self.create_timer(self.diagnostics_period_s, self.publish_diagnostics,
                           callback_group=self._io_group)
+        self._description_push: DescriptionPush | None = None
+        if self.robot_state_publisher:
+            try:
+                self._description_push = DescriptionPush(self, self.robot_state_publisher,
+                                                         callback_group=self._io_group)
+            except Exception as exc:  # noqa: B902 - rclpy's name errors share no base class
+                reject(self, "robot_state_publisher", self.robot_state_publisher,
+                       f"is not a usable node name ({exc})")
         self._live = LiveParameters(self, LIVE_PARAMETERS, self._check_live, self._queue_live)
         #: Set once the denoiser backend is final ("auto": after the background export).
         self.backend_ready = threading.Event()
@@ -463,8 +476,13 @@ class EstimatorNode(Node):
         self.publish_joint_tf: bool = declare(
             self, "publish_joint_tf", True,
             "Publish every URDF link below body_<id> on /tf; false leaves them to "
-            "robot_state_publisher (on the URDF topic and joint_states), while world -> "
+            "robot_state_publisher (see the robot_state_publisher parameter), while world -> "
             "body_<id> and the teleop frames are still published.", live=True)
+        self.robot_state_publisher: str = declare(
+            self, "robot_state_publisher", "",
+            "Node name of a robot_state_publisher to give every latched URDF as its "
+            "robot_description parameter (for publish_joint_tf: false on a real install: "
+            "Jazzy's reads it only from that parameter); empty: none.")
         self.publish_markers: bool = declare(self, "publish_markers", True,
                                              "Publish the skeleton MarkerArray.", live=True)
         self.shape_tolerance_m: float = declare(
@@ -678,7 +696,7 @@ class EstimatorNode(Node):
         while not self._stopping:
             timeout = None
             if self.idle_flush_s > 0 and self._last_recv is not None and (
-                    getattr(self.estimator, "pending_frames", 0) or self._gate.held):
+                    bool(getattr(self.estimator, "pending_frames", 0)) or self._gate.held):
                 timeout = max(0.0, self._last_recv + self.idle_flush_s - time.monotonic())
             if self._held:
                 release = max(0.0, self._held[0][0][2] + self._hold_s - time.monotonic())
@@ -761,7 +779,8 @@ class EstimatorNode(Node):
             self.get_logger().info("denoiser backend: ONNX Runtime")
             self.backend_ready.set()
         else:
-            self._offer(*item, behind=behind, bridge=bridge)
+            stamp, T, recv = item
+            self._offer(stamp, T, recv, behind=behind, bridge=bridge)
 
     def _offer(self, stamp: int, T: np.ndarray, recv: float, behind: bool = False,
                bridge: bool = False) -> None:
@@ -778,6 +797,7 @@ class EstimatorNode(Node):
         result = self._gate.offer(stamp, T)
         self._count_drops(result.dropped)
         if result.restart:
+            assert last is not None  # a restart breaks away from an accepted pose
             self._guarded(self._flush)
             self._reset(f"CPF stream discontinuity ({(result.accepted[0][0] - last) * 1e-9:.3f}"
                         f" s step, confirmed by {len(result.accepted)} poses)")
@@ -963,7 +983,7 @@ class EstimatorNode(Node):
                                       joint_tf=self.publish_joint_tf,
                                       markers=self.publish_markers)
             stamp, recv = f.timestamp_ns, self._recv_wall.get(f.timestamp_ns)
-            self._pacer.put(lambda o=outputs, s=stamp, r=recv: self._emit(o, s, r), frame=True)
+            self._pacer.put(partial(self._emit, outputs, stamp, recv), frame=True)
         newest = self._last_published = frames[-1].timestamp_ns
         for s in [s for s in self._recv_wall if s <= newest]:
             del self._recv_wall[s]
@@ -972,6 +992,8 @@ class EstimatorNode(Node):
         """`human_description_<id>`: the URDF as a parameter too (ROS4HRI's convention)."""
         self._live.set_internal(f"human_description_{self.body_id}", urdf_text,
                                 "URDF of the body (as on the latched urdf topic).")
+        if self._description_push is not None:
+            self._description_push.offer(urdf_text)
 
     @property
     def frames_behind(self) -> int:
@@ -1013,6 +1035,7 @@ class EstimatorNode(Node):
              ("window_hand_frames", self._hand_frames),
              ("shape_changes", self.estimator.shape.changes),
              ("hands_waiting_extrinsic", len(self._hands_waiting)),
+             *(self._description_push.counts.items() if self._description_push else ()),
              ("floor_z", "unset" if self._floor_z is None else self._floor_z)])
         self.output_pubs["diagnostics"].publish(diagnostic_array(self, status))
 
