@@ -49,6 +49,46 @@ from egoallo_ros.io.aria import (
 RECTIFIED_SIZE = 1408
 RECTIFIED_FOCAL = 450.0
 RGB_LABEL = "camera-rgb"
+#: A plausible pinhole's focal lengths, in multiples of its larger image side: fields of view
+#: from about 0.06° to 178°.
+FOCAL_RANGE = (0.01, 1000.0)
+#: How far outside the image (a fraction of its width or height) the principal point may lie.
+PRINCIPAL_MARGIN = 0.5
+#: Tolerance on the fixed entries of K (K[1, 0] = K[2, 0] = K[2, 1] = 0, K[2, 2] = 1).
+_K_TOLERANCE = 1e-6
+#: Causes of `pinhole_problem`, in the order they are checked.
+PINHOLE_PROBLEMS = ("non_finite", "size", "focal", "principal_point", "not_pinhole")
+
+
+def pinhole_problem(K: np.ndarray, width: int, height: int) -> tuple[str, str] | None:
+    """Why K (3, 3) and a width × height image are no plausible pinhole: (cause, text), or None.
+
+    Why: a CameraInfo comes from anywhere (a bag, a hostile publisher); the hand pipeline
+    inverts K, solves PnP with it and fits in torch, so K = 1e39 (finite in float64, inf in
+    float32), a zero focal length or a principal point far off the image would silently break
+    every detection. Every bound is relative to the (uint32) image size, so an accepted K is
+    far inside the float32 range. `cause` is one of `PINHOLE_PROBLEMS`.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        return "non_finite", f"K is not 3x3 finite values: {K.tolist()}"
+    if width <= 0 or height <= 0:
+        return "size", f"image size {width}x{height} is not positive"
+    side = float(max(width, height))
+    lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo <= f <= hi:
+            return "focal", (f"focal length {name} = {f:g} px is implausible for a {width}x"
+                             f"{height} image (plausible: {lo:g} to {hi:g} px)")
+    for name, c, size in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
+        if not -PRINCIPAL_MARGIN * size <= c <= (1.0 + PRINCIPAL_MARGIN) * size:
+            return "principal_point", (f"principal point {name} = {c:g} px is far outside "
+                                       f"the {width}x{height} image")
+    fixed = np.array([K[1, 0], K[2, 0], K[2, 1], K[2, 2] - 1.0])
+    if np.any(np.abs(fixed) > _K_TOLERANCE) or abs(K[0, 1]) > K[0, 0]:
+        return "not_pinhole", ("K is not a pinhole matrix [[fx s cx] [0 fy cy] [0 0 1]]: "
+                               f"{K.tolist()}")
+    return None
 
 
 @dataclass(frozen=True)
@@ -61,10 +101,9 @@ class PinholeCamera:
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
-        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
-            raise ValueError(f"invalid pinhole intrinsics K = {K.tolist()}")
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"invalid image size {self.width}x{self.height}")
+        problem = pinhole_problem(K, self.width, self.height)
+        if problem is not None:
+            raise ValueError(f"invalid pinhole camera: {problem[1]}")
         object.__setattr__(self, "K", K)
 
     @classmethod

@@ -29,6 +29,19 @@ the hands extra: with `detector=None` it tries `egoallo_ros.hands.detector.make_
 if that is missing (the hands extra, `pip install egoallo_ros[hands]`, is not installed) the
 node still runs, says so once, counts frames as `skipped_no_detector` and publishes nothing.
 
+Images lost before the node saw them (DDS drops best-effort samples: a burst, a reader that fell
+behind, an image larger than the publisher's shared-memory segment) are counted from the
+stamps, as the pose node counts poses (`GapCounter`), per camera stream (the header's
+frame_id, up to 16 streams): a step longer than 1.5 nominal periods and no longer than
+`max_gap_s` is a gap of `round(step / period) − 1` missing images (`input_gaps`,
+`input_missing` on /diagnostics). The period is `image_rate_hz`'s where it is declared, else
+the median of the stream's recent steps; a longer step is a pause or a restart, no loss.
+
+A CameraInfo that is no plausible pinhole (non-finite or beyond float32, a size of zero, a
+focal length or principal point that fits no camera: `io.camera.pinhole_problem`) is dropped
+and counted by cause (`dropped_camera_info_<cause>`), logged once per cause; the last good one
+stays in use.
+
 Outputs, in the image's (optical) frame, stamped with the image stamp:
 `egoallo/hands/left` and `egoallo/hands/right` (geometry_msgs/PoseArray: the 21 keypoints in MANO
 order, the wrist orientation and the fitted hand joint rotations; the layout is in
@@ -38,7 +51,7 @@ order, the wrist orientation and the fitted hand joint rotations; the layout is 
 
 from __future__ import annotations
 
-from collections import deque
+from collections import deque, OrderedDict
 import io
 import threading
 import time
@@ -59,6 +72,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from egoallo_ros.hands.detector import HandObservation, make_detector
 from egoallo_ros.hands.fitting import MANO_BONES
+from egoallo_ros.io.camera import pinhole_problem, PINHOLE_PROBLEMS
 from egoallo_ros.nodes.common import (
     BURST_QOS,
     declare,
@@ -68,12 +82,17 @@ from egoallo_ros.nodes.common import (
     LiveParameters,
     reject,
     spin_alone,
+    stamp_to_ns,
 )
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array
+from egoallo_ros.pipeline.stream import GapCounter
 
 SIDES = ("left", "right")
 _CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True),
              "mono8": (1, False)}
+#: Camera streams (frame ids) whose stamps are followed for lost images; beyond, the one
+#: unseen longest is forgotten (a hostile publisher cannot grow the node without bound).
+_MAX_STREAMS = 16
 
 
 #: detector(rgb (H, W, 3) uint8, K (3, 3) pinhole intrinsics) -> hands found in the image.
@@ -158,12 +177,24 @@ class ImageNode(Node):
             "Images kept waiting for the detector; one more pushes out the oldest "
             "(dropped_busy). 1: only the newest, no backlog (live); more (a replay): they also "
             "wait for the first CameraInfo.", int_range=(1, 100_000))
+        self.image_rate_hz: float = declare(
+            self, "image_rate_hz", 0.0,
+            "Nominal camera rate, Hz, for counting lost images (input_missing); 0: learned "
+            "per stream (the median of its recent stamp steps).", float_range=(0.0, 1000.0))
+        self.max_gap_s: float = declare(
+            self, "max_gap_s", 1.0,
+            "A longer image stamp step is a pause or restart of the camera, not lost images.",
+            float_range=(0.001, 60.0))
         self.diagnostics_period_s: float = declare(
             self, "diagnostics_period_s", 1.0, "Period of /diagnostics, s.",
             float_range=(0.01, 3600.0))
         for name in ("image_topic", "camera_info_topic"):
             if not getattr(self, name):
                 reject(self, name, "", "must not be empty")
+        if self.image_rate_hz and self.max_gap_s <= 1.5 / self.image_rate_hz:
+            reject(self, "max_gap_s", self.max_gap_s,
+                   f"must exceed 1.5 image periods (1.5 / image_rate_hz = "
+                   f"{1.5 / self.image_rate_hz:g} s), or no lost image could be counted")
         self.detector_note = ""
         if detector is None:
             detector, self.detector_note = load_default_detector()
@@ -176,7 +207,11 @@ class ImageNode(Node):
         self._K: np.ndarray | None = None
         self.counts = {"received": 0, "processed": 0, "dropped_busy": 0,
                        "skipped_no_detector": 0, "skipped_no_camera_info": 0,
-                       "decode_errors": 0, "detector_errors": 0, "left": 0, "right": 0}
+                       "decode_errors": 0, "detector_errors": 0, "left": 0, "right": 0,
+                       "input_gaps": 0, "input_missing": 0,
+                       **{f"dropped_camera_info_{why}": 0 for why in PINHOLE_PROBLEMS}}
+        #: Lost-image counters per camera stream (frame id), the most recently seen last.
+        self._loss: OrderedDict[str, GapCounter] = OrderedDict()
         self._proc_s = 0.0
         self._io_group = MutuallyExclusiveCallbackGroup()
         self._worker_group = MutuallyExclusiveCallbackGroup()
@@ -199,15 +234,42 @@ class ImageNode(Node):
                                                            values["min_score"]))
 
     def _on_info(self, msg: CameraInfo) -> None:
+        """Take a plausible pinhole K; drop and count any other (the last good one stays)."""
         K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
-        if np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0:
-            first, self._K = self._K is None, K
-            if first and self._waiting:
-                self._wake.trigger()  # images queued for it
+        problem = pinhole_problem(K, msg.width, msg.height)
+        if problem is not None:
+            key = f"dropped_camera_info_{problem[0]}"
+            with self._lock:
+                self.counts[key] += 1
+                first = self.counts[key] == 1
+            if first:  # once per cause; then only counted
+                self.get_logger().warn(
+                    f"dropping CameraInfo on {self.camera_info_topic}: {problem[1]} (counted "
+                    f"as {key} on /diagnostics; later ones of this cause only counted)")
+            return
+        first, self._K = self._K is None, K
+        if first and self._waiting:
+            self._wake.trigger()  # images queued for it
+
+    def _count_loss(self, header: Any) -> None:
+        """Follow the stamps of the image's camera stream; count the images missing in them."""
+        loss = self._loss.get(header.frame_id)
+        if loss is None:
+            period = 1e9 / self.image_rate_hz if self.image_rate_hz else None
+            loss = self._loss[header.frame_id] = GapCounter(
+                int(round(self.max_gap_s * 1e9)), period_ns=period)
+            if len(self._loss) > _MAX_STREAMS:
+                self._loss.popitem(last=False)
+        self._loss.move_to_end(header.frame_id)
+        gaps, missing = loss.gaps, loss.missing
+        loss.add(stamp_to_ns(header.stamp))
+        self.counts["input_gaps"] += loss.gaps - gaps
+        self.counts["input_missing"] += loss.missing - missing
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
         with self._lock:
             self.counts["received"] += 1
+            self._count_loss(msg.header)
             if len(self._waiting) >= self.image_queue:
                 self._waiting.popleft()
                 self.counts["dropped_busy"] += 1
@@ -282,13 +344,16 @@ class ImageNode(Node):
         return out
 
     def publish_diagnostics(self) -> None:
-        """Frame counts (received, processed, dropped), detections, processing time."""
+        """Frame counts (received, processed, dropped, lost), detections, processing time."""
         with self._lock:
             counts = dict(self.counts)
         if self.detector is None:
             level, text = DiagnosticStatus.WARN, self.detector_note
         elif self._K is None:
-            level, text = DiagnosticStatus.WARN, "waiting for CameraInfo"
+            rejected = sum(counts[f"dropped_camera_info_{why}"] for why in PINHOLE_PROBLEMS)
+            level, text = DiagnosticStatus.WARN, (
+                f"waiting for a valid CameraInfo ({rejected} rejected)" if rejected
+                else "waiting for CameraInfo")
         else:
             level, text = DiagnosticStatus.OK, "ok"
         status = diagnostic_status(f"{self.get_name()}: hands", self.image_topic, level, text,
