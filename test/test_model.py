@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from egoallo_ros.model.checkpoint import (
     save_checkpoint,
 )
 from egoallo_ros.model.conditioning import fourier_encode, make_cond_raw, relative_cpf_motion
-from egoallo_ros.model.config import DenoiserConfig, OFFICIAL, TINY
+from egoallo_ros.model.config import ConfigChanges, DenoiserConfig, OFFICIAL, TINY
 from egoallo_ros.model.network import EgoDenoiser
 from egoallo_ros.model.state import DenoiseState
 
@@ -100,6 +101,13 @@ def test_fourier_layout() -> None:
     expected = torch.cat((x[0], torch.sin(s), torch.cos(s)))
     assert torch.allclose(out[0], expected)
     assert OFFICIAL.d_cond == 154
+
+
+def test_config_changes_names_every_field() -> None:
+    """`DenoiserConfig.replace`'s typed keywords are exactly the config's fields."""
+    fields = {f.name for f in dataclasses.fields(DenoiserConfig)}
+    assert set(ConfigChanges.__annotations__) == fields
+    assert TINY.replace(cond_param="absrel").cond_param == "absrel"
 
 
 def test_official_layout_and_parameter_count() -> None:

@@ -114,8 +114,8 @@ def _check_npz(path: Path) -> dict[str, np.ndarray]:
         except ValueError as exc:  # object arrays need pickle, which is refused
             raise ValueError(f"{path}: unreadable array ({exc})") from exc
 
-    num_verts = arrays["v_template"].shape[0] if arrays["v_template"].ndim == 2 else None
     _check_shape(path, "v_template", arrays["v_template"], (None, 3))
+    num_verts: int = arrays["v_template"].shape[0]
     _check_shape(path, "shapedirs", arrays["shapedirs"], (num_verts, 3, None))
     _check_shape(path, "posedirs", arrays["posedirs"], (num_verts, 3, _NUM_ROT * 9))
     _check_shape(path, "J_regressor", arrays["J_regressor"], (NUM_JOINTS, num_verts))
@@ -186,9 +186,8 @@ class BodyModel:
         arrays = _read_npz(path)
         parents = _parents_from_kintree(path, arrays["kintree_table"])
         num_verts = arrays["v_template"].shape[0]
-        cpf_ids = tuple(
-            int(i) for i in arrays.get("cpf_vertex_ids", np.array(SMPLH_CPF_VERTEX_IDS))
-        )
+        ids = arrays.get("cpf_vertex_ids", np.array(SMPLH_CPF_VERTEX_IDS))  # (4,): _check_npz
+        cpf_ids = (int(ids[0]), int(ids[1]), int(ids[2]), int(ids[3]))
         if not all(0 <= i < num_verts for i in cpf_ids):
             raise ValueError(
                 f"{path}: CPF vertex ids {cpf_ids} are outside 0..{num_verts - 1}; "
@@ -206,8 +205,7 @@ class BodyModel:
             weights=f32("weights"),
             faces=torch.from_numpy(arrays["f"].astype(np.int32).astype(np.int64)).to(device),
             parent_indices=parents,
-            # A tuple[int, ...]; that it holds 4 ids is checked on load (_check_shape).
-            cpf_vertex_ids=cpf_ids,  # type: ignore[arg-type]
+            cpf_vertex_ids=cpf_ids,
         )
 
     @property

@@ -34,7 +34,7 @@ by construction; `urdf_for_shape` builds the same from the body model and β dir
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Iterable, Sequence
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -195,7 +195,7 @@ def _attrs(**attrs: str) -> str:
     return "".join(f" {k}={quoteattr(str(v))}" for k, v in attrs.items())
 
 
-def _v(xs: Sequence[float]) -> str:
+def _v(xs: Iterable[float]) -> str:
     return " ".join(f"{x:.6f}" for x in xs)
 
 

@@ -88,7 +88,7 @@ def _prepare(args: argparse.Namespace) -> int:
 
 
 def cpf_from_bvh(path: str, model: Any, rigs: list[str] | None = None
-                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                 ) -> tuple[dict[str, np.ndarray | np.generic], dict[str, Any]]:
     """
     The head trajectory and ground truth of a BVH file, as the training data defines them.
 
@@ -111,22 +111,22 @@ def cpf_from_bvh(path: str, model: Any, rigs: list[str] | None = None
     n = arr["T_world_cpf"].shape[0]
     resampled = abs(clip.fps - TARGET_FPS) > 1e-3
     frame_ns = 1e9 / TARGET_FPS if resampled else clip.frame_time * 1e9
-    out = {
+    out: dict[str, np.ndarray | np.generic] = {
         "Ts_world_cpf": arr["T_world_cpf"].astype(np.float32),
         "floor_z": np.float32(floor),
         "timestamps_ns": np.round(np.arange(n) * frame_ns).astype(np.int64),
         "joints_world": arr["joints_world"].astype(np.float32),
         "betas": target.betas.astype(np.float32),
     }
-    info = {"rig": rt.rig.name, "fps": clip.fps,
-            "retarget_error_m": rt.normalized_error(clip, r)[0]}
+    info: dict[str, Any] = {"rig": rt.rig.name, "fps": clip.fps,
+                            "retarget_error_m": rt.normalized_error(clip, r)[0]}
     return out, info
 
 
 def _cpf(args: argparse.Namespace) -> int:
     out, info = cpf_from_bvh(args.file, _model(args.model), args.rig)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    np.savez(args.out, **out)
+    np.savez(args.out, allow_pickle=False, **out)  # numbers only: never a pickle in the file
     T = out["Ts_world_cpf"].shape[0]
     print(f"{args.out}: {T} frames, floor_z {float(out['floor_z']):.3f} m, rig {info['rig']} "
           f"({info['fps']:.0f} fps), mean retargeting error {100 * info['retarget_error_m']:.1f}"

@@ -106,7 +106,7 @@ def _demo(args: argparse.Namespace) -> int:
     t_replay = time.perf_counter() - t0
     counts = result.recorded
     npz = Estimate.from_frames(result.frames).to_npz_dict()
-    np.savez(out / "estimate.npz", **npz)
+    np.savez(out / "estimate.npz", allow_pickle=False, **npz)  # never a pickle in the file
     from egoallo_ros.body.joints import FOOT_JOINTS_52
 
     feet = npz["joints_world"][0][:, list(FOOT_JOINTS_52), 2].min(axis=1) - result.bag.floor_z

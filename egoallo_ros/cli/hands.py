@@ -222,4 +222,4 @@ def write_npz(path: Path, rows: list, camera: PinholeCamera, T_cc: np.ndarray | 
             z["fit_keypoints"][i, s] = h.fit_keypoints
             z["reproj_px"][i, s] = h.reproj_px
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **z)
+    np.savez(path, allow_pickle=False, **z)  # numbers only: never a pickle in the file

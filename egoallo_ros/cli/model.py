@@ -276,7 +276,8 @@ def _estimate(args: argparse.Namespace) -> int:
                       guidance_post=args.guidance in ("inner", "post"))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **result.to_npz_dict(), floor_z=np.float64(trajectory.floor_z))
+    np.savez(out, allow_pickle=False,  # numbers only: never a pickle in the file
+             **result.to_npz_dict(), floor_z=np.float64(trajectory.floor_z))
     print(f"{result.Ts_world_root.shape[1]} frames × {args.samples} sample(s) → {out}")
     return 0
 

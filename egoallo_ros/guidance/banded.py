@@ -142,7 +142,11 @@ class BlockBanded:
         reduce = group is None and n * max(bw, 1) <= 16
         if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
             return self._solve_pentadiagonal(rhs, damping)
-        bands = self.bands()
+        off_bands: list[Tensor] = []
+        for band in self.bands()[1:]:
+            if band is None:  # off1 missing while off2 is set
+                raise ValueError("a BlockBanded with off2 needs off1 too")
+            off_bands.append(band)
         if group is None:
             group = max(bw, 1) if reduce else bw
         K = max(group, bw, 1)
@@ -151,17 +155,17 @@ class BlockBanded:
         damping = torch.as_tensor(damping, dtype=self.diag.dtype, device=self.diag.device)
         eye = torch.eye(n, dtype=self.diag.dtype, device=self.diag.device)
         diag = self.diag + damping.reshape(-1, 1, 1, 1) * eye
-        bands = [diag] + bands[1:]
+        bands = [diag, *off_bands]
         if pad:  # padded frames get identity diagonals and no coupling, so their x is 0
             bands[0] = torch.cat((bands[0], eye.expand(B, pad, n, n)), dim=1)
             rhs = torch.nn.functional.pad(rhs, (0, 0, 0, pad))
         Tp = M * K
         # full[d][t] = H[t, t - d] for t in [0, Tp) (zero where t - d < 0).
         full = [bands[0]]
-        for d, b in enumerate(bands[1:], start=1):
+        for d, band in enumerate(bands[1:], start=1):
             f = diag.new_zeros(B, Tp, n, n)
-            keep = max(min(b.shape[1], Tp - d), 0)
-            f[:, d:d + keep] = b[:, :keep]
+            keep = max(min(band.shape[1], Tp - d), 0)
+            f[:, d:d + keep] = band[:, :keep]
             full.append(f)
         D = diag.new_zeros(B, M, K, n, K, n)
         C = diag.new_zeros(B, M, K, n, K, n)  # C[:, i] = H[super i, super i-1] (i ≥ 1)

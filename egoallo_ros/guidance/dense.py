@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
-from egoallo_ros.guidance.solver import LMResult, solve_lm
+from egoallo_ros.guidance.solver import LMResult, solve_lm_with
 
 
 @dataclass
@@ -100,6 +100,5 @@ def solve_lm_dense(problem: GuidanceProblem,
                    jacobian: Literal["autograd", "structured"] = "autograd",
                    max_iters: int | None = None) -> LMResult:
     """The same LM with a dense linear system (reference / baseline)."""
-    # DenseProblem has GuidanceProblem's interface (duck-typed, no common base class).
-    return solve_lm(DenseProblem(problem, jacobian), max_iters=max_iters,  # type: ignore[arg-type]
-                    linear_solver=lambda system, lam: system.solve(lam))
+    return solve_lm_with(DenseProblem(problem, jacobian), max_iters,
+                         lambda system, lam: system.solve(lam))

@@ -356,7 +356,7 @@ class GuidanceProblem:
         self.fk_bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device)
 
         q0 = matrix_to_quat(body_rotmats.to(dtype))
-        if self.optimize_hands:
+        if self.optimize_hands and hand_rotmats is not None:  # optimize_hands implies it
             q0 = torch.cat((q0, matrix_to_quat(hand_rotmats.to(dtype))), dim=2)
         self.q_init = q0  # (S, T, J, 4)
         w_prior = [params.prior_quat_weight] * NUM_BODY + \
@@ -399,7 +399,7 @@ class GuidanceProblem:
             kp = h.keypoints[:, :, :16]
             self.uv_obs = kp[..., :2] / kp[..., 2:].clamp_min(1e-6)  # (T, 2, 16, 2)
             self.mask_reproj = (h.detected & h.has_keypoints).to(dtype)
-        if self.use_aria:
+        if self.use_aria and aria is not None:  # use_aria implies it
             a = aria.to(dtype, device)
             self.aria_R = a.target_rotations()  # (T, 2, 3, 3)
             self.aria_p = a.wrist

@@ -22,15 +22,43 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import torch
 from torch import Tensor
 
 from egoallo_ros.guidance.banded import BlockBanded
+from egoallo_ros.guidance.params import GuidanceParams
 from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
 
 #: (linear system, λ (S,)) -> δ (S, T, J, 3); swap in a dense solver for references.
 LinearSolver = Callable[[LinearSystem, Tensor], Tensor]
+
+
+class LMSystem(Protocol):
+    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3)."""
+
+    g: Tensor
+
+
+SystemT = TypeVar("SystemT", bound=LMSystem)
+SystemT_co = TypeVar("SystemT_co", bound=LMSystem, covariant=True)
+
+
+class LMProblem(Protocol[SystemT_co]):
+    """What LM needs of a problem (`GuidanceProblem`; the dense reference's wrapper)."""
+
+    @property
+    def params(self) -> GuidanceParams: ...
+
+    @property
+    def q_init(self) -> Tensor: ...
+
+    def evaluate(self, quats: Tensor) -> Evaluation: ...
+
+    def retract(self, quats: Tensor, delta: Tensor) -> Tensor: ...
+
+    def linearize(self, ev: Evaluation) -> SystemT_co: ...
 
 
 def banded_solver(system: LinearSystem, damping: Tensor) -> Tensor:
@@ -98,6 +126,14 @@ def solve_lm(problem: GuidanceProblem, max_iters: int | None = None,
     clipped to [λ_min, λ_max]. Termination: relative cost change, gradient (from a start step)
     and step-size tolerances, as jaxls's TerminationConfig [its exact checks are unverified].
     """
+    return solve_lm_with(problem, max_iters, linear_solver, callback)
+
+
+def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
+                  linear_solver: Callable[[SystemT, Tensor], Tensor],
+                  callback: Callable[[int, Evaluation, SystemT, Tensor], None] | None = None,
+                  ) -> LMResult:
+    """`solve_lm` for any problem and its own kind of linear system (the dense reference)."""
     P = problem.params
     iters = P.max_iters if max_iters is None else max_iters
     quats = problem.q_init

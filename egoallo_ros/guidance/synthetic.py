@@ -66,8 +66,8 @@ def rest_offsets() -> np.ndarray:
     for side, first in ((1.0, 22), (-1.0, 37)):
         for f, base in enumerate(_FINGER_BASES):
             for k in range(3):
-                o = np.array(base) if k == 0 else np.array((0.03, 0.0, 0.0))
-                off[first + 3 * f + k] = o * np.array((side, 1.0, 1.0))
+                rel = np.array(base) if k == 0 else np.array((0.03, 0.0, 0.0))
+                off[first + 3 * f + k] = rel * np.array((side, 1.0, 1.0))
     return off
 
 
@@ -196,15 +196,15 @@ def clip_hand_observations(model: BodyModel, clip: Clip, keypoints: bool = True
     c, s = math.cos(math.radians(-15)), math.sin(math.radians(-15))
     T_camera_cpf = torch.tensor([c, s, 0.0, 0.0, 0.05, -0.01, 0.0], dtype=torch.float64)
     T_cam_world = se3_compose(T_camera_cpf.expand(T, 7), se3_inverse(clip.T_world_cpf))
-    frames = []
+    frames: list[tuple[HandDetection | None, HandDetection | None]] = []
     Ts = posed.Ts_world_joint.double()  # (T, 51, 7)
     for i in range(T):
-        pair = []
+        pair: list[HandDetection] = []
         for side, (wrist, sl) in enumerate(((19, slice(21, 36)), (20, slice(36, 51)))):
             T_cw = se3_compose(T_cam_world[i], Ts[i, wrist])
             idx = [wrist, *range(sl.start, sl.stop)]
             kp = se3_apply(T_cam_world[i].expand(len(idx), 7), Ts[i, idx, 4:])
             kp = torch.cat((kp, kp[-5:] + 0.01), dim=0)  # fake fingertips (unused by costs)
             pair.append(HandDetection(T_cw, clip.gt_quats[i, sl], kp if keypoints else None))
-        frames.append(tuple(pair))
+        frames.append((pair[0], pair[1]))
     return HandObservations.from_detections(frames, T_camera_cpf)

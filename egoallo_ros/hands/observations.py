@@ -31,7 +31,7 @@ import numpy as np
 from egoallo_ros.io.aria import WristPalmSamples
 
 if TYPE_CHECKING:  # the guidance imports torch; at run time this module stays numpy-only
-    from egoallo_ros.guidance.observations import HandObservations
+    from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 
 SIDES = ("left", "right")
 
@@ -104,8 +104,7 @@ def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
     n = len(target_ns)
     out: list[list[TimedHand | None]] = [[None, None] for _ in range(n)]
     if n == 0 or not detections:
-        # Each p has two entries (left, right); tuple() cannot tell mypy so.
-        return [tuple(p) for p in out]  # type: ignore[misc]
+        return [(left, right) for left, right in out]
     stamps = np.unique(np.asarray(
         frame_stamps_ns if frame_stamps_ns is not None else [d.stamp_ns for d in detections],
         dtype=np.int64))
@@ -136,22 +135,22 @@ def correspond(target_ns: np.ndarray, detections: Sequence[TimedHand],
                     continue
                 out[i][s] = d
                 break
-    # Each p has two entries (left, right); tuple() cannot tell mypy so.
-    return [tuple(p) for p in out]  # type: ignore[misc]
+    return [(left, right) for left, right in out]
 
 
 def to_guidance(frames: Sequence[tuple[TimedHand | None, TimedHand | None]],
                 T_camera_cpf: np.ndarray) -> HandObservations:
     """The guidance's ``HandObservations`` from per-frame (left, right) detections."""
+    import torch
+
     from egoallo_ros.guidance.observations import HandDetection, HandObservations
 
     def conv(d: TimedHand | None) -> HandDetection | None:
         if d is None:
             return None
-        return HandDetection(np.asarray(d.T_camera_wrist), np.asarray(d.hand_quats),
-                             np.asarray(d.keypoints), float(d.score))
-
-    import torch
+        return HandDetection(torch.as_tensor(np.asarray(d.T_camera_wrist)),
+                             torch.as_tensor(np.asarray(d.hand_quats)),
+                             torch.as_tensor(np.asarray(d.keypoints)), float(d.score))
 
     return HandObservations.from_detections(
         [(conv(a), conv(b)) for a, b in frames],
@@ -179,7 +178,7 @@ def read_hands_npz(path: Path | str) -> tuple[list[TimedHand], np.ndarray | None
 
 def aria_wrist_observations(samples: WristPalmSamples, target_ns: np.ndarray,
                             T_world_device: np.ndarray, max_dt_s: float = 1.0 / 30.0,
-                            min_confidence: float = 0.7) -> object:
+                            min_confidence: float = 0.7) -> AriaWristObservations:
     """The guidance's ``AriaWristObservations`` (world frame) at the output stamps.
 
     Nearest CSV row per target within ``max_dt_s``; a side counts only with confidence >
@@ -225,7 +224,7 @@ def aria_wrist_observations(samples: WristPalmSamples, target_ns: np.ndarray,
 
 def aria_wrists_along(samples: WristPalmSamples, timestamps_ns: np.ndarray,
                       T_world_cpf: np.ndarray, T_device_cpf: np.ndarray,
-                      min_confidence: float = 0.7) -> object:
+                      min_confidence: float = 0.7) -> AriaWristObservations:
     """
     `aria_wrist_observations` at a CPF trajectory's output frames (poses 1..N).
 

@@ -23,11 +23,13 @@ the hand pipeline uses.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 import json
 from pathlib import Path
 import sys
 from typing import Any, Callable, Literal
 
+import numpy as np
 from tqdm import tqdm
 
 from egoallo_ros.geometry import numpy_se3 as np_se3
@@ -106,6 +108,11 @@ def _rgb_frames(vrs: Path, rectifier: Rectifier, quality: int) -> list[tuple[int
             raise ValueError(f"{vrs}: JPEG encoding of RGB frame {i} failed")
         frames.append((int(record.capture_timestamp_ns), jpeg.tobytes()))
     return frames
+
+
+def _device_tf(stamp: int, T_world_device: np.ndarray) -> Any:
+    """The /tf message of one device pose."""
+    return rc.tf_message([rc.transform_stamped(stamp, WORLD_FRAME, DEVICE_FRAME, T_world_device)])
 
 
 def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
@@ -205,7 +212,7 @@ def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
         seq += 1
 
     statics = []
-    if T_device_cpf is not None:
+    if T_device_cpf is not None and T_device_cam is not None:  # both from the VRS
         statics.append(rc.transform_stamped(t0, DEVICE_FRAME, CPF_FRAME, T_device_cpf))
         statics.append(rc.transform_stamped(t0, DEVICE_FRAME, RGB_FRAME, T_device_cam))
         add(t0, TF_STATIC, lambda: rc.tf_message(statics), True)
@@ -217,23 +224,21 @@ def aria_to_bag(mps: Path | str, out: Path | str, vrs: Path | str | None = None,
     stream: list[tuple[int, int, str, Callable[[], Any]]] = []
     for i, s in enumerate(traj.timestamps_ns.tolist()):
         T_dev = traj.T_world_device[i]
-        stream.append((s, 0, DEVICE_POSE, lambda s=s, T=T_dev: rc.pose_stamped(
-            s, WORLD_FRAME, T)))
-        stream.append((s, 1, TF, lambda s=s, T=T_dev: rc.tf_message(
-            [rc.transform_stamped(s, WORLD_FRAME, DEVICE_FRAME, T)])))
+        stream.append((s, 0, DEVICE_POSE, partial(rc.pose_stamped, s, WORLD_FRAME, T_dev)))
+        stream.append((s, 1, TF, partial(_device_tf, s, T_dev)))
         if T_cpf is not None:
-            stream.append((s, 2, CPF_POSE, lambda s=s, T=T_cpf[i]: rc.pose_stamped(
-                s, WORLD_FRAME, T)))
+            stream.append((s, 2, CPF_POSE, partial(rc.pose_stamped, s, WORLD_FRAME, T_cpf[i])))
     (fx, _, cx), (_, fy, cy) = pinhole.K[:2].tolist()
     for s, jpeg in images:
-        stream.append((s, 3, RGB_IMAGE, lambda s=s, j=jpeg: rc.compressed_image(s, RGB_FRAME, j)))
-        stream.append((s, 4, RGB_INFO, lambda s=s: rc.camera_info(
-            s, RGB_FRAME, pinhole.width, pinhole.height, fx, fy, cx, cy)))
+        stream.append((s, 3, RGB_IMAGE, partial(rc.compressed_image, s, RGB_FRAME, jpeg)))
+        stream.append((s, 4, RGB_INFO, partial(rc.camera_info, s, RGB_FRAME, pinhole.width,
+                                               pinhole.height, fx, fy, cx, cy)))
     hands = _wrist_palm_rows(csv, t0, t_end)
-    for i, s in enumerate(hands.stamps_ns.tolist() if hands is not None else []):
-        assert hands is not None
-        stream.append((s, 5, MPS_WRIST_PALM, lambda s=s, i=i: rc.wrist_palm_array(
-            s, hands.confidence[i], hands.wrist[i], hands.palm[i], hands.palm_normal[i])))
+    if hands is not None:
+        for i, s in enumerate(hands.stamps_ns.tolist()):
+            stream.append((s, 5, MPS_WRIST_PALM, partial(
+                rc.wrist_palm_array, s, hands.confidence[i], hands.wrist[i], hands.palm[i],
+                hands.palm_normal[i])))
     stream.sort(key=lambda e: (e[0], e[1]))
     for s, _, topic, make in stream:
         add(s, topic, make)

@@ -193,7 +193,7 @@ class BagWriter:
 # --- reading ----------------------------------------------------------------------------------
 
 
-def _bad_bag(path: Path, exc: BaseException) -> ValueError:
+def _bad_bag(path: Path | str, exc: BaseException) -> ValueError:
     return ValueError(f"{path}: not a readable ROS 2 bag (truncated or corrupt?): "
                       f"{type(exc).__name__}: {exc}")
 
@@ -231,7 +231,7 @@ def iter_messages(reader: Reader, topics: Iterable[str] | None = None,
     try:
         yield from reader.messages(connections=conns, start=start, stop=stop)
     except Exception as exc:
-        raise _bad_bag(Path(reader.path), exc) from exc
+        raise _bad_bag(str(reader.path), exc) from exc
 
 
 def deserialize(raw: bytes, msgtype: str, path: Path | str = "bag") -> Any:

@@ -46,7 +46,9 @@ from egoallo_ros.geometry.ros_quat import wxyz_xyz_to_pose
 
 #: The one typestore every bag tool uses (Jazzy definitions, incl. tf2_msgs and Marker.texture).
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-T = TYPESTORE.types
+#: Message classes by name. rosbags builds them from the definitions at run time, so their
+#: fields and constants (Marker.ADD, ...) exist only there: Any, not its `type[MsgType]`.
+T: dict[str, Any] = TYPESTORE.types
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"

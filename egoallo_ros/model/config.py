@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 CondParam = Literal["ours", "canonicalized", "absolute", "absrel", "absrel_global_deltas"]
 
@@ -97,9 +97,31 @@ class DenoiserConfig:
         """Width of the packed state x: 496 with hands, 226 without."""
         return 16 + 21 * 9 + 21 + (30 * 9 if self.include_hands else 0)
 
-    def replace(self, **changes: object) -> "DenoiserConfig":
+    def replace(self, **changes: Unpack[ConfigChanges]) -> "DenoiserConfig":
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+
+class ConfigChanges(TypedDict, total=False):
+    """Fields of `DenoiserConfig`, any of them, for `DenoiserConfig.replace`."""
+
+    max_t: int
+    fourier_enc_freqs: int
+    d_latent: int
+    d_feedforward: int
+    d_noise_emb: int
+    num_heads: int
+    encoder_layers: int
+    decoder_layers: int
+    dropout_p: float
+    activation: Literal["gelu", "relu"]
+    positional_encoding: Literal["transformer", "rope"]
+    noise_conditioning: Literal["token", "film"]
+    xattn_mode: Literal["kv_from_cond_q_from_x", "kv_from_x_q_from_cond"]
+    include_canonicalized_cpf_rotation_in_cond: bool
+    include_hands: bool
+    cond_param: CondParam
+    include_hand_positions_cond: bool
 
 
 #: The released EgoAllo size (50,447,088 parameters): 0.28 s per 128-frame forward on 2 CPU cores.

@@ -117,6 +117,7 @@ def export_onnx(model: EgoDenoiser, path: str | Path) -> Path:
         onnx_program = torch.onnx.export(program, (x, t, poses, poses.clone()), None,
                                          dynamo=True, input_names=list(INPUT_NAMES),
                                          output_names=["x_0_hat"], optimize=False)
+    assert onnx_program is not None  # None only without dynamo=True
     # Write to a temporary name first so a crashed export never leaves a truncated cache file.
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".onnx.tmp", delete=False) as tmp:
         tmp_path = Path(tmp.name)

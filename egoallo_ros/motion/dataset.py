@@ -633,25 +633,25 @@ def prepare(paths: Sequence[str | Path], out: str | Path, model: Any, seed: int 
     """
     from tqdm import tqdm
 
-    paths = sorted(str(p) for p in paths)
-    splits = split_clips(paths, seed, val_fraction)
+    clips = sorted(str(p) for p in paths)
+    splits = split_clips(clips, seed, val_fraction)
     a = {"seed": seed, "shape_augmentations": n_shapes, "val_fraction": val_fraction,
-         "license": BANDAI_LICENSE, "num_clips": len(paths)}
+         "license": BANDAI_LICENSE, "num_clips": len(clips)}
     a.update(attrs or {})
     failed: list[str] = []
     sources: dict[str, dict[str, Any]] = {}
     errors: dict[str, tuple[str, float]] = {}
-    with _mapper(model, rigs, max(1, min(workers, len(paths)))) as pmap:
+    with _mapper(model, rigs, max(1, min(workers, len(clips)))) as pmap:
         first: dict[FitKey, str] = {}
-        for p, key in zip(paths, pmap(_clip_fit_key, paths)):
+        for p, key in zip(clips, pmap(_clip_fit_key, clips)):
             if key is not None:
                 first.setdefault(key, p)
         fits = {k: f for k, f in zip(first, pmap(_clip_fit, list(first.values())))
                 if f is not None}
         writer = TrainingSetWriter(out, 1 + n_shapes, a)
         try:
-            tasks = [(p, n_shapes, seed, i, fits) for i, p in enumerate(paths)]
-            for p, (recs, error) in zip(paths, tqdm(pmap(_clip_records, tasks), total=len(paths),
+            tasks = [(p, n_shapes, seed, i, fits) for i, p in enumerate(clips)]
+            for p, (recs, error) in zip(clips, tqdm(pmap(_clip_records, tasks), total=len(clips),
                                                     desc="prepare-data", disable=not progress)):
                 if error is not None:
                     failed.append(error)

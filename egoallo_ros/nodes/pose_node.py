@@ -39,7 +39,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import threading
-from typing import Callable
+from typing import Callable, Unpack
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
@@ -61,6 +61,7 @@ from egoallo_ros.nodes.common import (
     DEFAULT_QOS,
     diagnostic_array,
     diagnostic_status,
+    NodeOptions,
     ns_to_stamp,
     reject,
     spin_alone,
@@ -140,7 +141,7 @@ class PoseNode(Node):
 
     def __init__(self, *, node_name: str = "egoallo_pose",
                  on_cpf_pose: Callable[[int, np.ndarray], None] | None = None,
-                 **kwargs: object) -> None:
+                 **kwargs: Unpack[NodeOptions]) -> None:
         """Declare and check every parameter, then wire the input and outputs.
 
         `on_cpf_pose(stamp_ns, T_world_cpf)` is an optional in-process hook (tests, tools); the
@@ -261,7 +262,8 @@ class PoseNode(Node):
             self._T_device_cpf = T
             return
 
-    def _extract(self, msg: object) -> tuple[int, str, np.ndarray]:
+    def _extract(self, msg: PoseStamped | TransformStamped | Odometry
+                 ) -> tuple[int, str, np.ndarray]:
         if isinstance(msg, TransformStamped):
             tr, r = msg.transform.translation, msg.transform.rotation
             p = (tr.x, tr.y, tr.z)
@@ -284,7 +286,7 @@ class PoseNode(Node):
         self.drop_counts[reason] += 1
         self.get_logger().warn(f"dropping input pose: {reason}", throttle_duration_sec=2.0)
 
-    def _on_input(self, msg: object) -> None:
+    def _on_input(self, msg: PoseStamped | TransformStamped | Odometry) -> None:
         """Validate one pose; feed the resampler; publish the grid samples it yields."""
         self.received += 1
         stamp, frame, T = self._extract(msg)
@@ -309,6 +311,7 @@ class PoseNode(Node):
         for why in result.dropped:
             self._drop(why)
         if result.restart:
+            assert last is not None  # a restart breaks away from an accepted pose
             self._resampler.reset()
             self.loss.reset()
             self.resets += 1

@@ -91,7 +91,8 @@ class Estimate:
 
         `betas (S, T, 16)` stay per frame as sampled (each window its own); `stream_betas
         (S, 16)` is their mean over the sequence, the one shape a consumer should build the
-        body from (what the streaming estimator holds, `pipeline.stream.ShapeHold`).
+        body from (what `pipeline.stream.ShapeHold` holds with the whole sequence as its
+        evidence).
         """
         S, T = self.Ts_world_root.shape[:2]
         body_quats = matrix_to_quat(self.state.body_rotmats).numpy()

@@ -31,6 +31,7 @@ import time
 from typing import Any, Iterator
 
 import numpy as np
+from rosbags.interfaces import ConnectionExtRosbag2
 from tqdm import tqdm
 
 from egoallo_ros.io import ros_convert as rc
@@ -167,8 +168,11 @@ def process_bag(inp: Path | str, out: Path | str, config: StreamConfig = StreamC
             if c.topic in topic_types and topic_types[c.topic] != c.msgtype:
                 raise ValueError(f"{inp}: input topic {c.topic} is {c.msgtype}, but the "
                                  f"estimator writes {topic_types[c.topic]} there")
+            # A ROS 2 bag's connections all carry the rosbag2 extension, with the QoS offered.
+            offered = (list(c.ext.offered_qos_profiles)
+                       if isinstance(c.ext, ConnectionExtRosbag2) else [])
             in_conns[c.id] = writer.add_topic(
-                c.topic, c.msgtype, qos=list(c.ext.offered_qos_profiles) or [STREAM_QOS],
+                c.topic, c.msgtype, qos=offered or [STREAM_QOS],
                 msgdef=c.msgdef.data or None, digest=c.digest or None)
         for topic, msgtype in topic_types.items():
             writer.add_topic(topic, msgtype, latched=topic in latched_out)

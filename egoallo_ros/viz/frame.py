@@ -120,16 +120,17 @@ class FrameRenderer:
         """One image (H, W, 3) of frame t; `verts` (V', 3) are posed here if not given."""
         inp, cam = self.inp, self.cams[t]
         if self.opts.mode == "mesh" and verts is None:
-            verts = self.poser.verts(inp, [t])[0]
+            verts = self._mesh_poser().verts(inp, [t])[0]
         img = self._sky.copy()
         centre = inp.joints_world[t, 0].copy()
         centre[2] = inp.floor_z
         self._floor(img, cam, centre)
         if self._points is not None:
-            self._draw_points(img, cam, centre)
+            self._draw_points(img, cam, centre, self._points)
         self._shadow(img, cam, t, verts)
         self._path(img, cam, t)
         if self.opts.mode == "mesh":
+            assert verts is not None  # given, or posed above
             self._mesh(img, cam, t, verts)
         else:
             self._skeleton(img, cam, t)
@@ -139,6 +140,12 @@ class FrameRenderer:
         out = cv2.resize(img, (self.opts.width, self.opts.height), interpolation=cv2.INTER_AREA)
         self._overlay(out, t)
         return out
+
+    def _mesh_poser(self) -> MeshPoser:
+        """The poser of the mesh layers (`__post_init__` makes one in mesh mode)."""
+        if self.poser is None:
+            raise ValueError("drawing the mesh needs a MeshPoser (render in mesh mode)")
+        return self.poser
 
     # Layers, back to front.
 
@@ -163,8 +170,8 @@ class FrameRenderer:
             draw_segments(img, cam, np.hstack([a, zcol]), np.hstack([b, zcol]),
                           GRID_MAJOR if major else GRID_MINOR, 2 if major else 1)
 
-    def _draw_points(self, img: np.ndarray, cam: Camera, centre: np.ndarray) -> None:
-        pts = self._points
+    def _draw_points(self, img: np.ndarray, cam: Camera, centre: np.ndarray,
+                     pts: np.ndarray) -> None:
         near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) < 6.0
         pc = cam.to_cam(pts[near])
         pc = pc[pc[:, 2] > NEAR]
@@ -179,12 +186,12 @@ class FrameRenderer:
     def _shadow(self, img: np.ndarray, cam: Camera, t: int, verts: np.ndarray | None) -> None:
         """Darken the floor under the body (a vertical projection): a cheap depth cue."""
         z = self.inp.floor_z
-        mask = np.zeros(img.shape[:2], np.uint8)
+        mask = np.zeros((img.shape[0], img.shape[1]), np.uint8)
         if verts is not None:
             flat = verts.copy()
             flat[:, 2] = z
             pc = cam.to_cam(flat)
-            tri = pc[self.poser.mesh.faces]
+            tri = pc[self._mesh_poser().mesh.faces]
             ok = (tri[..., 2] > NEAR).all(1)
             if ok.any():
                 cv2.fillPoly(mask, list(fixed_point(cam.project(tri[ok]))), 255, cv2.LINE_8, SHIFT)
@@ -220,7 +227,7 @@ class FrameRenderer:
         draw_polyline(img, cam, p[: t + 1], PATH_PAST, 2 * s)
 
     def _mesh(self, img: np.ndarray, cam: Camera, t: int, verts: np.ndarray) -> None:
-        mesh = self.poser.mesh
+        mesh = self._mesh_poser().mesh
         pc = cam.to_cam(verts)
         tri = pc[mesh.faces]  # (F, 3, 3)
         ok = (tri[..., 2] > NEAR).all(1)
@@ -261,7 +268,7 @@ class FrameRenderer:
             items.append((J[j, 2] - 1e-3, "joint", j, -1, 0.011 if j >= 22 else 0.04))
         for z, kind, j, p, r in sorted(items, key=lambda e: -e[0]):
             name = JOINT_NAMES[j]
-            color = LEFT if name.startswith("left") else RIGHT if name.startswith(
+            color: tuple[int, ...] = LEFT if name.startswith("left") else RIGHT if name.startswith(
                 "right") else CENTRE
             if kind == "bone":
                 a, b = clip_segments(J[[p]], J[[j]])

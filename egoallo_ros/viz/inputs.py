@@ -133,7 +133,7 @@ def load_npz(path: str | Path, sample: int = 0) -> RenderInput:
         betas = _pick(b, sample, "betas", path, 3)
     if "joints_world" in d:
         joints = _pick(d["joints_world"], sample, "joints_world", path, 4).astype(np.float64)
-    elif root is not None:
+    elif root is not None and quats is not None and betas is not None:  # set together
         joints = _joints_from_model(root, quats, betas)
     else:
         raise ValueError(f"{path}: needs 'joints_world' or 'Ts_world_root' + 'body_quats' + "
@@ -264,8 +264,11 @@ def load_bag(path: str | Path, body_id: str | None = None) -> RenderInput:
         root = np.stack([roots[s] for s in stamps])
         quats = np.stack([locals_[s] for s in stamps])
         beta_arr = _latest(betas, stamps)
-    J = (np.stack([joints[s] for s in stamps]) if joints
-         else _joints_from_model(root, quats, beta_arr))
+    if joints:
+        J = np.stack([joints[s] for s in stamps])
+    else:  # then every stamp has a root pose and joint states, and betas came
+        assert root is not None and quats is not None and beta_arr is not None
+        J = _joints_from_model(root, quats, beta_arr)
     floor_z = floor if floor is not None else float(J[..., 2].min() - 0.01)
     return RenderInput(stamps, cpf, J, floor_z, contacts, root, quats, beta_arr, None, points,
                        tuple(sorted(images, key=lambda e: e[0])), source=str(path))
