@@ -96,6 +96,9 @@ class TrainConfig:
     #: `LossConfig.noise_weighting` of the training loss (the validation loss stays the
     #: reference's, comparable across runs).
     noise_weighting: str = "reference"
+    #: `LossConfig.end_frames` / `end_weight` of the training loss (0 frames: every frame alike).
+    end_frames: int = 0
+    end_weight: float = 1.0
 
     def __post_init__(self) -> None:
         """Reject settings the loop cannot run with, naming the field."""
@@ -109,7 +112,9 @@ class TrainConfig:
             raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
         if not 0.0 <= self.time_warp < 1.0:
             raise ValueError(f"time_warp must be in [0, 1), got {self.time_warp}")
-        LossConfig(noise_weighting=self.noise_weighting)  # its check, before any data loads
+        # Its checks, before any data loads.
+        LossConfig(noise_weighting=self.noise_weighting, end_frames=self.end_frames,
+                   end_weight=self.end_weight)
 
 
 def arrays_to_batch(arrays: dict[str, np.ndarray], device: torch.device | str = "cpu",
@@ -292,7 +297,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
     # The validation loss stays the reference's terms, comparable across runs and recipes.
     loss_config = LossConfig(hands_from_static_sequences=config.hands_from_static_sequences)
     train_loss_config = replace(loss_config, joints=config.joint_loss,
-                                noise_weighting=config.noise_weighting)
+                                noise_weighting=config.noise_weighting,
+                                end_frames=config.end_frames, end_weight=config.end_weight)
     body_model = BodyModel.load(device=device) if config.joint_loss > 0 else None
     use_bf16 = str(device).startswith("cuda")
     # Only rank 0 touches the log (another rank creating it first would leave it headerless).

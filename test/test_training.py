@@ -31,7 +31,8 @@ import torch
 
 from egoallo_ros.body.model import BodyModel, T_world_root_from_cpf
 from egoallo_ros.cli.main import main
-from egoallo_ros.diffusion.loss import diffusion_loss, LossConfig, noise_level_weights
+from egoallo_ros.diffusion.loss import (diffusion_loss, end_frame_weights, LossConfig,
+                                        noise_level_weights)
 from egoallo_ros.diffusion.schedule import NoiseSchedule
 from egoallo_ros.geometry import (matrix_to_quat, quat_multiply, quat_to_matrix, se3_apply,
                                   se3_compose, se3_inverse)
@@ -204,6 +205,33 @@ def test_noise_level_weightings(data: Path) -> None:
         LossConfig(noise_weighting="min_snr")
     with pytest.raises(ValueError, match="noise_weighting"):
         TrainConfig(noise_weighting="min_snr")
+
+
+def test_end_frame_weighting(data: Path) -> None:
+    """The K newest valid frames weigh E times the rest, counted from each window's last."""
+    mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
+    assert end_frame_weights(mask, 2, 3.0).tolist() == [[1, 1, 1, 1, 3, 3], [1, 1, 3, 3, 0, 0]]
+    assert end_frame_weights(mask, 0, 3.0).tolist() == mask.float().tolist()
+    T, K, E = 16, 4, 5.0
+    batch = arrays_to_batch(TrainingSet(data, split="train").sample_batch(
+        np.random.default_rng(2), 3, T))
+    assert bool(batch.mask.all())
+    schedule = NoiseSchedule.cosine(TINY.max_t)
+    state = DenoiseState.unpack(batch.x_0)
+    delta = 0.1  # only the K newest frames' rotations are off, by δ in every entry
+    bent = state.body_rotmats.clone()
+    bent[:, T - K:] += delta
+    off = dataclasses.replace(state, body_rotmats=bent).pack()
+    for config, share in ((LossConfig(noise_weighting="uniform"), K / T),
+                          (LossConfig(noise_weighting="uniform", end_frames=K, end_weight=E),
+                           E * K / (T - K + E * K))):
+        _, terms = diffusion_loss(_Oracle(off), schedule, batch, config,
+                                  generator=torch.Generator().manual_seed(0))
+        assert terms["body_rotmats"].item() == pytest.approx(0.01 * delta ** 2 * share, rel=1e-4)
+    with pytest.raises(ValueError, match="end_weight"):
+        TrainConfig(end_frames=4, end_weight=0.0)
+    with pytest.raises(ValueError, match="end_frames"):
+        LossConfig(end_frames=-1)
 
 
 @needs_data

@@ -16,7 +16,7 @@
 # Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
 #
 #   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
-#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO
+#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -31,6 +31,7 @@ WINDOWS=${WINDOWS:-64}
 SHIPPED=egoallo_ros/assets/motion_prior
 INIT=${INIT:-$SHIPPED}
 BANDAI=${BANDAI:-../shared/data/motion/bandai}
+read -r -a EXTRA <<< "${TRAIN_ARGS:-}"
 export OMP_NUM_THREADS=1 GLOO_SOCKET_IFNAME=lo MASTER_ADDR=127.0.0.1
 
 if [ ! -f "$DATA" ]; then
@@ -50,7 +51,8 @@ score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missi
 train() {
     "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
         --init "$INIT" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
-        --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 "$@"
+        --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 \
+        ${EXTRA[@]+"${EXTRA[@]}"} "$@"
 }
 latest() {  # the latest checkpoints_<step> folder of an experiment dir
     "$(dirname "$EGOALLO")/python" -c "import sys

@@ -65,6 +65,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-weighting", default="reference",
                    help="loss weights across noise levels: reference (ε-emulating) or uniform "
                         "(every level at the reference's floor, 0.01)")
+    p.add_argument("--end-frames", type=int, default=0, metavar="K",
+                   help="weigh each window's K newest frames --end-weight times the others "
+                        "(what the low-latency stream publishes); 0: every frame alike")
+    p.add_argument("--end-weight", type=float, default=1.0, metavar="E")
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser("export-checkpoint",
@@ -176,7 +180,8 @@ def _train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep,
         val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
         joint_loss=args.joint_loss, time_warp=args.time_warp,
-        noise_weighting=args.noise_weighting,
+        noise_weighting=args.noise_weighting, end_frames=args.end_frames,
+        end_weight=args.end_weight,
     )
     out = train(args.data, args.out, args.config, config, args.device,
                 resume=not args.no_resume, init=args.init)

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 
 import torch
 from torch import Tensor
@@ -53,12 +54,21 @@ class LossConfig:
     #: regression: the same scale for most batches, no spikes, and as much weight on t = 1000,
     #: where the low-latency stream's single network call starts, as on any other level).
     noise_weighting: str = "reference"
+    #: The `end_frames` newest valid frames of each window weigh `end_weight` times the others
+    #: (not in the reference; 0 frames = off). The low-latency stream publishes a window's
+    #: newest frames, where the error is highest; this spends more of the fit there.
+    end_frames: int = 0
+    end_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        """Reject an unknown noise weighting."""
+        """Reject an unknown noise weighting and a negative or non-finite end weighting."""
         if self.noise_weighting not in NOISE_WEIGHTINGS:
             raise ValueError(f"noise_weighting must be one of {NOISE_WEIGHTINGS}, "
                              f"got {self.noise_weighting!r}")
+        if self.end_frames < 0:
+            raise ValueError(f"end_frames must be >= 0, got {self.end_frames}")
+        if not (self.end_weight > 0.0 and math.isfinite(self.end_weight)):
+            raise ValueError(f"end_weight must be finite and > 0, got {self.end_weight}")
 
 
 #: LossConfig.noise_weighting values.
@@ -88,6 +98,19 @@ def noise_level_weights(schedule: NoiseSchedule) -> Tensor:
     return ((1 - _WEIGHT_FLOOR) * w / w[1] + _WEIGHT_FLOOR).float()
 
 
+def end_frame_weights(mask: Tensor, end_frames: int, end_weight: float) -> Tensor:
+    """Per-frame loss weights (B, T): `end_weight` on the `end_frames` newest valid frames.
+
+    `mask` (B, T) bool. Frames are counted back from each window's last valid frame, so padded
+    windows weigh their own newest frames; invalid frames get 0.
+    """
+    maskf = mask.to(torch.float32)
+    if end_frames == 0 or end_weight == 1.0:
+        return maskf
+    after = maskf.flip(-1).cumsum(-1).flip(-1) - maskf  # valid frames after each frame
+    return maskf * torch.where(after < end_frames, end_weight, 1.0)
+
+
 def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: NoiseSchedule,
                    batch: TrainingBatch, config: LossConfig = LossConfig(),
                    generator: torch.Generator | None = None,
@@ -115,18 +138,19 @@ def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: Noise
     pred = DenoiseState.unpack(x_0_hat, include_hands)
     gt = DenoiseState.unpack(x_0, include_hands)
     maskf = mask.to(x_0.dtype)
+    frame_w = end_frame_weights(mask, config.end_frames, config.end_weight).to(x_0.dtype)
 
     def masked(err: Tensor, frame_mask: Tensor, denom: Tensor) -> Tensor:
         # err (B, T, d) → Σ_b w_b Σ_t m_bt mean_d(err) / denom
         return (w_t * (frame_mask * err.mean(-1)).sum(-1)).sum() / denom
 
-    denom = maskf.sum().clamp_min(1.0)
+    denom = frame_w.sum().clamp_min(1.0)
     beta_coeffs = 1.0 / torch.arange(1, 17, device=device, dtype=x_0.dtype)
     terms = {
-        "betas": masked((pred.betas - gt.betas) ** 2 * beta_coeffs, maskf, denom),
+        "betas": masked((pred.betas - gt.betas) ** 2 * beta_coeffs, frame_w, denom),
         "body_rotmats": masked((pred.body_rotmats - gt.body_rotmats).flatten(-3) ** 2,
-                               maskf, denom),
-        "contacts": masked((pred.contacts - gt.contacts) ** 2, maskf, denom),
+                               frame_w, denom),
+        "contacts": masked((pred.contacts - gt.contacts) ** 2, frame_w, denom),
     }
     if pred.hand_rotmats is not None and gt.hand_rotmats is not None:
         # Only sequences whose hands move: static (unknown) hands teach nothing.
@@ -134,7 +158,7 @@ def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: Noise
         moving = ((maskf[..., None] * (hands - hands[:, :1]).abs()).sum((1, 2)) > 1e-5)
         if config.hands_from_static_sequences:
             moving = torch.ones_like(moving)
-        hand_mask = maskf * moving[:, None].to(maskf.dtype)
+        hand_mask = frame_w * moving[:, None].to(frame_w.dtype)
         hand_denom = hand_mask.sum().clamp_min(float(config.hand_min_frames))
         terms["hand_rotmats"] = masked(
             (pred.hand_rotmats.flatten(-3) - hands) ** 2, hand_mask, hand_denom)
@@ -148,7 +172,7 @@ def diffusion_loss(model: EgoDenoiser | DistributedDataParallel, schedule: Noise
             pred.body_rotmats)
         joints_gt = body_model.with_shape(window_betas(gt.betas)).body_joints_in_cpf(
             gt.body_rotmats)
-        terms["joints"] = masked((joints_pred - joints_gt).flatten(-2) ** 2, maskf, denom)
+        terms["joints"] = masked((joints_pred - joints_gt).flatten(-2) ** 2, frame_w, denom)
     weighted = {k: getattr(config, k) * v for k, v in terms.items()}
     total = torch.stack(list(weighted.values())).sum()
     return total, weighted
