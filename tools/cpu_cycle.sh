@@ -38,6 +38,7 @@ if [ ! -f "$DATA" ]; then
     "$EGOALLO" prepare-data --bvh "$BANDAI/dataset-1" "$BANDAI/dataset-2" --out "$DATA.part" \
         --seed 0 --augment-shapes 4
     mv "$DATA.part" "$DATA"
+    mv "$DATA.part.stats.json" "$DATA.stats.json"
 fi
 
 score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
