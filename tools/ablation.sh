@@ -12,36 +12,24 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-EGOALLO=${EGOALLO:-.venv/bin/egoallo}
-TORCHRUN=${TORCHRUN:-$(dirname "$EGOALLO")/torchrun}
-DATA=${DATA:-runs/bandai_train.h5}
+. tools/recipe.sh
 OUT=${OUT:-runs/ablation}
 STEPS=${STEPS:-1500}
-LR=${LR:-3e-4}
 SEED=${SEED:-0}
-WINDOWS=${WINDOWS:-64}
-export OMP_NUM_THREADS=1 GLOO_SOCKET_IFNAME=lo MASTER_ADDR=127.0.0.1
 
 if [ ! -f "$DATA" ]; then
     echo "ablation: no training set at $DATA (make it with egoallo prepare-data, as cpu_cycle.sh does)" >&2
     exit 2
 fi
 
-train() {  # train NAME FLAGS...: the shipped recipe from scratch (two gloo processes of batch 8)
+train() {  # train NAME FLAGS...: the shipped recipe from scratch
     local name=$1
     shift
-    "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
-        --out "$OUT/$name" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
-        --warmup-steps 100 --joint-loss 4 --noise-weighting uniform --steps "$STEPS" \
-        --seed "$SEED" --val-every 100000 --checkpoint-every 250 --keep 1 "$@"
+    recipe_train --out "$OUT/$name" --warmup-steps 100 --steps "$STEPS" --seed "$SEED" \
+        --checkpoint-every 250 --keep 1 "$@"
 }
-score() {  # score NAME: both lengths in one file (kept: a rerun scores only what is missing)
-    local json="$OUT/eval_$1.json"
-    if [ ! -f "$json" ]; then
-        "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 32 128 --windows "$WINDOWS" \
-            --seed 0 --checkpoint "$OUT/$1" --out "$json.part" > /dev/null
-        mv "$json.part" "$json"
-    fi
+score() {  # score NAME: both lengths in one file
+    score_val "$OUT/eval_$1.json" "$OUT/$1" 0 32 128
 }
 
 mkdir -p "$OUT"

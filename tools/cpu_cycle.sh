@@ -16,23 +16,19 @@
 # Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
 #
 #   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
-#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags)
+#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags);
+#   the recipe and the scoring are tools/recipe.sh's
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-EGOALLO=${EGOALLO:-.venv/bin/egoallo}
-TORCHRUN=${TORCHRUN:-$(dirname "$EGOALLO")/torchrun}
-DATA=${DATA:-runs/bandai_train.h5}
+. tools/recipe.sh
 OUT=${OUT:-runs/cycle}
 TRAIN_MINUTES=${TRAIN_MINUTES:-80}
-LR=${LR:-3e-4}
 SEEDS=${SEEDS:-0 1}
-WINDOWS=${WINDOWS:-64}
 SHIPPED=egoallo_ros/assets/motion_prior
 INIT=${INIT:-$SHIPPED}
 BANDAI=${BANDAI:-../shared/data/motion/bandai}
 read -r -a EXTRA <<< "${TRAIN_ARGS:-}"
-export OMP_NUM_THREADS=1 GLOO_SOCKET_IFNAME=lo MASTER_ADDR=127.0.0.1
 
 if [ ! -f "$DATA" ]; then
     "$EGOALLO" prepare-data --bvh "$BANDAI/dataset-1" "$BANDAI/dataset-2" --out "$DATA.part" \
@@ -41,19 +37,11 @@ if [ ! -f "$DATA" ]; then
     mv "$DATA.part.stats.json" "$DATA.stats.json"
 fi
 
-score() {  # score NAME CHECKPOINT SEED (kept: a rerun scores only what is missing)
-    local json="$OUT/eval_$1_s$3.json"
-    if [ ! -f "$json" ]; then
-        "$EGOALLO" evaluate-set --data "$DATA" --split val --lengths 128 --windows "$WINDOWS" \
-            --seed "$3" --checkpoint "$2" --out "$json.part" > /dev/null
-        mv "$json.part" "$json"
-    fi
+score() {  # score NAME CHECKPOINT SEED
+    score_val "$OUT/eval_$1_s$3.json" "$2" "$3" 128
 }
 train() {
-    "$TORCHRUN" --standalone --nproc_per_node=2 "$(realpath "$EGOALLO")" train --data "$DATA" \
-        --init "$INIT" --batch-size 8 --lr "$LR" --lr-schedule cosine --min-lr-ratio 0.02 \
-        --ema 0.999 --joint-loss 4 --noise-weighting uniform --val-every 100000 \
-        ${EXTRA[@]+"${EXTRA[@]}"} "$@"
+    recipe_train --init "$INIT" --ema 0.999 ${EXTRA[@]+"${EXTRA[@]}"} "$@"
 }
 latest() {  # the latest checkpoints_<step> folder of an experiment dir
     "$(dirname "$EGOALLO")/python" -c "import sys
