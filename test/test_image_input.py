@@ -33,8 +33,7 @@ from pathlib import Path
 import re
 import subprocess
 import sys
-import time
-from typing import Any
+from typing import Any, Callable
 
 import pytest
 
@@ -73,14 +72,21 @@ def _grey_jpeg() -> bytes:
     return cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes()
 
 
-def _publish(pub: Any, frames: list[tuple[str, int]], data: bytes) -> None:
-    """One JPEG per (frame_id, stamp ns), in order, 10 ms apart."""
-    for frame_id, stamp in frames:
+def _publish(pub: Any, frames: list[tuple[str, int]], data: bytes,
+             received: Callable[[], int]) -> None:
+    """One JPEG per (frame_id, stamp ns), in order, each once `received()` counted the last.
+
+    Why: the node's sensor-data subscription keeps 5 samples, so a burst that meets a busy
+    executor loses images for real, which these tests must not mistake for the stamps they
+    leave out.
+    """
+    for i, (frame_id, stamp) in enumerate(frames):
+        before = received()
         msg = CompressedImage(format="jpeg", data=data)
         msg.header.stamp = ns_to_stamp(stamp)
         msg.header.frame_id = frame_id
         pub.publish(msg)
-        time.sleep(0.01)
+        wait_for(lambda: received() > before, 10, f"image {i} of {len(frames)}")
 
 
 def test_image_node_counts_images_lost_per_camera_stream(graph: Graph) -> None:
@@ -121,8 +127,8 @@ def test_image_node_counts_images_lost_per_camera_stream(graph: Graph) -> None:
                     if not any(k in g for g in lost_rated)]
 
     jpeg = _grey_jpeg()
-    _publish(img_pub, frames, jpeg)
-    _publish(rated_pub, rated_frames, jpeg)
+    _publish(img_pub, frames, jpeg, lambda: node.counts["received"])
+    _publish(rated_pub, rated_frames, jpeg, lambda: rated.counts["received"])
     wait_for(lambda: node.counts["received"] == len(frames)
              and rated.counts["received"] == len(rated_frames), 10, "every image")
     lost = lost_a + lost_b
@@ -197,14 +203,10 @@ def test_image_node_drops_implausible_camera_info(
     def send_info(k: list[float], width: int, height: int) -> None:
         info = CameraInfo(width=width, height=height, k=k)
         n = rejected()
-        for _ in range(10):  # best effort: resend until it is counted (2 s each)
-            info_pub.publish(info)
-            try:
-                wait_for(lambda: rejected() > n, 2.0, "the CameraInfo to be counted")
-                return
-            except AssertionError:
-                continue
-        raise AssertionError(f"CameraInfo {k} {width}x{height} was never counted")
+        # Once: one sample in flight cannot overflow the node's history, while a resend after
+        # a stalled reader would be counted twice.
+        info_pub.publish(info)
+        wait_for(lambda: rejected() > n, 20.0, f"CameraInfo {k} {width}x{height} to be counted")
 
     for _, k, (w, h) in _BAD_INFOS:
         send_info(k, w, h)
@@ -294,7 +296,8 @@ def test_large_images_from_another_process(graph: Graph, tmp_path: Path, segment
         return []
 
     node = graph.add(ImageNode(context=graph.context, detector=detector, parameter_overrides=[
-        Parameter("image_queue", value=64), Parameter("image_rate_hz", value=10.0)]))
+        Parameter("image_queue", value=64), Parameter("image_rate_hz", value=10.0),
+        Parameter("max_gap_s", value=30.0)]))  # no loss in the 2.5 s run is a pause
     _, info_pub = _rgb_publishers(graph, 5)
     info = CameraInfo(width=1280, height=960, k=[600.0, 0, 639.5, 0, 600.0, 479.5, 0, 0, 1])
     wait_for(lambda: info_pub.publish(info) or node._K is not None, 5, "the camera info")
