@@ -33,6 +33,7 @@ from pathlib import Path
 import re
 import subprocess
 import sys
+import time
 from typing import Any, Callable
 
 import pytest
@@ -58,7 +59,7 @@ from egoallo_ros.io.camera import (  # noqa: E402
     PinholeCamera,
 )
 from egoallo_ros.nodes import dds_env  # noqa: E402
-from egoallo_ros.nodes.common import best_effort_qos, ns_to_stamp  # noqa: E402
+from egoallo_ros.nodes.common import best_effort_qos, ns_to_stamp, stamp_to_ns  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
 
 __all__ = ["graph"]  # the fixture, shared with test_nodes
@@ -145,6 +146,52 @@ def test_image_node_counts_images_lost_per_camera_stream(graph: Graph) -> None:
     status = published()[-1]
     assert status["input_gaps"] == str(len(lost))
     assert status["input_missing"] == str(sum(len(g) for g in lost))
+
+
+def test_a_stalled_replay_reader_keeps_every_image_live_the_newest(graph: Graph) -> None:
+    """Images that arrive while nobody takes them wait in DDS as deep as the node's mailbox.
+
+    Two image nodes on one topic, not spun while 20 images are published (the stall a loaded
+    machine's executor makes): the replay one (`image_queue` 64) then gets all 20 in order;
+    the live one (one slot, the sensor-data profile) the 5 newest.
+    """
+    class Recording(ImageNode):
+        """The image node, noting each image's stamp as its subscription takes it."""
+
+        def __init__(self, **kwargs: Any) -> None:
+            self.stamps: list[int] = []
+            super().__init__(**kwargs)
+
+        def _on_image(self, msg: CompressedImage) -> None:  # type: ignore[override]
+            self.stamps.append(stamp_to_ns(msg.header.stamp))
+            super()._on_image(msg)
+
+    nodes = {name: Recording(context=graph.context, node_name=f"egoallo_image_{name}",
+                             detector=lambda rgb, K: [], parameter_overrides=[
+                                 Parameter("image_queue", value=queue),
+                                 Parameter("image_rate_hz", value=10.0)])
+             for name, queue in (("replay", 64), ("live", 1))}
+    for node in nodes.values():
+        node._K = np.array(GOOD_K).reshape(3, 3)
+    pub = graph.probe.create_publisher(CompressedImage, "/aria/camera_rgb/image/compressed",
+                                       best_effort_qos(50))
+    wait_for(lambda: pub.get_subscription_count() == 2, 10, "both subscriptions")
+    jpeg = _grey_jpeg()
+    sent = [BASE_NS + k * 100_000_000 for k in range(20)]
+    for stamp in sent:
+        msg = CompressedImage(format="jpeg", data=jpeg)
+        msg.header.stamp = ns_to_stamp(stamp)
+        msg.header.frame_id = "camera_rgb_optical"
+        pub.publish(msg)
+    time.sleep(0.5)
+    for node in nodes.values():
+        graph.add(node)
+    replay, live = nodes["replay"], nodes["live"]
+    wait_for(lambda: len(replay.stamps) == len(sent) and len(live.stamps) == 5, 10,
+             "the images kept through the stall")
+    time.sleep(0.3)
+    assert replay.stamps == sent and live.stamps == sent[-5:], (replay.stamps, live.stamps)
+    wait_for(lambda: replay.counts["processed"] == len(sent), 10, "the replay's detections")
 
 
 def _k(**entries: float) -> list[float]:
@@ -315,8 +362,8 @@ def test_large_images_from_another_process(graph: Graph, tmp_path: Path, segment
     assert c["input_missing"] == sent - c["received"], c  # every lost image counted
     assert c["decode_errors"] == 0 and len(shapes) == c["received"], c
     if segment == "project_profile":
-        # A loaded machine may stall the reader (sensor-data QoS: depth 5, best effort) for a
-        # moment; the default segment loses a third to two thirds of the large ones.
-        assert c["received"] >= sent - 3, c
+        # A reader stalled by a loaded machine keeps them too (its DDS history is as deep as
+        # the mailbox); the default segment loses a third to two thirds of the large ones.
+        assert c["received"] == sent, c
     print(f"{segment}: {c['received']} of {sent} images arrived, "
           f"input_missing = {c['input_missing']}")

@@ -611,6 +611,7 @@ def test_estimator_guides_the_wrist_with_hand_observations(graph: Graph, body_np
     pub = input_publisher(graph)
     play(pub, [BASE_NS + i * 1_000_000 for i in range(2000)])  # 60 CPF poses
     wait_for(lambda: est.counts["idle_flushes"] == 1, 180, "every frame (the idle flush)")
+    wait_for(lambda: len(wrists) >= n_cpf - 1, 10, "the wrists of every frame")
     time.sleep(0.2)
     assert len(wrists) == n_cpf - 1
     c = est.counts
@@ -647,6 +648,7 @@ def test_hand_wait_holds_poses_until_their_hands_are_in(graph: Graph, body_npz: 
     _publish_hands(hand_pub, T_camera_wrist, n_cpf)
     wait_for(lambda: est.counts["hands_received"] == n_cpf, 10, "the hand observations")
     wait_for(lambda: est.counts["idle_flushes"] == 1, 180, "every frame (the idle flush)")
+    wait_for(lambda: len(wrists) >= n_cpf - 1, 10, "the wrists of every frame")
     time.sleep(0.2)
     c = est.counts
     assert len(wrists) == n_cpf - 1 and c["hands_used"] == n_cpf, c

@@ -14,15 +14,19 @@
 
 """Image node: RGB frames in, per-side 3D hand observations out (PoseArray + markers).
 
-Why it drops frames: hand detection is slower than the camera. The subscription (sensor-data
-QoS) only parks the frame in a mailbox of `image_queue` slots and triggers a guard condition;
+Why it drops frames: hand detection is slower than the camera. The subscription (best effort,
+which matches any publisher) only parks the frame in a mailbox of `image_queue` slots and
+triggers a guard condition;
 its callback, the worker, in its own MutuallyExclusiveCallbackGroup, takes them in order
 (nothing polls: an idle node wakes only for /diagnostics). A frame that arrives with the
 mailbox full pushes out the oldest waiting one, counted as `dropped_busy`: with the default one
 slot the node always works on the newest image and never builds a backlog (live); a replay
 gives it room for every frame, and its frames then also wait for the first CameraInfo rather
 than being skipped (`skipped_no_camera_info`), so a recording's detections do not depend on
-the machine's load.
+the machine's load. The subscription's own DDS history is as deep (at least the sensor-data
+profile's 5): a reader its executor leaves alone for a few seconds on a loaded machine would
+otherwise keep only the 5 newest samples, and a replay would lose images before the mailbox
+saw them.
 
 The detector is a constructor argument (`HandDetector`), so the node has no hard dependency on
 the hands extra: with `detector=None` it tries `egoallo_ros.hands.detector.make_detector()`;
@@ -65,7 +69,7 @@ import PIL.Image
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import qos_profile_sensor_data, QoSProfile
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
@@ -74,6 +78,7 @@ from egoallo_ros.hands.detector import HandObservation, make_detector
 from egoallo_ros.hands.fitting import MANO_BONES
 from egoallo_ros.io.camera import pinhole_problem, PINHOLE_PROBLEMS
 from egoallo_ros.nodes.common import (
+    best_effort_qos,
     BURST_QOS,
     declare,
     DEFAULT_QOS,
@@ -93,6 +98,15 @@ _CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8"
 #: Camera streams (frame ids) whose stamps are followed for lost images; beyond, the one
 #: unseen longest is forgotten (a hostile publisher cannot grow the node without bound).
 _MAX_STREAMS = 16
+
+
+def image_qos(image_queue: int) -> QoSProfile:
+    """Camera input: best effort (matches any publisher), as deep as the mailbox, at least 5.
+
+    Live (one slot) that is the sensor-data profile; a replay's deep mailbox gets a DDS
+    history as deep, so an executor stall does not lose the images it would have queued.
+    """
+    return best_effort_qos(max(qos_profile_sensor_data.depth, image_queue))
 
 
 #: detector(rgb (H, W, 3) uint8, K (3, 3) pinhole intrinsics) -> hands found in the image.
@@ -176,7 +190,8 @@ class ImageNode(Node):
             self, "image_queue", 1,
             "Images kept waiting for the detector; one more pushes out the oldest "
             "(dropped_busy). 1: only the newest, no backlog (live); more (a replay): they also "
-            "wait for the first CameraInfo.", int_range=(1, 100_000))
+            "wait for the first CameraInfo, and the subscription's DDS history is as deep.",
+            int_range=(1, 100_000))
         self.image_rate_hz: float = declare(
             self, "image_rate_hz", 0.0,
             "Nominal camera rate, Hz, for counting lost images (input_missing); 0: learned "
@@ -221,7 +236,7 @@ class ImageNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DEFAULT_QOS)
         msg_type = CompressedImage if self.image_transport == "compressed" else Image
         self.create_subscription(msg_type, self.image_topic, self._on_image,
-                                 qos_profile_sensor_data, callback_group=self._io_group)
+                                 image_qos(self.image_queue), callback_group=self._io_group)
         self.create_subscription(CameraInfo, self.camera_info_topic, self._on_info,
                                  qos_profile_sensor_data, callback_group=self._io_group)
         self._wake = self.create_guard_condition(self._work, callback_group=self._worker_group)
