@@ -16,6 +16,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -72,6 +74,13 @@ def test_offline_estimate_aligns_cpf(body_model: BodyModel, denoiser: EgoDenoise
     cpf = posed.T_world_cpf()[..., 4:].numpy()
     np.testing.assert_allclose(cpf, np.broadcast_to(traj.T_world_cpf[1:, 4:], cpf.shape),
                                atol=1e-4)
+
+
+@pytest.mark.parametrize("weight", [-1.0, math.inf, math.nan])
+def test_stream_config_rejects_a_live_skate_weight_it_cannot_use(weight: float) -> None:
+    """A negative, infinite or NaN live skating weight is refused, naming the setting."""
+    with pytest.raises(ValueError, match="live_skate_weight"):
+        StreamConfig(live_skate_weight=weight)
 
 
 def test_first_window_waits_then_hops(body_model: BodyModel, denoiser: EgoDenoiser) -> None:

@@ -20,6 +20,9 @@ trained for it is judged there too, beside `egoallo evaluate-set`'s offline scor
     stream_accuracy.py score --data runs/bandai_train.h5 --checkpoint CKPT --out A.json
     stream_accuracy.py pair A.json B.json    # A − B per slice, mean ± SE, per setting
 
+`--live-skate-weights W …` scores the stream at those live skating weights too (beside the
+preset's); `pair A.json A.json --setting low_latency_skate50 low_latency` pairs two of them.
+
 `score` runs `bench.latency.accuracy_on_val` (the offline 30-step sampler and the low-latency
 stream, no DDS) on `--windows` deterministic val slices of `--length` frames.
 """
@@ -27,6 +30,7 @@ stream, no DDS) on `--windows` deterministic val slices of `--length` frames.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import json
 import math
 from pathlib import Path
@@ -43,8 +47,11 @@ def _score(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     denoiser = load_default_denoiser(args.checkpoint).eval()
-    report = accuracy_on_val(denoiser, BodyModel.load(), args.data,
-                             (LatencyVariant("low_latency", LOW_LATENCY),),
+    variants = [LatencyVariant("low_latency", LOW_LATENCY)]
+    variants += [LatencyVariant(f"low_latency_skate{w:g}",
+                                replace(LOW_LATENCY, live_skate_weight=w))
+                 for w in args.live_skate_weights]
+    report = accuracy_on_val(denoiser, BodyModel.load(), args.data, tuple(variants),
                              length=args.length, max_windows=args.windows, seed=args.seed)
     report["checkpoint"] = str(args.checkpoint)
     Path(args.out).write_text(json.dumps(report, indent=1))
@@ -61,16 +68,18 @@ def _pair(args: argparse.Namespace) -> int:
         print("pair: fewer than 2 slices in common", file=sys.stderr)
         return 1
     out = {}
-    for name in a["mean"]:
+    names = ([(n, n) for n in a["mean"] if n in b["mean"]] if args.setting is None
+             else [tuple(args.setting)])
+    for name, name_b in names:
         for key in ("mpjpe_mm", "foot_skate", "mpjpe_legs_mm", "mpjpe_arms_mm"):
             if key not in rows[0][0][name]:
                 continue
-            d = [ra[name][key] - rb[name][key] for ra, rb in rows]
+            d = [ra[name][key] - rb[name_b][key] for ra, rb in rows]
             mean = sum(d) / len(d)
             se = math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d))
             better = sum(x < 0 for x in d)
             out[f"{name}.{key}"] = {"a": sum(ra[name][key] for ra, _ in rows) / len(rows),
-                                    "b": sum(rb[name][key] for _, rb in rows) / len(rows),
+                                    "b": sum(rb[name_b][key] for _, rb in rows) / len(rows),
                                     "a_minus_b": mean, "se": se, "a_better": better,
                                     "n": len(d)}
             print(f"{name}.{key}: {out[f'{name}.{key}']['a']:.2f} vs "
@@ -90,11 +99,16 @@ def main() -> int:
     p.add_argument("--windows", type=int, default=32)
     p.add_argument("--length", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--live-skate-weights", type=float, nargs="*", default=[],
+                   help="also the low-latency stream with these live skating weights")
     p.add_argument("--out", required=True)
     p.set_defaults(func=_score)
     p = sub.add_parser("pair")
     p.add_argument("a")
     p.add_argument("b")
+    p.add_argument("--setting", nargs=2, metavar=("A_NAME", "B_NAME"), default=None,
+                   help="pair only A's setting A_NAME with B's B_NAME (default: every name "
+                        "both have, each with itself)")
     p.add_argument("--out", default=None)
     p.set_defaults(func=_pair)
     args = parser.parse_args()

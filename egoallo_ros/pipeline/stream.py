@@ -77,6 +77,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, replace
+import math
 import time
 
 import numpy as np
@@ -88,7 +89,7 @@ from egoallo_ros.diffusion.fast import FastSamplerConfig, sample_fast
 from egoallo_ros.diffusion.sampler import SamplerConfig
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.optimizer import guide, make_guidance
-from egoallo_ros.guidance.params import GuidanceParams, hand_mode, MODE_ALIASES
+from egoallo_ros.guidance.params import GuidanceParams, hand_mode, MODE_ALIASES, SKATING
 from egoallo_ros.hands.observations import (
     aria_wrists_along,
     correspond,
@@ -374,6 +375,8 @@ class StreamConfig:
     guidance: str = "off"
     #: LM iterations of "live" guidance.
     guidance_iters: int = 4
+    #: Weight of "live" guidance's height-gated skating term (`SKATING["streamed"]`'s own).
+    live_skate_weight: float = SKATING["streamed"].weight
     #: Warm start (see `diffusion/fast.py`): later windows restart from the published frames,
     #: noised to `t_restart`, with `warm_steps` network calls. At t = 1000 (pure noise) only the
     #: short schedule is kept: a restart at t = 400 or 700 carried the first window's arms
@@ -410,6 +413,9 @@ class StreamConfig:
         if not 1 <= self.sample_every or (self.sample_every - 1) * self.hop > self.lookahead:
             raise ValueError(f"sample_every must be >= 1 with (sample_every - 1) * hop <= "
                              f"lookahead, got {self.sample_every}")
+        if not 0.0 <= self.live_skate_weight < math.inf:
+            raise ValueError(f"live_skate_weight must be finite and >= 0, got "
+                             f"{self.live_skate_weight}")
         if not 0.0 <= self.seam_decay < 1.0:
             raise ValueError(f"seam_decay must be in [0, 1), got {self.seam_decay}")
         if self.first_window < 0:
@@ -663,7 +669,8 @@ class StreamingEstimator:
         hands = self._hand_observations(stamps[lo:])
         mode = "no_hands" if hands is None else self.config.hand_mode
         params = replace(GuidanceParams.defaults(mode, "post", skating="streamed"),
-                         max_iters=self.config.guidance_iters)
+                         max_iters=self.config.guidance_iters,
+                         skate_weight=self.config.live_skate_weight)
         T_world_cpf = torch.from_numpy(np.stack(list(self._poses)[1 + lo:1 + len(stamps)]))
         guided, _ = guide(self._body_model, T_world_cpf, state.apply(lambda x: x[:, lo:]),
                           params, hands=hands, fixed_frames=first_new - lo,
