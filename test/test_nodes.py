@@ -23,6 +23,7 @@ npz, so the suite needs no checkpoint and runs in well under a minute on 2 cores
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import replace
 import math
 import os
 from pathlib import Path
@@ -76,7 +77,10 @@ from egoallo_ros.nodes.common import (  # noqa: E402
     stop_spinning,
     TF_STATIC_QOS,
 )
-from egoallo_ros.nodes.estimator_node import EstimatorNode  # noqa: E402
+from egoallo_ros.nodes.estimator_node import (  # noqa: E402
+    default_estimator_factory,
+    EstimatorNode,
+)
 from egoallo_ros.nodes.hand_msgs import hand_to_pose_array  # noqa: E402
 from egoallo_ros.nodes.image_node import HandObservation, ImageNode  # noqa: E402
 from egoallo_ros.nodes.pose_node import PoseNode, Resampler  # noqa: E402
@@ -285,16 +289,21 @@ def test_stream_mode_presets_and_explicit_overrides(ros_context: Any) -> None:
                                                   for k, v in params.items()])
 
     default, windowed = node(), node(stream_mode="windowed")
-    tuned = node(stream_mode="low_latency", lookahead=5, guidance="post")
+    tuned = node(stream_mode="low_latency", lookahead=5, guidance="post",
+                 live_skate_weight=60.0, checkpoint="random:tiny", backend="eager", threads=0)
     try:
         assert default.stream_mode == "low_latency"
         for n, preset in ((default, LOW_LATENCY), (windowed, StreamConfig())):
             assert (n.window, n.hop, n.lookahead, n.steps, n.warm_steps, n.t_restart,
-                    n.guidance, n.guidance_iters) == (
+                    n.guidance, n.guidance_iters, n.live_skate_weight) == (
                 preset.window, preset.hop, preset.lookahead, preset.steps, preset.warm_steps,
-                preset.t_restart, preset.guidance, preset.guidance_iters)
+                preset.t_restart, preset.guidance, preset.guidance_iters,
+                preset.live_skate_weight)
         assert (tuned.window, tuned.hop, tuned.lookahead, tuned.guidance) == (
             LOW_LATENCY.window, LOW_LATENCY.hop, 5, "post")
+        built = default_estimator_factory(tuned).config  # what the node would run
+        assert built == replace(LOW_LATENCY, lookahead=5, guidance="post",
+                                live_skate_weight=60.0), built
     finally:
         for n in (default, windowed, tuned):
             n.destroy_node()

@@ -197,6 +197,7 @@ def default_estimator_factory(settings: Any) -> Any:
                      hop=settings.hop, lookahead=settings.lookahead, steps=settings.steps,
                      num_samples=settings.num_samples, seed=settings.seed,
                      guidance=settings.guidance, guidance_iters=settings.guidance_iters,
+                     live_skate_weight=settings.live_skate_weight,
                      warm_start=settings.warm_start, warm_steps=settings.warm_steps,
                      t_restart=settings.t_restart, hand_mode=settings.hand_guidance_mode,
                      shape_tolerance_m=settings.shape_tolerance_m,
@@ -385,7 +386,7 @@ class EstimatorNode(Node):
                 f"lookahead, guidance {c.guidance})" for name, c in STREAM_PRESETS.items())
             + ". It gives the "
             "defaults of window, hop, lookahead, steps, warm_start, warm_steps, t_restart, "
-            "guidance and guidance_iters; any of them set explicitly wins.",
+            "guidance, guidance_iters and live_skate_weight; any of them set explicitly wins.",
             choices=tuple(STREAM_PRESETS))
         preset = STREAM_PRESETS[self.stream_mode]
         self.window: int = declare(self, "window", preset.window,
@@ -432,6 +433,10 @@ class EstimatorNode(Node):
         self.guidance_iters: int = declare(
             self, "guidance_iters", preset.guidance_iters,
             "LM iterations of live guidance per window.", int_range=(1, 100))
+        self.live_skate_weight: float = declare(
+            self, "live_skate_weight", preset.live_skate_weight,
+            "Weight of live guidance's height-gated foot-skating term: heavier skates less "
+            "and drags the legs more (README, Known limits).", float_range=(0.0, 10_000.0))
         self.use_hands: bool = declare(
             self, "use_hands", False,
             "Guide with hand observations (hand_source; needs guidance post, inner or live, and "
