@@ -7,16 +7,19 @@
 #   2. a 30-step probe, then one cosine cycle that ends inside TRAIN_MINUTES at the speed this
 #      machine has today (it has differed 3-4x between sessions): the shipped recipe, two gloo
 #      processes of batch 8 on loopback;
-#   3. the shipped prior and the cycle's last checkpoint scored on the same 64 val windows (one
-#      file per sampler seed in SEEDS), and `egoallo compare`. The shipped prior is scored at
-#      nice 19 beside the training, on what its two processes leave idle (about 9 % of a core,
-#      30-35 minutes per seed, no measurable cost to the training), so only the candidate's
-#      seeds are left at the end, all at once (3 minutes each on a quiet machine).
-# Ship the candidate only where compare says a_beats_b_by_2_se (README: how to ship).
+#   3. the shipped prior, the cycle's last checkpoint and the soup (`tools/soup.py`: the mean
+#      of the shipped weights, the cycle's end and SOUP_WITH) scored on the same 64 val windows
+#      (one file per sampler seed in SEEDS), and `egoallo compare` for each candidate. The
+#      shipped prior is scored at nice 19 beside the training, on what its two processes leave
+#      idle (9-35 % of a core, 30-35 minutes per seed); its files from an earlier cycle on the
+#      same DATA, copied into OUT, are kept instead. The candidates' seeds are left for the
+#      end, all at once (3 minutes each on a quiet machine).
+# Ship a candidate only where its compare says a_beats_b_by_2_se (README: how to ship).
 # Run it in the background; rerun the same command to resume (the plan is kept in $OUT).
 #
 #   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
-#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags);
+#   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags)
+#   SOUP_WITH (checkpoints the soup also averages);
 #   the recipe and the scoring are tools/recipe.sh's
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -68,8 +71,23 @@ train --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" --minutes "$
 
 CANDIDATE=$(latest "$OUT")
 NAME=$(basename "$CANDIDATE")
-for seed in $SEEDS; do score "$NAME" "$CANDIDATE" "$seed" & done
-wait  # the candidate's seeds and the shipped prior's
-"$EGOALLO" compare --a $(for s in $SEEDS; do echo "$OUT/eval_${NAME}_s$s.json"; done) \
-    --b $(for s in $SEEDS; do echo "$OUT/eval_shipped_s$s.json"; done) --out "$OUT/compare.json"
-echo "cpu_cycle: $CANDIDATE against $SHIPPED in $OUT/compare.json ($(date -u +%H:%M))"
+# The second candidate: the mean of the shipped weights, the cycle's end and SOUP_WITH (e.g.
+# earlier cycles' ends still on disk); such soups scored better than the cycle's end alone.
+if [ ! -d "$OUT/soup" ]; then
+    rm -rf "$OUT/soup.part"
+    "$(dirname "$EGOALLO")/python" tools/soup.py --out "$OUT/soup.part" "$SHIPPED" \
+        "$CANDIDATE" ${SOUP_WITH:-}
+    mv "$OUT/soup.part" "$OUT/soup"
+fi
+for seed in $SEEDS; do
+    score "$NAME" "$CANDIDATE" "$seed" &
+    score soup "$OUT/soup" "$seed" &
+done
+wait  # the candidates' seeds and the shipped prior's
+for name in "$NAME" soup; do
+    "$EGOALLO" compare --a $(for s in $SEEDS; do echo "$OUT/eval_${name}_s$s.json"; done) \
+        --b $(for s in $SEEDS; do echo "$OUT/eval_shipped_s$s.json"; done) \
+        --out "$OUT/compare_$name.json"
+done
+echo "cpu_cycle: $CANDIDATE and $OUT/soup against $SHIPPED in $OUT/compare_*.json" \
+    "($(date -u +%H:%M))"
