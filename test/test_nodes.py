@@ -537,16 +537,15 @@ def test_stopping_mid_export_leaves_no_export_process(
     assert not list((tmp_path / "onnx").glob("denoiser_*.onnx"))
 
 
-def _publish_hand_extrinsics(graph: Graph, body_npz: Path) -> tuple[Any, np.ndarray, np.ndarray]:
+def _hand_extrinsics(body_npz: Path) -> tuple[TFMessage, np.ndarray, np.ndarray]:
     """/tf_static as `aria-to-bag` writes it (the demo recording's values) and a reachable hand.
 
-    Returns the probe's left-hand publisher, the rest pose's left wrist in the CPF frame and
-    as the RGB camera sees it (mean shape, identity rotations: reachable by construction).
+    Returns the TFMessage, the rest pose's left wrist in the CPF frame and as the RGB camera
+    sees it (mean shape, identity rotations: reachable by construction).
     """
     T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
     T_device_camera = np.array([0.9433, 0.3278, 0.0384, 0.0337, -0.0046, -0.0117, -0.0049])
     T_device_camera[:4] /= np.linalg.norm(T_device_camera[:4])
-    tf_pub = graph.probe.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
     edges = []
     for child, T in (("aria_cpf", T_device_cpf), ("aria_camera_rgb_optical", T_device_camera)):
         t = TransformStamped(child_frame_id=child)
@@ -555,7 +554,6 @@ def _publish_hand_extrinsics(graph: Graph, body_npz: Path) -> tuple[Any, np.ndar
         tr.x, tr.y, tr.z = (float(v) for v in T[4:])
         r.w, r.x, r.y, r.z = (float(v) for v in T[:4])
         edges.append(t)
-    tf_pub.publish(TFMessage(transforms=edges))
     rest = BodyModel.load(body_npz).with_shape(torch.zeros(16)).with_pose(
         torch.tensor([1.0, 0, 0, 0, 0, 0, 0]), torch.tensor([1.0, 0, 0, 0]).repeat(51, 1))
     T_world_wrist = rest.Ts_world_joint[LEFT_WRIST].numpy()
@@ -563,21 +561,33 @@ def _publish_hand_extrinsics(graph: Graph, body_npz: Path) -> tuple[Any, np.ndar
                                         T_world_wrist)
     T_camera_wrist = numpy_se3.se3_compose(numpy_se3.se3_compose(
         numpy_se3.se3_inverse(T_device_camera), T_device_cpf), T_cpf_wrist)
+    return TFMessage(transforms=edges), T_cpf_wrist, T_camera_wrist
+
+
+def _publish_hand_extrinsics(graph: Graph, body_npz: Path) -> tuple[Any, np.ndarray, np.ndarray]:
+    """`_hand_extrinsics` on /tf_static; the probe's left-hand publisher and the two wrists."""
+    tf, T_cpf_wrist, T_camera_wrist = _hand_extrinsics(body_npz)
+    tf_pub = graph.probe.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
+    tf_pub.publish(tf)
     hand_pub = graph.probe.create_publisher(PoseArray, "egoallo/hands/left", BURST_QOS)
     wait_for(lambda: hand_pub.get_subscription_count() and tf_pub.get_subscription_count(),
              10, "estimator hand subscriptions")
     return hand_pub, T_cpf_wrist, T_camera_wrist
 
 
+def _hand_msg(T_camera_wrist: np.ndarray, k: int) -> PoseArray:
+    """The observed left hand at the k-th CPF stamp."""
+    msg = hand_to_pose_array(None, np.tile(T_camera_wrist[4:], (21, 1)), T_camera_wrist[:4],
+                             np.tile([1.0, 0, 0, 0], (15, 1)))
+    msg.header.stamp = ns_to_stamp(BASE_NS + round(k * PERIOD_NS))
+    msg.header.frame_id = "aria_camera_rgb_optical"
+    return msg
+
+
 def _publish_hands(hand_pub: Any, T_camera_wrist: np.ndarray, n: int) -> None:
     """The observed left hand at each of the first `n` CPF stamps."""
-    keypoints = np.tile(T_camera_wrist[4:], (21, 1))
     for k in range(n):
-        msg = hand_to_pose_array(None, keypoints, T_camera_wrist[:4], np.tile(
-            [1.0, 0, 0, 0], (15, 1)))
-        msg.header.stamp = ns_to_stamp(BASE_NS + round(k * PERIOD_NS))
-        msg.header.frame_id = "aria_camera_rgb_optical"
-        hand_pub.publish(msg)
+        hand_pub.publish(_hand_msg(T_camera_wrist, k))
         time.sleep(0.002)
 
 
@@ -666,6 +676,40 @@ def test_hand_wait_holds_poses_until_their_hands_are_in(graph: Graph, body_npz: 
         assert np.mean(_wrist_errors(wrists, T_cpf_wrist)) < 0.25
     else:
         assert c["hands_late"] >= 16, c  # at least the first hop went out without its hands
+
+
+def test_held_poses_wait_for_the_hands_queued_behind_them(body_npz: Path,
+                                                          ros_context: Any) -> None:
+    """A worker behind by more than hand_wait_s still takes a pose's hands before its frame.
+
+    The poses of 2 s and then their hands are queued with the worker stopped (the backlog of a
+    loaded machine) until every pose's hold is over; one pass of the worker must still take
+    the hands queued behind the poses before it publishes their frames.
+    """
+    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
+            "steps": 2, "stream_mode": "windowed", "guidance": "post", "use_hands": True,
+            "hand_wait_s": 0.2, "back_pressure": False, "threads": 0}.items()])
+    try:
+        tf, _, T_camera_wrist = _hand_extrinsics(body_npz)
+        est._on_floor(Float64(data=0.0))
+        est._on_tf_static(tf)
+        T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+        n = 40
+        for k in range(n):
+            s = BASE_NS + round(k * PERIOD_NS)
+            est._on_cpf_pose(pose_msg(s, numpy_se3.se3_compose(
+                T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)))
+        for k in range(n):
+            est._on_hand(_hand_msg(T_camera_wrist, k), "left")
+        time.sleep(0.5)  # every pose's hold is over before the worker sees it
+        est._work()
+        c = est.counts
+        assert c["frames_published"] >= 16 and c["hands_late"] == 0, c
+        assert c["hands_received"] == n, c
+    finally:
+        est.destroy_node()
 
 
 def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(

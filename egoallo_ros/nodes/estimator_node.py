@@ -718,9 +718,11 @@ class EstimatorNode(Node):
     def _work(self) -> None:
         """Feed queued poses to the estimator; run (and publish) every window that is due.
 
-        Runs when an input arrives, when a held pose is due (`hand_wait_s`: the inputs behind
-        a held pose go first, so its frame's hands are in before it) and when an idle flush is
-        due. With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
+        Runs when an input arrives, when a held pose is due and when an idle flush is due.
+        Held poses (`hand_wait_s`) are offered only once the queue is drained: every input that
+        came before a pose was due, its frame's hands among them, is in before it, even when
+        the worker is behind by more than the hold (a pose then is due as it is dequeued).
+        With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
         emitted too (a later pose continues from them, as from any window). `worker_busy_s`
         adds up the time each input and flush took, as it goes (a worker that is behind never
         returns).
@@ -740,7 +742,6 @@ class EstimatorNode(Node):
                 self._held.append((item, bridge))
             else:
                 self._handle(kind, item, behind, bridge)
-            self._release_held()
             self.worker_busy_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         self._release_held()
