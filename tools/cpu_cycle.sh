@@ -19,7 +19,8 @@
 #
 #   nohup tools/cpu_cycle.sh > runs/cycle.log 2>&1 &
 #   env: DATA OUT INIT TRAIN_MINUTES LR SEEDS WINDOWS EGOALLO TRAIN_ARGS (extra train flags)
-#   SOUP_WITH (checkpoints the soup also averages);
+#   SOUP_WITH (checkpoints the soup also averages); KEEP, CHECKPOINT_EVERY (how many of the
+#   cycle's checkpoints stay, 0: all, e.g. for a soup along the cycle; every how many steps);
 #   the recipe and the scoring are tools/recipe.sh's
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,6 +29,8 @@ cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/cycle}
 TRAIN_MINUTES=${TRAIN_MINUTES:-80}
 SEEDS=${SEEDS:-0 1}
+KEEP=${KEEP:-2}
+CHECKPOINT_EVERY=${CHECKPOINT_EVERY:-200}
 SHIPPED=egoallo_ros/assets/motion_prior
 INIT=${INIT:-$SHIPPED}
 BANDAI=${BANDAI:-../shared/data/motion/bandai}
@@ -67,7 +70,7 @@ fi
 STEPS=$(cat "$OUT/planned_steps")
 echo "cpu_cycle: $STEPS steps from step $ORIGIN, at most $TRAIN_MINUTES min ($(date -u +%H:%M))"
 train --out "$OUT" --warmup-steps 100 --steps "$((ORIGIN + STEPS))" --minutes "$TRAIN_MINUTES" \
-    --checkpoint-every 200 --keep 2
+    --checkpoint-every "$CHECKPOINT_EVERY" --keep "$KEEP"
 
 CANDIDATE=$(latest "$OUT")
 NAME=$(basename "$CANDIDATE")
