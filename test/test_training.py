@@ -411,6 +411,33 @@ def test_plan_steps_sizes_a_cycle_from_the_probe(tmp_path: Path) -> None:
     assert failed.returncode != 0 and "fewer than two logged steps" in failed.stderr
 
 
+def test_soup_is_the_mean_of_the_checkpoints(tmp_path: Path) -> None:
+    # tools/soup.py makes a shipping candidate: the element-wise mean, loadable like any
+    # checkpoint; checkpoints of another network are refused with a one-line error.
+    tool = Path(__file__).resolve().parents[1] / "tools" / "soup.py"
+    models = []
+    for seed, step in ((0, 100), (1, 300)):
+        torch.manual_seed(seed)
+        models.append(EgoDenoiser(TINY))
+        save_checkpoint(tmp_path / f"run{seed}", step, models[-1])
+    run = [sys.executable, str(tool), "--out", str(tmp_path / "soup"),
+           str(tmp_path / "run0"), str(tmp_path / "run1" / "checkpoints_300")]
+    out = subprocess.run(run, capture_output=True, text=True, check=True).stdout.strip()
+    assert Path(out) == tmp_path / "soup" / "checkpoints_200"
+    soup = load_denoiser(tmp_path / "soup").state_dict()
+    a, b = (m.state_dict() for m in models)
+    assert soup.keys() == a.keys()
+    for k in a:
+        torch.testing.assert_close(soup[k], (a[k] + b[k]) / 2)
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the two really differ
+    other = dataclasses.replace(TINY, d_latent=TINY.d_latent * 2)
+    save_checkpoint(tmp_path / "other", 100, EgoDenoiser(other))
+    failed = subprocess.run(run[:2] + ["--out", str(tmp_path / "soup2"), str(tmp_path / "run0"),
+                                       str(tmp_path / "other")], capture_output=True, text=True)
+    assert failed.returncode == 1 and "different model configs" in failed.stderr
+    assert not (tmp_path / "soup2").exists()
+
+
 def test_deterministic_slices_spread_over_the_split() -> None:
     lengths = np.array([200] * 10 + [50] + [300] * 9)  # 19 long-enough sequences, one short
     few = deterministic_slices(lengths, 128, 4)
