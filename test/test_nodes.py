@@ -712,6 +712,51 @@ def test_held_poses_wait_for_the_hands_queued_behind_them(body_npz: Path,
         est.destroy_node()
 
 
+def test_hands_that_come_while_held_poses_are_offered_are_taken_first(
+        body_npz: Path, ros_context: Any) -> None:
+    """Hands that arrive while the worker offers held poses go in before the next pose.
+
+    40 poses wait past their holds; their hands arrive (through the node's own callback)
+    while the worker takes the first held pose, so a worker that offered the other 39 before
+    looking at its queue again would publish their frames without their hands.
+    """
+    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
+            "steps": 2, "stream_mode": "windowed", "guidance": "post", "use_hands": True,
+            "hand_wait_s": 0.2, "back_pressure": False, "threads": 0}.items()])
+    try:
+        tf, _, T_camera_wrist = _hand_extrinsics(body_npz)
+        est._on_floor(Float64(data=0.0))
+        est._on_tf_static(tf)
+        T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+        n = 40
+        for k in range(n):
+            s = BASE_NS + round(k * PERIOD_NS)
+            est._on_cpf_pose(pose_msg(s, numpy_se3.se3_compose(
+                T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)))
+        est._work()  # the poses are held, nothing is due yet
+        assert len(est._held) == n and est.counts["frames_published"] == 0
+        time.sleep(0.3)
+        offer = est._offer
+
+        def offer_while_the_hands_come(*args: Any, **kwargs: Any) -> None:
+            if est.counts["hands_received"] == 0:
+                for k in range(n):
+                    est._on_hand(_hand_msg(T_camera_wrist, k), "left")
+            offer(*args, **kwargs)
+
+        est._offer = offer_while_the_hands_come  # type: ignore[method-assign]
+        est._work()
+        est._work()  # the pass the hands' arrival woke the worker for
+        c = est.counts
+        assert c["hands_used"] == n and not est._held and not est._queue, c
+        assert c["hands_late"] == 0, c["hands_late"]
+        assert c["frames_published"] >= 16, c
+    finally:
+        est.destroy_node()
+
+
 def test_full_queue_drops_oldest_poses_and_hands_but_keeps_latched_inputs(
         ros_context: Any, body_npz: Path) -> None:
     """max_queue bounds the backlog: the oldest pose or hand goes, counted.

@@ -719,9 +719,10 @@ class EstimatorNode(Node):
         """Feed queued poses to the estimator; run (and publish) every window that is due.
 
         Runs when an input arrives, when a held pose is due and when an idle flush is due.
-        Held poses (`hand_wait_s`) are offered only once the queue is drained: every input that
-        came before a pose was due, its frame's hands among them, is in before it, even when
-        the worker is behind by more than the hold (a pose then is due as it is dequeued).
+        Held poses (`hand_wait_s`) are offered one at a time, each only once the queue is
+        drained: every input that came before a pose was offered, its frame's hands among
+        them, is in before it, even when the worker is behind by more than the hold (a pose
+        then is due as it is dequeued) or a held pose's window takes long.
         With the queue empty and no pose for `idle_flush_s`, the frames short of a hop are
         emitted too (a later pose continues from them, as from any window). `worker_busy_s`
         adds up the time each input and flush took, as it goes (a worker that is behind never
@@ -732,20 +733,23 @@ class EstimatorNode(Node):
                 if not self._queue:
                     idle = (self._last_recv is not None and not self._held
                             and time.monotonic() - self._last_recv >= self.idle_flush_s)
-                    break
-                kind, item = self._queue.popleft()
-                behind = any(k == "pose" for k, _ in self._queue)
-                bridge = kind == "pose" and self._bridge
-                self._bridge = self._bridge and not bridge
+                    kind = None
+                else:
+                    kind, item = self._queue.popleft()
+                    behind = any(k == "pose" for k, _ in self._queue)
+                    bridge = kind == "pose" and self._bridge
+                    self._bridge = self._bridge and not bridge
             t0 = time.perf_counter()
-            if kind == "pose" and self._hold_s > 0:
+            released = False
+            if kind is None:
+                released = self._release_held()
+            elif kind == "pose" and self._hold_s > 0:
                 self._held.append((item, bridge))
             else:
                 self._handle(kind, item, behind, bridge)
             self.worker_busy_s += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        self._release_held()
-        self.worker_busy_s += time.perf_counter() - t0
+            if kind is None and not released:
+                break
         if idle and self.idle_flush_s > 0:
             t0 = time.perf_counter()
             self._count_drops(self._gate.expire())  # a break nothing confirmed
@@ -758,14 +762,15 @@ class EstimatorNode(Node):
         """Seconds each pose is held (`hand_wait_s`; only where hands come)."""
         return self.hand_wait_s if self.use_hands else 0.0
 
-    def _release_held(self) -> None:
-        """Offer the held poses whose `hand_wait_s` is over, oldest first."""
-        now = time.monotonic()
-        while self._held and self._held[0][0][2] + self._hold_s <= now:
-            item, bridge = self._held.popleft()
-            with self._lock:
-                queued = any(k == "pose" for k, _ in self._queue)
-            self._offer(*item, behind=bool(self._held) or queued, bridge=bridge)
+    def _release_held(self) -> bool:
+        """Offer the oldest held pose if its `hand_wait_s` is over; whether one was."""
+        if not self._held or self._held[0][0][2] + self._hold_s > time.monotonic():
+            return False
+        item, bridge = self._held.popleft()
+        with self._lock:
+            queued = any(k == "pose" for k, _ in self._queue)
+        self._offer(*item, behind=bool(self._held) or queued, bridge=bridge)
+        return True
 
     def _handle(self, kind: str, item: Any, behind: bool, bridge: bool) -> None:
         """Take one queued input (`_work`); `behind`/`bridge` as `_offer` takes them."""
