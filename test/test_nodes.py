@@ -678,6 +678,28 @@ def test_hand_wait_holds_poses_until_their_hands_are_in(graph: Graph, body_npz: 
         assert c["hands_late"] >= 16, c  # at least the first hop went out without its hands
 
 
+def _holding_estimator(body_npz: Path, ros_context: Any) -> EstimatorNode:
+    """An estimator with hands that holds each pose 0.2 s, its worker stopped."""
+    return EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {
+            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
+            "steps": 2, "stream_mode": "windowed", "guidance": "post", "use_hands": True,
+            "hand_wait_s": 0.2, "back_pressure": False, "threads": 0}.items()])
+
+
+def _queue_held_poses(est: EstimatorNode, body_npz: Path, n: int) -> np.ndarray:
+    """Floor, hand extrinsics and `n` CPF poses into `est`'s queue; T_camera_wrist (7,)."""
+    tf, _, T_camera_wrist = _hand_extrinsics(body_npz)
+    est._on_floor(Float64(data=0.0))
+    est._on_tf_static(tf)
+    T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
+    for k in range(n):
+        s = BASE_NS + round(k * PERIOD_NS)
+        est._on_cpf_pose(pose_msg(s, numpy_se3.se3_compose(
+            T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)))
+    return T_camera_wrist
+
+
 def test_held_poses_wait_for_the_hands_queued_behind_them(body_npz: Path,
                                                           ros_context: Any) -> None:
     """A worker behind by more than hand_wait_s still takes a pose's hands before its frame.
@@ -686,21 +708,10 @@ def test_held_poses_wait_for_the_hands_queued_behind_them(body_npz: Path,
     loaded machine) until every pose's hold is over; one pass of the worker must still take
     the hands queued behind the poses before it publishes their frames.
     """
-    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
-        Parameter(k, value=v) for k, v in {
-            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
-            "steps": 2, "stream_mode": "windowed", "guidance": "post", "use_hands": True,
-            "hand_wait_s": 0.2, "back_pressure": False, "threads": 0}.items()])
+    est = _holding_estimator(body_npz, ros_context)
     try:
-        tf, _, T_camera_wrist = _hand_extrinsics(body_npz)
-        est._on_floor(Float64(data=0.0))
-        est._on_tf_static(tf)
-        T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
         n = 40
-        for k in range(n):
-            s = BASE_NS + round(k * PERIOD_NS)
-            est._on_cpf_pose(pose_msg(s, numpy_se3.se3_compose(
-                T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)))
+        T_camera_wrist = _queue_held_poses(est, body_npz, n)
         for k in range(n):
             est._on_hand(_hand_msg(T_camera_wrist, k), "left")
         time.sleep(0.5)  # every pose's hold is over before the worker sees it
@@ -720,21 +731,10 @@ def test_hands_that_come_while_held_poses_are_offered_are_taken_first(
     while the worker takes the first held pose, so a worker that offered the other 39 before
     looking at its queue again would publish their frames without their hands.
     """
-    est = EstimatorNode(context=ros_context, start_worker=False, parameter_overrides=[
-        Parameter(k, value=v) for k, v in {
-            "checkpoint": "random:tiny", "backend": "eager", "body_model": str(body_npz),
-            "steps": 2, "stream_mode": "windowed", "guidance": "post", "use_hands": True,
-            "hand_wait_s": 0.2, "back_pressure": False, "threads": 0}.items()])
+    est = _holding_estimator(body_npz, ros_context)
     try:
-        tf, _, T_camera_wrist = _hand_extrinsics(body_npz)
-        est._on_floor(Float64(data=0.0))
-        est._on_tf_static(tf)
-        T_device_cpf = pose_to_wxyz_xyz(XYZ_DEVICE_CPF, XYZW_DEVICE_CPF)
         n = 40
-        for k in range(n):
-            s = BASE_NS + round(k * PERIOD_NS)
-            est._on_cpf_pose(pose_msg(s, numpy_se3.se3_compose(
-                T_world_device((s - BASE_NS) * 1e-9), T_device_cpf)))
+        T_camera_wrist = _queue_held_poses(est, body_npz, n)
         est._work()  # the poses are held, nothing is due yet
         assert len(est._held) == n and est.counts["frames_published"] == 0
         time.sleep(0.3)
