@@ -21,6 +21,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from egoallo_ros.pipeline.metrics import (
+    acceleration_mm,
     body_metrics,
     foot_skate,
     ground_contact,
@@ -94,3 +95,17 @@ def test_ground_contact_and_skate() -> None:
     toe[:, 10, 0] = np.arange(10) * 0.01
     toe[:, 10, 2] = 0.06
     assert foot_skate(toe) == 0.0
+
+
+def test_acceleration_is_the_second_difference() -> None:
+    rest = _joints(T=1)[0]
+    t = np.arange(12.0)[:, None, None]
+    uniform = rest + t * np.array([0.01, -0.02, 0.005])
+    assert acceleration_mm(uniform) == pytest.approx(0.0, abs=1e-9)
+    # x = a t² / 2 on the 22 points only (the hands may do anything): |Δ²x| = a everywhere.
+    accelerating = uniform.copy()
+    accelerating[:, :22, 0] += 0.5 * 0.004 * t[:, :, 0] ** 2
+    accelerating[:, 22:] = _joints(T=12, seed=1)[:, 22:]
+    assert acceleration_mm(accelerating) == pytest.approx(4.0)
+    with pytest.raises(ValueError, match="3 frames"):
+        acceleration_mm(uniform[:2])

@@ -396,6 +396,36 @@ def test_compare_pairs_two_models_on_the_same_windows(tmp_path: Path, data: Path
     assert "not scored on the same windows" in capsys.readouterr().err
 
 
+@needs_data
+def test_stream_accuracy_scores_streams_beside_offline(data: Path,
+                                                       body_model: BodyModel) -> None:
+    # tools/stream_accuracy.py's scorer on two val slices with a tiny model; the mocap's
+    # acceleration re-computed here from the stored windows.
+    from egoallo_ros.bench.latency import accuracy_on_val, LatencyVariant
+    from egoallo_ros.pipeline.baseline import window_joints
+    from egoallo_ros.pipeline.stream import LOW_LATENCY
+
+    torch.manual_seed(0)
+    variants = (LatencyVariant("low_latency", LOW_LATENCY),
+                LatencyVariant("seam0", dataclasses.replace(LOW_LATENCY, seam_decay=0.0)))
+    report = accuracy_on_val(EgoDenoiser(TINY).eval(), body_model, data, variants, length=40,
+                             max_windows=2)
+    val = TrainingSet(data, split="val")
+    expected = []
+    for (j, start), row in zip(deterministic_slices(val.sequence_lengths, 40, 2),
+                               report["clips"]):
+        seq = int(val.indices[j])
+        assert row["clip"] == f"{val.names[seq]}@{start}"
+        p = window_joints(body_model, val.window(seq, 0, start, 41), slice(1, None))[:, :22]
+        expected.append(np.linalg.norm(p[2:] - 2 * p[1:-1] + p[:-2], axis=-1).mean() * 1000)
+        assert row["mocap_acceleration_mm"] == pytest.approx(expected[-1], rel=1e-5)
+        for name in ("offline_30", "offline_30_post", "low_latency", "seam0"):
+            assert np.isfinite(row[name]["acceleration_mm"]) and row[name]["mpjpe_mm"] > 0
+    assert len(report["clips"]) == 2
+    assert report["mocap_acceleration_mm"] == pytest.approx(np.mean(expected), rel=1e-5)
+    assert report["mpjpe_vs_offline_30"]["offline_30"] == 0.0
+
+
 def test_plan_steps_sizes_a_cycle_from_the_probe(tmp_path: Path) -> None:
     # The training scripts' planner: 90 % of the budget at the probe's pace after its first row.
     log = tmp_path / "trainlog.csv"

@@ -20,8 +20,9 @@ trained for it is judged there too, beside `egoallo evaluate-set`'s offline scor
     stream_accuracy.py score --data runs/bandai_train.h5 --checkpoint CKPT --out A.json
     stream_accuracy.py pair A.json B.json    # A − B per slice, mean ± SE, per setting
 
-`--live-skate-weights W …` scores the stream at those live skating weights too (beside the
-preset's); `pair A.json A.json --setting low_latency_skate50 low_latency` pairs two of them.
+`--live-skate-weights W …` and `--seam-decays D …` score the stream at those live skating
+weights or seam decays too (beside the preset's); `pair A.json A.json --setting
+low_latency_skate50 low_latency` pairs two of them.
 
 `score` runs `bench.latency.accuracy_on_val` (the offline 30-step sampler and the low-latency
 stream, no DDS) on `--windows` deterministic val slices of `--length` frames.
@@ -51,12 +52,16 @@ def _score(args: argparse.Namespace) -> int:
     variants += [LatencyVariant(f"low_latency_skate{w:g}",
                                 replace(LOW_LATENCY, live_skate_weight=w))
                  for w in args.live_skate_weights]
+    variants += [LatencyVariant(f"low_latency_seam{d:g}", replace(LOW_LATENCY, seam_decay=d))
+                 for d in args.seam_decays]
     report = accuracy_on_val(denoiser, BodyModel.load(), args.data, tuple(variants),
                              length=args.length, max_windows=args.windows, seed=args.seed)
     report["checkpoint"] = str(args.checkpoint)
     Path(args.out).write_text(json.dumps(report, indent=1))
+    mocap = report["mocap_acceleration_mm"]
     for name, m in report["mean"].items():
-        print(f"{name}: {m['mpjpe_mm']:.1f} mm, skate {m['foot_skate']:.2f}")
+        print(f"{name}: {m['mpjpe_mm']:.1f} mm, skate {m['foot_skate']:.2f}, acceleration "
+              f"{m['acceleration_mm']:.2f} mm/frame² (mocap {mocap:.2f})")
     return 0
 
 
@@ -71,7 +76,8 @@ def _pair(args: argparse.Namespace) -> int:
     names = ([(n, n) for n in a["mean"] if n in b["mean"]] if args.setting is None
              else [tuple(args.setting)])
     for name, name_b in names:
-        for key in ("mpjpe_mm", "foot_skate", "mpjpe_legs_mm", "mpjpe_arms_mm"):
+        for key in ("mpjpe_mm", "foot_skate", "acceleration_mm", "mpjpe_legs_mm",
+                    "mpjpe_arms_mm"):
             if key not in rows[0][0][name]:
                 continue
             d = [ra[name][key] - rb[name_b][key] for ra, rb in rows]
@@ -101,6 +107,8 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--live-skate-weights", type=float, nargs="*", default=[],
                    help="also the low-latency stream with these live skating weights")
+    p.add_argument("--seam-decays", type=float, nargs="*", default=[],
+                   help="also the low-latency stream with these seam decays")
     p.add_argument("--out", required=True)
     p.set_defaults(func=_score)
     p = sub.add_parser("pair")

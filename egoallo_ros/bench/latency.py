@@ -180,7 +180,7 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
     from egoallo_ros.pipeline.baseline import window_joints
     from egoallo_ros.pipeline.estimate import pose_bodies
     from egoallo_ros.pipeline.evaluate import deterministic_slices
-    from egoallo_ros.pipeline.metrics import foot_skate, mpjpe_mm, part_mpjpe_mm
+    from egoallo_ros.pipeline.metrics import acceleration_mm, foot_skate, mpjpe_mm, part_mpjpe_mm
 
     data = TrainingSet(data_path, split="val")
     slices = deterministic_slices(data.sequence_lengths, length, max_windows)
@@ -206,8 +206,9 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
                                             traj)
         for name, pred in preds.items():
             row[name] = {"mpjpe_mm": mpjpe_mm(pred, gt), "foot_skate": foot_skate(pred),
-                         **part_mpjpe_mm(pred, gt)}
+                         "acceleration_mm": acceleration_mm(pred), **part_mpjpe_mm(pred, gt)}
         row["mocap_foot_skate"] = foot_skate(gt)
+        row["mocap_acceleration_mm"] = acceleration_mm(gt)
         rows.append(row)
     names = ["offline_30", "offline_30_post", *(v.name for v in variants)]
     mean = {n: {k: float(np.mean([r[n][k] for r in rows])) for k in rows[0][n]}
@@ -225,7 +226,8 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
               for n in names}
     return {"clips": rows, "mean": mean, "stderr": stderr,
             "mpjpe_vs_offline_30": {n: mean[n]["mpjpe_mm"] / ref - 1.0 for n in names},
-            "mocap_foot_skate": float(np.mean([r["mocap_foot_skate"] for r in rows]))}
+            "mocap_foot_skate": float(np.mean([r["mocap_foot_skate"] for r in rows])),
+            "mocap_acceleration_mm": float(np.mean([r["mocap_acceleration_mm"] for r in rows]))}
 
 
 def run_latency_bench(denoiser: Denoiser, body_model: BodyModel, traj: CpfTrajectory,

@@ -109,6 +109,18 @@ def foot_skate(pred: np.ndarray) -> float:
     return float((disp * weight).sum())
 
 
+def acceleration_mm(pred: np.ndarray) -> float:
+    """Mean norm of the 22 points' second differences, mm per frame² (inputs (T, 52, 3)).
+
+    Why: a streamed body can track the mocap and still shake from frame to frame; this is
+    the shake, to set beside the mocap's own (0 for frames in uniform motion).
+    """
+    p = pred[:, :22]
+    if p.shape[0] < 3:
+        raise ValueError(f"acceleration needs at least 3 frames, got {p.shape[0]}")
+    return float(np.linalg.norm(p[2:] - 2.0 * p[1:-1] + p[:-2], axis=-1).mean() * 1000.0)
+
+
 def body_metrics(pred_joints: np.ndarray, gt_joints: np.ndarray,
                  floor_z: float = 0.0) -> dict[str, float]:
     """All metrics for one sample: pred and gt joints (T, 52, 3) on the same frames."""
