@@ -33,12 +33,12 @@
     rate_hz: 30.0
     stream_mode: low_latency         # low_latency (hop 2, frames two at a time) | windowed (hop 16)
     # The preset gives the defaults of window, hop, lookahead, steps, warm_start, warm_steps,
-    # t_restart, guidance, guidance_iters and live_skate_weight; set one here and it wins over
-    # the preset, e.g.
+    # t_restart, guidance, guidance_iters, live_skate_weight and seam_decay; set one here and
+    # it wins over the preset, e.g.
     #   windowed: window 128, hop 16, lookahead 0, steps 10, warm_steps 4, t_restart 1000,
     #             guidance "off"
     #   low_latency: window 64, hop 2, lookahead 2, steps 10, warm_steps 1, t_restart 1000,
-    #             guidance live, guidance_iters 1, live_skate_weight 30 (and seam_decay 0.9,
+    #             guidance live, guidance_iters 1, live_skate_weight 30, seam_decay 0.7 (and
     #             sample_every 2, first_window 32: a stream's first frames come once 32 poses
     #             are in)
     threads: 1                        # torch intra-op threads; 1 is fastest on 2 busy cores

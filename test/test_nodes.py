@@ -290,20 +290,21 @@ def test_stream_mode_presets_and_explicit_overrides(ros_context: Any) -> None:
 
     default, windowed = node(), node(stream_mode="windowed")
     tuned = node(stream_mode="low_latency", lookahead=5, guidance="post",
-                 live_skate_weight=60.0, checkpoint="random:tiny", backend="eager", threads=0)
+                 live_skate_weight=60.0, seam_decay=0.9, checkpoint="random:tiny",
+                 backend="eager", threads=0)
     try:
         assert default.stream_mode == "low_latency"
         for n, preset in ((default, LOW_LATENCY), (windowed, StreamConfig())):
             assert (n.window, n.hop, n.lookahead, n.steps, n.warm_steps, n.t_restart,
-                    n.guidance, n.guidance_iters, n.live_skate_weight) == (
+                    n.guidance, n.guidance_iters, n.live_skate_weight, n.seam_decay) == (
                 preset.window, preset.hop, preset.lookahead, preset.steps, preset.warm_steps,
                 preset.t_restart, preset.guidance, preset.guidance_iters,
-                preset.live_skate_weight)
+                preset.live_skate_weight, preset.seam_decay)
         assert (tuned.window, tuned.hop, tuned.lookahead, tuned.guidance) == (
             LOW_LATENCY.window, LOW_LATENCY.hop, 5, "post")
         built = default_estimator_factory(tuned).config  # what the node would run
         assert built == replace(LOW_LATENCY, lookahead=5, guidance="post",
-                                live_skate_weight=60.0), built
+                                live_skate_weight=60.0, seam_decay=0.9), built
     finally:
         for n in (default, windowed, tuned):
             n.destroy_node()

@@ -198,6 +198,7 @@ def default_estimator_factory(settings: Any) -> Any:
                      num_samples=settings.num_samples, seed=settings.seed,
                      guidance=settings.guidance, guidance_iters=settings.guidance_iters,
                      live_skate_weight=settings.live_skate_weight,
+                     seam_decay=settings.seam_decay,
                      warm_start=settings.warm_start, warm_steps=settings.warm_steps,
                      t_restart=settings.t_restart, hand_mode=settings.hand_guidance_mode,
                      shape_tolerance_m=settings.shape_tolerance_m,
@@ -386,7 +387,8 @@ class EstimatorNode(Node):
                 f"lookahead, guidance {c.guidance})" for name, c in STREAM_PRESETS.items())
             + ". It gives the "
             "defaults of window, hop, lookahead, steps, warm_start, warm_steps, t_restart, "
-            "guidance, guidance_iters and live_skate_weight; any of them set explicitly wins.",
+            "guidance, guidance_iters, live_skate_weight and seam_decay; any of them set "
+            "explicitly wins.",
             choices=tuple(STREAM_PRESETS))
         preset = STREAM_PRESETS[self.stream_mode]
         self.window: int = declare(self, "window", preset.window,
@@ -437,6 +439,11 @@ class EstimatorNode(Node):
             self, "live_skate_weight", preset.live_skate_weight,
             "Weight of live guidance's height-gated foot-skating term: heavier skates less "
             "and drags the legs more (README, Known limits).", float_range=(0.0, 10_000.0))
+        self.seam_decay: float = declare(
+            self, "seam_decay", preset.seam_decay,
+            "How fast a new sample's frames let go of its miss on the last published frame "
+            "(per frame; 0: not at all carried over): higher is smoother and lags more "
+            "(README, Known limits).", float_range=(0.0, 0.99))
         self.use_hands: bool = declare(
             self, "use_hands", False,
             "Guide with hand observations (hand_source; needs guidance post, inner or live, and "
