@@ -441,8 +441,8 @@ class EstimatorNode(Node):
             "and drags the legs more (README, Known limits).", float_range=(0.0, 10_000.0))
         self.seam_decay: float = declare(
             self, "seam_decay", preset.seam_decay,
-            "How fast a new sample's frames let go of its miss on the last published frame "
-            "(per frame; 0: not at all carried over): higher is smoother and lags more "
+            "Per-frame factor by which a new sample's frames keep its miss on the last "
+            "published frame (0: not carried over): higher is smoother and lags more "
             "(README, Known limits).", float_range=(0.0, 0.99))
         self.use_hands: bool = declare(
             self, "use_hands", False,

@@ -446,19 +446,19 @@ class StreamConfig:
 #: poses late, never a burst (module docstring). One network call from t = 1000 every second
 #: window over up to 64 frames, the seam carried over (seam_decay 0.7: at 0.9 the old miss
 #: lingered and the frames lagged their own window's estimate, 6.0 ± 0.8 mm worse on 48 val
-#: slices, README, Known limits); live guidance with the
-#: height-gated "streamed" skating term and one LM iteration (a second changed nothing
-#: measurable). On 32 held-out 128-frame slices (step 31,785, skating weight 100): 67.9 mm,
-#: foot skate 0.27 (offline + post guidance: 44.9 mm, 0.31; mocap 0.73); step 36,993: 70.2 mm,
-#: 0.28 (offline 35.2, 0.33); on 24 slices with step 36,993, weight 30 (now): 60.0 mm, 0.59
-#: against weight 100's 66.5, 0.22 (unguided 59.6, 1.89; mocap 0.81); on 48 slices with step
-#: 42,121 (now): 52.3 mm, 0.53 (offline + post guidance: 33.4 mm, 0.37) (README, Known limits).
+#: slices); live guidance with the height-gated "streamed" skating term and one LM iteration
+#: (a second changed nothing measurable). On 32 held-out 128-frame slices (step 31,785,
+#: skating weight 100): 67.9 mm, foot skate 0.27 (offline + post guidance: 44.9 mm, 0.31;
+#: mocap 0.73); step 36,993: 70.2 mm, 0.28 (offline 35.2, 0.33); on 24 slices with step
+#: 36,993, weight 30 (now): 60.0 mm, 0.59 against weight 100's 66.5, 0.22 (unguided 59.6,
+#: 1.89; mocap 0.81); on 48 slices with step 42,121 (now): 52.3 mm, 0.53 (offline + post
+#: guidance: 33.4 mm, 0.37) (README, Known limits).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.7, sample_every=2,
                            guidance="live", guidance_iters=1)
 #: The estimator's `stream_mode` → its preset, whose settings are the defaults of the node's
-#: window, hop, lookahead, steps, warm_start, warm_steps, t_restart, guidance and
-#: guidance_iters parameters.
+#: window, hop, lookahead, steps, warm_start, warm_steps, t_restart, guidance, guidance_iters,
+#: live_skate_weight and seam_decay parameters.
 STREAM_PRESETS: dict[str, StreamConfig] = {"windowed": StreamConfig(), "low_latency": LOW_LATENCY}
 
 
