@@ -99,6 +99,8 @@ class TrainConfig:
     #: `LossConfig.end_frames` / `end_weight` of the training loss (0 frames: every frame alike).
     end_frames: int = 0
     end_weight: float = 1.0
+    #: Dropout while training (`EgoDenoiser.set_dropout`); None: the model config's.
+    dropout: float | None = None
 
     def __post_init__(self) -> None:
         """Reject settings the loop cannot run with, naming the field."""
@@ -112,6 +114,8 @@ class TrainConfig:
             raise ValueError(f"joint_loss must be finite and >= 0, got {self.joint_loss}")
         if not 0.0 <= self.time_warp < 1.0:
             raise ValueError(f"time_warp must be in [0, 1), got {self.time_warp}")
+        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         # Its checks, before any data loads.
         LossConfig(noise_weighting=self.noise_weighting, end_frames=self.end_frames,
                    end_weight=self.end_weight)
@@ -272,6 +276,8 @@ def train(data_path: str | Path, out_dir: str | Path, model_config: DenoiserConf
         step = int(ckpt.name.split("_")[-1])
         ema_ckpt = ckpt.parent / EMA_DIR / ckpt.name
         ema_source = ema_ckpt if (ema_ckpt / "model.safetensors").is_file() else None
+    if config.dropout is not None:
+        model.set_dropout(config.dropout)
     ema: WeightAverage | None = None
     if config.ema_decay > 0 and rank == 0:
         ema = WeightAverage(model, config.ema_decay)

@@ -180,6 +180,26 @@ def test_load_official_layout_strictly(tmp_path: Path) -> None:
     assert load_denoiser(ckpt).state_dict().keys() == model.state_dict().keys()
 
 
+def test_set_dropout_drops_only_in_training() -> None:
+    torch.manual_seed(0)
+    model = EgoDenoiser(TINY)
+    x = torch.randn(2, 10, 496)
+    Ts = _walk(11)
+    args = (x, torch.tensor([1, 500]), Ts[None, 1:].expand(2, -1, -1),
+            relative_cpf_motion(Ts)[None].expand(2, -1, -1))
+    model.train()
+    assert torch.equal(model(*args), model(*args))  # TINY trains without dropout
+    model.eval()
+    before = model(*args)
+    model.set_dropout(0.3)
+    assert model.config.dropout_p == TINY.dropout_p  # the weights' config is kept
+    torch.testing.assert_close(model(*args), before, rtol=0, atol=0)
+    model.train()
+    assert not torch.allclose(model(*args), model(*args))
+    with pytest.raises(ValueError, match="dropout"):
+        model.set_dropout(1.0)
+
+
 def test_load_rejects_missing_key(tmp_path: Path) -> None:
     _write_official_layout(tmp_path, TINY, drop_key="decoder_layers.0.rotary_emb.freqs")
     with pytest.raises(ValueError, match="missing.*rotary_emb.freqs"):

@@ -110,7 +110,7 @@ def test_train_init_ema_and_resume(tmp_path: Path, data: Path) -> None:
     config = TrainConfig(batch_size=2, subseq_len=32, max_steps=7, warmup_steps=2,
                          lr_schedule="cosine", schedule_origin=3, ema_decay=0.5,
                          checkpoint_every=2, keep_checkpoints=0, val_every=100, log_every=1,
-                         time_warp=0.2)
+                         time_warp=0.2, dropout=0.1)
     run = tmp_path / "run"
     train(data, run, TINY, config, init=init_dir)
     steps = sorted(int(p.name.split("_")[-1]) for p in run.glob("checkpoints_*"))
@@ -118,6 +118,7 @@ def test_train_init_ema_and_resume(tmp_path: Path, data: Path) -> None:
     assert sorted(int(p.name.split("_")[-1]) for p in (run / EMA_DIR).glob("checkpoints_*")) \
         == steps
     raw, avg = load_denoiser(run), load_denoiser(run / EMA_DIR)
+    assert raw.config == TINY  # trained with dropout 0.1; the weights' config is kept
     assert not torch.equal(raw.state_dict()["latent_from_cond.weight"],
                            avg.state_dict()["latent_from_cond.weight"])
     with open(run / "trainlog.csv", newline="") as f:
@@ -287,6 +288,8 @@ def test_time_warped_windows_replay_the_source_at_another_speed(data: Path) -> N
         TrainingSet(data, split="train").warped_windows(seq, var, start, np.array([1.0]), 8)
     with pytest.raises(ValueError, match="time_warp"):
         TrainConfig(time_warp=-0.1)
+    with pytest.raises(ValueError, match="dropout"):
+        TrainConfig(dropout=1.0)
 
 
 @needs_data

@@ -69,6 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="weigh each window's K newest frames --end-weight times the others "
                         "(what the low-latency stream publishes); 0: every frame alike")
     p.add_argument("--end-weight", type=float, default=1.0, metavar="E")
+    p.add_argument("--dropout", type=float, default=None, metavar="P",
+                   help="dropout while training (e.g. 0.1 to fine-tune weights trained "
+                        "without); the checkpoint's config keeps its own; default: the config's")
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser("export-checkpoint",
@@ -181,7 +184,7 @@ def _train(args: argparse.Namespace) -> int:
         val_every=args.val_every, seed=args.seed, no_shape=args.no_shape,
         joint_loss=args.joint_loss, time_warp=args.time_warp,
         noise_weighting=args.noise_weighting, end_frames=args.end_frames,
-        end_weight=args.end_weight,
+        end_weight=args.end_weight, dropout=args.dropout,
     )
     out = train(args.data, args.out, args.config, config, args.device,
                 resume=not args.no_resume, init=args.init)

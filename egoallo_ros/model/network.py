@@ -94,6 +94,8 @@ class TransformerBlock(nn.Module):
         self.mlp_act = _activation(config.activation)
         self.mlp1 = nn.Linear(config.d_feedforward, d)
         self.mlp_dropout = nn.Dropout(config.dropout_p)
+        #: Attention dropout in training mode; `EgoDenoiser.set_dropout` changes both.
+        self.attn_dropout_p = config.dropout_p
         if config.noise_conditioning == "film":
             self.norm_no_learnable = nn.LayerNorm(config.d_feedforward, elementwise_affine=False)
             self.mlp_film_cond_proj = nn.Linear(config.d_noise_emb, 2 * config.d_feedforward,
@@ -111,7 +113,7 @@ class TransformerBlock(nn.Module):
             cos, sin = rope
             q = RotaryEmbedding.rotate(q, cos[: q.shape[-2]], sin[: q.shape[-2]])
             k = RotaryEmbedding.rotate(k, cos[: k.shape[-2]], sin[: k.shape[-2]])
-        p = self.config.dropout_p if self.training else 0.0
+        p = self.attn_dropout_p if self.training else 0.0
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
         return out.transpose(1, 2).flatten(-2)
 
@@ -182,6 +184,19 @@ class EgoDenoiser(nn.Module):
         self.decoder_layers = nn.ModuleList(
             TransformerBlock(config, use_cross_attention=True)
             for _ in range(config.decoder_layers))
+
+    def set_dropout(self, p: float) -> None:
+        """Dropout probability of every block in training mode (the config's until set).
+
+        A training choice, not part of the weights: e.g. fine-tuning weights trained without
+        it. `config` keeps the value they were built with; evaluation never drops.
+        """
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {p}")
+        for block in (*self.encoder_layers, *self.decoder_layers):
+            assert isinstance(block, TransformerBlock)
+            block.mlp_dropout.p = p
+            block.attn_dropout_p = p
 
     def make_cond(self, T_world_cpf: Tensor, T_cpf_tm1_cpf_t: Tensor,
                   hand_positions_wrt_cpf: Tensor | None = None) -> Tensor:
