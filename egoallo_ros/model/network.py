@@ -93,9 +93,8 @@ class TransformerBlock(nn.Module):
         self.mlp0 = nn.Linear(d, config.d_feedforward)
         self.mlp_act = _activation(config.activation)
         self.mlp1 = nn.Linear(config.d_feedforward, d)
+        #: Its p is the attention's dropout too (one probability, as the config's).
         self.mlp_dropout = nn.Dropout(config.dropout_p)
-        #: Attention dropout in training mode; `EgoDenoiser.set_dropout` changes both.
-        self.attn_dropout_p = config.dropout_p
         if config.noise_conditioning == "film":
             self.norm_no_learnable = nn.LayerNorm(config.d_feedforward, elementwise_affine=False)
             self.mlp_film_cond_proj = nn.Linear(config.d_noise_emb, 2 * config.d_feedforward,
@@ -113,7 +112,7 @@ class TransformerBlock(nn.Module):
             cos, sin = rope
             q = RotaryEmbedding.rotate(q, cos[: q.shape[-2]], sin[: q.shape[-2]])
             k = RotaryEmbedding.rotate(k, cos[: k.shape[-2]], sin[: k.shape[-2]])
-        p = self.attn_dropout_p if self.training else 0.0
+        p = self.mlp_dropout.p if self.training else 0.0
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
         return out.transpose(1, 2).flatten(-2)
 
@@ -196,7 +195,6 @@ class EgoDenoiser(nn.Module):
         for block in (*self.encoder_layers, *self.decoder_layers):
             assert isinstance(block, TransformerBlock)
             block.mlp_dropout.p = p
-            block.attn_dropout_p = p
 
     def make_cond(self, T_world_cpf: Tensor, T_cpf_tm1_cpf_t: Tensor,
                   hand_positions_wrt_cpf: Tensor | None = None) -> Tensor:
