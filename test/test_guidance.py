@@ -38,7 +38,7 @@ from egoallo_ros.geometry import (
     so3_exp,
     so3_log,
 )
-from egoallo_ros.guidance.banded import BlockBanded, PENTADIAGONAL_MIN_BLOCK
+from egoallo_ros.guidance.banded import block_jacobi_pcg, BlockBanded, PENTADIAGONAL_MIN_BLOCK
 from egoallo_ros.guidance.dense import autograd_system, solve_lm_dense
 from egoallo_ros.guidance.lie import q2m, qmul, se3_jl_inv, so3_jl_inv, so3_jr_inv
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
@@ -193,6 +193,93 @@ def test_banded_solve_flags_indefinite_systems_with_nan() -> None:
         assert torch.isnan(x[1]).any()
 
 
+def _random_banded(B: int, T: int, n: int, m: int, coupling: float) -> BlockBanded:
+    """A random SPD block-banded system with two groups of variables per frame.
+
+    The first n − m variables have bandwidth 1, the last m bandwidth 2; terms within a frame
+    couple the two groups, `coupling` times as strong as their own.
+    """
+    N, s = T * n, n - m
+    H = torch.eye(N, dtype=torch.float64).repeat(B, 1, 1)
+    frames = torch.arange(T)
+    for t in range(T):
+        for cols, scale in (
+                ([f * n + v for f in frames[t:t + 2] for v in range(s)], 1.0),
+                ([f * n + v for f in frames[t:t + 3] for v in range(s, n)], 1.0),
+                ([t * n + v for v in range(n)], coupling)):
+            Jt = scale * torch.randn(B, len(cols), len(cols), dtype=torch.float64)
+            idx = torch.tensor(cols)
+            H[:, idx[:, None], idx[None, :]] += Jt.mT @ Jt
+    H4 = H.reshape(B, T, n, T, n)
+    return BlockBanded(H4[:, frames, :, frames].transpose(0, 1),
+                       H4[:, frames[1:], :, frames[:-1]].transpose(0, 1),
+                       H4[:, frames[2:], :, frames[:-2]].transpose(0, 1)[..., s:, s:])
+
+
+def test_block_jacobi_pcg_solves_the_whole_system() -> None:
+    torch.manual_seed(1)
+    B, T, n, m = 2, 12, 20, 8
+    band = _random_banded(B, T, n, m, coupling=0.3)
+    H = band.to_dense()
+    lam = torch.tensor([1e-3, 0.5], dtype=torch.float64)
+    rhs = torch.randn(B, T, n, dtype=torch.float64)
+    ref = torch.linalg.solve(H + lam[:, None, None] * torch.eye(T * n, dtype=torch.float64),
+                             rhs.reshape(B, -1, 1))[..., 0].reshape(B, T, n)
+    # Sub-systems and their factors are the dense matrix's.
+    for group in (slice(0, 5), slice(9, 16), slice(n - m, n)):  # bandwidth 1, mixed, 2
+        sub = band.restrict(group)
+        flat = (torch.arange(T)[:, None] * n + torch.arange(n)[group]).reshape(-1)
+        torch.testing.assert_close(sub.to_dense(), H[:, flat][:, :, flat])
+        solve = sub.factor(lam)
+        for _ in range(2):
+            r = torch.randn(B, T, group.stop - group.start, dtype=torch.float64)
+            torch.testing.assert_close(solve(r), sub.solve(r, lam))
+    groups = [slice(0, n - m), slice(n - m, n)]
+    x = block_jacobi_pcg(band, rhs, lam, groups, rtol=1e-13, max_iters=200)
+    torch.testing.assert_close(x, ref, atol=1e-9, rtol=1e-9)
+    # One group holding every variable: the preconditioner is the inverse, one step solves it.
+    x1 = block_jacobi_pcg(band, rhs, lam, [slice(0, n)], rtol=1e-13, max_iters=1)
+    torch.testing.assert_close(x1, ref, atol=1e-9, rtol=1e-9)
+    # Weakly coupled groups converge in a few steps, strongly coupled ones take more.
+
+    def residual(system: BlockBanded) -> float:
+        x = block_jacobi_pcg(system, rhs, lam, groups, rtol=0.0, max_iters=3)
+        return float((rhs - system.matvec(x) - lam[:, None, None] * x).norm() / rhs.norm())
+    assert residual(_random_banded(B, T, n, m, 0.05)) < 1e-6
+    assert residual(_random_banded(B, T, n, m, 3.0)) > 0.1
+    # An indefinite group gives NaN for that entry only (the LM rejects the step).
+    bad = BlockBanded(band.diag.clone(), band.off1, band.off2)
+    bad.diag[1, 4, 2, 2] = -1e3
+    xb = block_jacobi_pcg(bad, rhs, lam, groups, rtol=1e-13, max_iters=50)
+    assert bool(torch.isfinite(xb[0]).all()) and bool(torch.isnan(xb[1]).any())
+
+
+def test_reprojection_steps_match_the_exact_solve(model: BodyModel) -> None:
+    # The hands' reprojection systems go to conjugate gradients; their steps must stay those of
+    # the exact solve in all but rounding, and LM then reaches the same cost.
+    clip = make_clip(model, 48, S=2, arm_noise=0.2, hand_noise=0.2, seed=5)
+    hands = clip_hand_observations(model, clip)
+    params = replace(GuidanceParams.defaults("hamer_reproj2", "post"), cost_tolerance=0.0,
+                     parameter_tolerance=0.0, gradient_tolerance=0.0)
+    problem = build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands)
+    system = problem.linearize(problem.evaluate(problem.q_init))
+    assert len(system.groups) == 3  # left hand, right hand, body
+    lam = torch.tensor([0.1, 1e-4])
+    exact = system.solve(lam, exact=True)
+
+    def model_decrease(x: torch.Tensor) -> torch.Tensor:  # −(gᵀx + ½ xᵀ(JᵀJ + λI)x)
+        S = x.shape[0]
+        return -((system.g * x).reshape(S, -1).sum(-1) + 0.5 * system.quadratic(x)
+                 + 0.5 * lam * x.reshape(S, -1).square().sum(-1))
+    ratio = model_decrease(system.solve(lam)) / model_decrease(exact)
+    assert bool((ratio > 0.999).all()) and bool((ratio < 1.0 + 1e-4).all())
+    cg = solve_lm(problem, max_iters=10)
+    ref = solve_lm(problem, max_iters=10,
+                   linear_solver=lambda system, lam: system.solve(lam, exact=True))
+    torch.testing.assert_close(cg.costs[-1], ref.costs[-1], rtol=1e-3, atol=0)
+    assert float(cg.costs[-1].max()) < 0.5 * float(cg.costs[0].min())
+
+
 def test_forward_kinematics_matches_body_model(model: BodyModel) -> None:
     clip = make_clip(model, 6, S=2, hand_noise=0.2)
     hands = clip_hand_observations(model, clip)
@@ -230,9 +317,11 @@ def test_dense_reference_takes_the_same_steps(model: BodyModel, mode: str) -> No
     torch.testing.assert_close(system.to_dense() / scale, dense.H / scale, atol=1e-10, rtol=0)
     torch.testing.assert_close(system.g, dense.g, atol=1e-9 * dense.g.abs().max(), rtol=0)
     lam = torch.tensor([0.1, 1e-4], dtype=torch.float64)[:S]
-    torch.testing.assert_close(system.solve(lam), dense.solve(lam), atol=1e-9, rtol=1e-9)
-    # Whole LM runs agree step for step.
-    ours = solve_lm(problem, max_iters=iters)
+    torch.testing.assert_close(system.solve(lam, exact=True), dense.solve(lam),
+                               atol=1e-9, rtol=1e-9)
+    # Whole LM runs agree step for step (with the exact solve: reprojection's is inexact).
+    ours = solve_lm(problem, max_iters=iters,
+                    linear_solver=lambda system, lam: system.solve(lam, exact=True))
     ref = solve_lm_dense(problem, "autograd", max_iters=iters)
     assert torch.equal(ours.accepted, ref.accepted)
     torch.testing.assert_close(ours.costs, ref.costs, rtol=1e-9, atol=0)

@@ -27,6 +27,7 @@ hand-joint chains) use block cyclic reduction everywhere: few, larger batched ke
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 
@@ -88,16 +89,37 @@ class BlockBanded:
         return [self.diag, self.off1, off2][: self.bandwidth + 1]
 
     def matvec(self, x: Tensor) -> Tensor:
-        """H @ x for x (B, T, n) -> (B, T, n)."""
-        y = (self.diag @ x[..., None])[..., 0]
-        for d, band in enumerate(self.bands()[1:], start=1):
-            if band is None or band.shape[1] == 0:
-                continue
-            lower = (band @ x[:, :-d, :, None])[..., 0]
-            upper = (band.transpose(-1, -2) @ x[:, d:, :, None])[..., 0]
-            y = y + torch.nn.functional.pad(lower, (0, 0, d, 0))
-            y = y + torch.nn.functional.pad(upper, (0, 0, 0, d))
+        """H @ x for x (B, T, n) -> (B, T, n).
+
+        As per-frame contractions (einsum) and the second band on its own m × m blocks:
+        batched matrix-vector `@` on CPU took 1.3 ms for one band at T = 128, n = 117, against
+        0.16 ms.
+        """
+        y = torch.einsum("btij,btj->bti", self.diag, x)
+        if self.off1 is not None and self.off1.shape[1] > 0:
+            y[:, 1:] += torch.einsum("btij,btj->bti", self.off1, x[:, :-1])
+            y[:, :-1] += torch.einsum("btji,btj->bti", self.off1, x[:, 1:])
+        if self.off2 is not None and self.off2.shape[1] > 0:
+            s = self.diag.shape[-1] - self.off2.shape[-1]
+            y[:, 2:, s:] += torch.einsum("btij,btj->bti", self.off2, x[:, :-2, s:])
+            y[:, :-2, s:] += torch.einsum("btji,btj->bti", self.off2, x[:, 2:, s:])
         return y
+
+    def restrict(self, group: slice) -> BlockBanded:
+        """The same band structure on a contiguous range of each frame's variables (views)."""
+        n = self.diag.shape[-1]
+        start, stop, _ = group.indices(n)
+        off2 = None
+        if self.off2 is not None:
+            s = n - self.off2.shape[-1]
+            if start >= s:
+                off2 = self.off2[:, :, start - s:stop - s, start - s:stop - s]
+            elif stop > s:
+                full = self.bands()[2]
+                assert full is not None
+                off2 = full[:, :, group, group]
+        return BlockBanded(self.diag[:, :, group, group],
+                           None if self.off1 is None else self.off1[:, :, group, group], off2)
 
     def to_dense(self) -> Tensor:
         """The full symmetric matrix (B, T·n, T·n); only for references and small T."""
@@ -119,7 +141,7 @@ class BlockBanded:
 
         Small systems (`DENSE_MAX_WORK`; `dense` forces either way) are solved as one dense
         matrix. On the CPU (`lapack`: None = there, False forces the torch paths), blocks
-        larger than `LAPACK_MIN_BLOCK` with bandwidth ≥ 1 go to `band_cholesky_solve`. The
+        larger than `LAPACK_MIN_BLOCK` with bandwidth ≥ 1 go to `band_cholesky`. The
         torch paths group K = bandwidth frames per super-frame (a block-tridiagonal matrix):
         tiny blocks (≤ 16, the 3×3 joint chains) are solved by block cyclic reduction, others
         by the sequential block Cholesky. Blocks of `PENTADIAGONAL_MIN_BLOCK` or more with
@@ -132,13 +154,11 @@ class BlockBanded:
         B, T, n, _ = self.diag.shape
         bw = self.bandwidth
         if dense is None:
-            dense = group is None and B * (T * n) ** 3 <= DENSE_MAX_WORK
+            dense = group is None and self._small()
         if dense:
             return self._solve_dense(rhs, damping)
-        if lapack is None:
-            lapack = self.diag.device.type == "cpu" and n > LAPACK_MIN_BLOCK
-        if lapack and group is None and bw >= 1 and T >= 2:
-            return band_cholesky_solve(self.diag, self.off1, self.off2, rhs, damping)
+        if group is None and self._takes_lapack(lapack):
+            return band_cholesky(self.diag, self.off1, self.off2, damping).solve(rhs)
         reduce = group is None and n * max(bw, 1) <= 16
         if group is None and bw == 2 and T >= 3 and n >= PENTADIAGONAL_MIN_BLOCK:
             return self._solve_pentadiagonal(rhs, damping)
@@ -187,6 +207,28 @@ class BlockBanded:
         x = solver(D, C[:, 1:], rhs.reshape(B, M, size))
         return x.reshape(B, Tp, n)[:, :T]
 
+    def factor(self, damping: Tensor | float = 0.0) -> Callable[[Tensor], Tensor]:
+        """rhs (B, T, n) ↦ (H + damping·I)⁻¹ rhs, for many right-hand sides (a preconditioner).
+
+        Factored once where `solve` takes LAPACK's banded Cholesky; elsewhere each call solves
+        anew.
+        """
+        if not self._small() and self._takes_lapack(None):
+            return band_cholesky(self.diag, self.off1, self.off2, damping).solve
+        return lambda rhs: self.solve(rhs, damping)
+
+    def _small(self) -> bool:
+        """Whether the system is cheaper as one dense matrix (`DENSE_MAX_WORK`)."""
+        B, T, n, _ = self.diag.shape
+        return B * (T * n) ** 3 <= DENSE_MAX_WORK
+
+    def _takes_lapack(self, lapack: bool | None) -> bool:
+        """Whether the banded (not dense) solve goes to LAPACK (`lapack`: None = on the CPU)."""
+        T, n = self.diag.shape[1], self.diag.shape[-1]
+        if lapack is None:
+            lapack = self.diag.device.type == "cpu" and n > LAPACK_MIN_BLOCK
+        return lapack and self.bandwidth >= 1 and T >= 2
+
     def _solve_dense(self, rhs: Tensor, damping: Tensor | float) -> Tensor:
         """`solve` through the dense (T·n)² matrix (NaN where it is not positive definite)."""
         B, T, n, _ = self.diag.shape
@@ -234,19 +276,19 @@ def _blas_threads() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def band_cholesky_solve(D: Tensor, E1: Tensor | None, E2: Tensor | None, rhs: Tensor,
-                        damping: Tensor | float = 0.0) -> Tensor:
-    """(H + λI) x = rhs by LAPACK's banded Cholesky (?pbtrf, ?pbtrs), one system per batch.
+def band_cholesky(D: Tensor, E1: Tensor | None, E2: Tensor | None,
+                  damping: Tensor | float = 0.0) -> BandCholesky:
+    """LAPACK's banded Cholesky (?pbtrf) of H + λI, one factor per batch entry.
 
     D (B, T, n, n) = H[t, t]; E1 (B, T-1, n, n) = H[t+1, t]; E2 (B, T-2, m, m) = the last m
-    rows and columns of H[t+2, t] (zero elsewhere); rhs (B, T, n); λ (B,) or scalar; CPU
-    tensors. In frame-major order H has kd = max(2n − 1, 2n + max(a − b) over E2's nonzeros)
+    rows and columns of H[t+2, t] (zero elsewhere); λ (B,) or scalar; CPU tensors. In
+    frame-major order H has kd = max(2n − 1, 2n + max(a − b) over E2's nonzeros)
     sub-diagonals (3×3 joint blocks on the second band: 2n + 2). LAPACK's upper band storage
     ab[kd + c − r, r] = H[c, r] (c ≤ r) holds, in C order, row r of H's lower triangle:
     H[r, c] at flat r·kd + c + kd, so each block is copied in its own memory order through one
     strided view. D's upper triangle lands on the far band of the next row (kd ≥ 2n − 1
     keeps it clear of D's own entries): zeros go there first, and E1 and E2, written after,
-    put their values. A system that is not positive definite gives NaNs.
+    put their values.
     """
     B, T, n, _ = D.shape
     N = T * n
@@ -277,15 +319,82 @@ def band_cholesky_solve(D: Tensor, E1: Tensor | None, E2: Tensor | None, rhs: Te
     lam = torch.as_tensor(damping, dtype=D.dtype).expand(B)
     ab.view(B, N, L)[:, :, kd] += lam[:, None]
     bands = ab.detach().numpy()  # not differentiable: the LM solves under no_grad anyway
-    b_np = rhs.detach().reshape(B, N).numpy()
-    x = np.full((B, N), np.nan, dtype=bands.dtype)
-    pbtrf, pbtrs = get_lapack_funcs(("pbtrf", "pbtrs"), (bands,))
+    pbtrf = get_lapack_funcs("pbtrf", (bands,))
+    factors: list[np.ndarray | None] = []
     with _blas_threads().limit(limits=torch.get_num_threads(), user_api="blas"):
         for i in range(B):
             factor, info = pbtrf(bands[i].reshape(N, L).T, lower=0, overwrite_ab=1)
-            if info == 0:
-                x[i], _ = pbtrs(factor, b_np[i], lower=0)
-    return torch.from_numpy(x).reshape(B, T, n)
+            factors.append(factor if info == 0 else None)
+    return BandCholesky(factors, T, n)
+
+
+@dataclass
+class BandCholesky:
+    """`band_cholesky`'s factors (None where H + λI is not positive definite) and its shape."""
+
+    factors: list[np.ndarray | None]
+    T: int
+    n: int
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """x (B, T, n) with (H + λI) x = rhs (B, T, n); NaN where there is no factor."""
+        B, N = len(self.factors), self.T * self.n
+        b_np = rhs.detach().reshape(B, N).numpy()
+        x = np.full((B, N), np.nan, dtype=b_np.dtype)
+        with _blas_threads().limit(limits=torch.get_num_threads(), user_api="blas"):
+            for i, factor in enumerate(self.factors):
+                if factor is not None:
+                    pbtrs = get_lapack_funcs("pbtrs", (factor,))
+                    x[i], _ = pbtrs(factor, b_np[i], lower=0)
+        return torch.from_numpy(x).reshape(B, self.T, self.n)
+
+
+def block_jacobi_pcg(H: BlockBanded, rhs: Tensor, damping: Tensor | float,
+                     groups: list[slice], rtol: float, max_iters: int) -> Tensor:
+    """(H + λI) x = rhs (B, T, n) by conjugate gradients, preconditioned block-Jacobi by group.
+
+    The preconditioner is the exact banded solve of H + λI restricted to each group of
+    variables (`groups`: ranges partitioning each frame's n variables), the couplings
+    between groups left out; each group is factored once. Where those couplings are weak (the
+    hands' reprojection terms against the body's), a step or two of CG gives the whole
+    solution for a fraction of the whole band's factorization. Stops per batch entry when the
+    preconditioned residual norm √(rᵀM⁻¹r) falls to `rtol` of its start, or after
+    `max_iters`; NaN where a group's system is not positive definite.
+    """
+    B = rhs.shape[0]
+    lam = torch.as_tensor(damping, dtype=rhs.dtype, device=rhs.device).expand(B)
+    solvers = [(group, H.restrict(group).factor(lam)) for group in groups]
+
+    def precondition(r: Tensor) -> Tensor:
+        z = torch.empty_like(r)
+        for group, solve in solvers:
+            z[:, :, group] = solve(r[:, :, group].contiguous()).to(r.device)
+        return z
+
+    def dot(a: Tensor, b: Tensor) -> Tensor:
+        return (a * b).reshape(B, -1).sum(-1)
+
+    x = torch.zeros_like(rhs)
+    r = rhs.clone()
+    z = precondition(r)
+    p = z.clone()
+    rz = dot(r, z)
+    stop = (rtol * rtol) * rz
+    active = rz > stop
+    for _ in range(max_iters):
+        if not bool(active.any()):
+            break
+        on = active[:, None, None]
+        Ap = H.matvec(p) + lam[:, None, None] * p
+        alpha = (rz / dot(p, Ap))[:, None, None]
+        x = torch.where(on, x + alpha * p, x)  # finished entries keep theirs
+        r = torch.where(on, r - alpha * Ap, r)
+        z = precondition(r)
+        rz_next = dot(r, z)
+        p = torch.where(on, z + (rz_next / rz)[:, None, None] * p, p)
+        rz = torch.where(active, rz_next, rz)
+        active = active & (rz_next > stop)
+    return torch.where(torch.isfinite(stop)[:, None, None], x, torch.nan)
 
 
 def _cholesky(A: Tensor) -> Tensor:

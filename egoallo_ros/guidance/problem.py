@@ -47,7 +47,7 @@ from egoallo_ros.geometry import (
     so3_exp,
     so3_log,
 )
-from egoallo_ros.guidance.banded import BlockBanded
+from egoallo_ros.guidance.banded import block_jacobi_pcg, BlockBanded
 from egoallo_ros.guidance.lie import q2m, qconj, qmul, se3_jl_inv, skew, so3_jr_inv
 from egoallo_ros.guidance.observations import AriaWristObservations, HandObservations
 from egoallo_ros.guidance.params import GuidanceParams
@@ -55,6 +55,12 @@ from egoallo_ros.guidance.params import GuidanceParams
 NUM_BODY = 21
 TORSO_JOINTS: tuple[int, ...] = (0, 1, 2, 5, 8)  # hips, spine1..3 (21-joint indexing)
 WRISTS: tuple[int, int] = (LEFT_WRIST, RIGHT_WRIST)
+#: Where the conjugate-gradient solve stops: this fraction of the starting preconditioned
+#: residual norm, or this many iterations. On the hand-reprojection systems (synthetic clip,
+#: T = 128) two iterations reach it; one already gives 99.997 % of the exact step's model
+#: decrease.
+PCG_RTOL = 1e-3
+PCG_MAX_ITERS = 10
 #: Reprojected joints per side: the wrist, then its 15 SMPL-H hand joints (= MANO 0..15).
 REPROJ_JOINTS: tuple[tuple[int, ...], tuple[int, ...]] = (
     (LEFT_WRIST, *range(21, 36)), (RIGHT_WRIST, *range(36, 51)))
@@ -119,6 +125,22 @@ class _Layout:
         self.coupled_joints = sorted((j for j in range(J) if touched[j]),
                                      key=lambda j: (j < NUM_BODY, j))
         self.free_joints = [j for j in range(J) if not touched[j]]
+        # Coupled hand joints (reprojection) meet the body's only through the arm chains, whose
+        # reprojected keypoints weigh little against the body terms: the conjugate-gradient
+        # solve's preconditioner treats each hand and the body as separate systems.
+        side = {j: k for k, w in enumerate(WRISTS) for j in range(J) if j >= NUM_BODY
+                and sign[j, w] != 0}
+        members: dict[int, list[int]] = {}
+        for i, j in enumerate(self.coupled_joints):
+            members.setdefault(side.get(j, -1), []).append(i)
+        #: Ranges of the coupled variables (3 per joint): one per hand, then the body (the
+        #: coupled order keeps each contiguous); empty where no hand joint is coupled (the
+        #: system is then solved exactly).
+        self.coupled_groups: list[slice] = [] if len(members) < 2 else [
+            slice(3 * members[k][0], 3 * members[k][-1] + 3)
+            for k in sorted(members, key=lambda k: (k < 0, k))]
+        assert sum(g.stop - g.start for g in self.coupled_groups) in (0, 3 * len(
+            self.coupled_joints)), "coupled groups must be contiguous"
         # FK in level order: each level is a contiguous slice, its parents one gather.
         plan, unorder = level_plan(parents, J)
         self.fk_order = torch.tensor([j for joints, _ in plan for j in joints], device=device)
@@ -237,6 +259,8 @@ class LinearSystem:
     coupled_joints: list[int]
     free_joints: list[int]
     g: Tensor
+    #: Groups of coupled variables for `block_jacobi_pcg`'s preconditioner; empty: exact.
+    groups: list[slice] = field(default_factory=list)
 
     def _split(self, x: Tensor) -> tuple[Tensor, Tensor]:
         S, T, _, _ = x.shape
@@ -253,12 +277,21 @@ class LinearSystem:
             out[:, :, self.free_joints] = xf.reshape(S, -1, T, 3).permute(0, 2, 1, 3)
         return out
 
-    def solve(self, damping: Tensor) -> Tensor:
-        """δ (S, T, J, 3) solving (JᵀJ + λI) δ = −g, λ (S,)."""
+    def solve(self, damping: Tensor, exact: bool = False) -> Tensor:
+        """δ (S, T, J, 3) solving (JᵀJ + λI) δ = −g, λ (S,).
+
+        With `groups` the coupled part is solved by preconditioned conjugate gradients, to
+        `PCG_RTOL` (the LM's predicted decrease is computed from δ, so an inexact step stays
+        consistent); `exact` factors it whole instead.
+        """
         bc, bf = self._split(-self.g)
         xc, xf = bc, bf
         if self.coupled is not None:
-            xc = self.coupled.solve(bc, damping)
+            if self.groups and not exact:
+                xc = block_jacobi_pcg(self.coupled, bc, damping, self.groups, PCG_RTOL,
+                                      PCG_MAX_ITERS)
+            else:
+                xc = self.coupled.solve(bc, damping)
         if self.chains is not None:
             xf = self.chains.solve(bf, damping.repeat_interleave(len(self.free_joints)))
         return self._merge(xc, xf)
@@ -741,7 +774,7 @@ class GuidanceProblem:
                 return x[:, :, fj].permute(0, 2, 1, 3, 4).reshape(S * len(fj), x.shape[1], 3, 3)
             has_vel = any(j < nb for j in fj)
             chains = BlockBanded(chain(jd), chain(j1), chain(j2) if has_vel else None)
-        return LinearSystem(coupled, chains, cj, fj, g)
+        return LinearSystem(coupled, chains, cj, fj, g, self.layout.coupled_groups)
 
     @staticmethod
     def _pair(jd: Tensor, j1: Tensor, g: Tensor, Ja: Tensor, Jb: Tensor, r: Tensor,

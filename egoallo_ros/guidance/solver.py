@@ -36,9 +36,11 @@ LinearSolver = Callable[[LinearSystem, Tensor], Tensor]
 
 
 class LMSystem(Protocol):
-    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3)."""
+    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3) and δᵀJᵀJδ (S,)."""
 
     g: Tensor
+
+    def quadratic(self, x: Tensor) -> Tensor: ...
 
 
 SystemT = TypeVar("SystemT", bound=LMSystem)
@@ -154,11 +156,11 @@ def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
         delta = linear_solver(system, lam)
         if callback is not None:
             callback(it, ev, system, delta)
-        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ; with (JᵀJ + λI)δ = −g solved
-        # exactly, δᵀJᵀJδ = −gᵀδ − λ‖δ‖², which saves a banded mat-vec per iteration.
+        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ, from δ itself: the solve may be
+        # inexact (conjugate gradients).
         S_ = delta.reshape(S, -1)
         g_delta = (system.g.reshape(S, -1) * S_).sum(-1)
-        predicted = cost + g_delta - lam * S_.square().sum(-1)
+        predicted = cost + 2.0 * g_delta + system.quadratic(delta)
         new_quats = problem.retract(quats, delta)
         ev_new = problem.evaluate(new_quats)
         new_cost = ev_new.cost
