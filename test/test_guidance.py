@@ -263,7 +263,7 @@ def test_reprojection_steps_match_the_exact_solve(model: BodyModel) -> None:
                      parameter_tolerance=0.0, gradient_tolerance=0.0)
     problem = build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands)
     system = problem.linearize(problem.evaluate(problem.q_init))
-    assert len(system.groups) == 3  # left hand, right hand, body
+    assert len(system.groups) == 3 and system.inexact  # left hand, right hand, body
     lam = torch.tensor([0.1, 1e-4])
     exact = system.solve(lam, exact=True)
 

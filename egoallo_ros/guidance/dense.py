@@ -37,6 +37,7 @@ class DenseSystem:
 
     H: Tensor
     g: Tensor
+    inexact: bool = False
 
     def solve(self, damping: Tensor) -> Tensor:
         N = self.H.shape[-1]

@@ -281,8 +281,8 @@ class LinearSystem:
         """δ (S, T, J, 3) solving (JᵀJ + λI) δ = −g, λ (S,).
 
         With `groups` the coupled part is solved by preconditioned conjugate gradients, to
-        `PCG_RTOL` (the LM's predicted decrease is computed from δ, so an inexact step stays
-        consistent); `exact` factors it whole instead.
+        `PCG_RTOL` (`inexact`: the LM's predicted decrease then comes from δᵀJᵀJδ, so an
+        inexact step stays consistent); `exact` factors it whole instead.
         """
         bc, bf = self._split(-self.g)
         xc, xf = bc, bf
@@ -295,6 +295,11 @@ class LinearSystem:
         if self.chains is not None:
             xf = self.chains.solve(bf, damping.repeat_interleave(len(self.free_joints)))
         return self._merge(xc, xf)
+
+    @property
+    def inexact(self) -> bool:
+        """Whether `solve` (not `exact`) is conjugate gradients."""
+        return bool(self.groups) and self.coupled is not None
 
     def quadratic(self, x: Tensor) -> Tensor:
         """xᵀ(JᵀJ)x per sample, (S,)."""

@@ -31,14 +31,22 @@ from egoallo_ros.guidance.banded import BlockBanded
 from egoallo_ros.guidance.params import GuidanceParams
 from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
 
-#: (linear system, λ (S,)) -> δ (S, T, J, 3); swap in a dense solver for references.
+#: (linear system, λ (S,)) -> δ (S, T, J, 3); swap in a dense solver for references. Either
+#: exact or the system's own `solve` (LM's predicted decrease relies on it: `LMSystem.inexact`).
 LinearSolver = Callable[[LinearSystem, Tensor], Tensor]
 
 
 class LMSystem(Protocol):
-    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3) and δᵀJᵀJδ (S,)."""
+    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3) and xᵀJᵀJx (S,).
+
+    `inexact`: whether the system's own solve is (conjugate gradients); LM then takes δᵀJᵀJδ
+    from a mat-vec instead of the exact solve's identity.
+    """
 
     g: Tensor
+
+    @property
+    def inexact(self) -> bool: ...
 
     def quadratic(self, x: Tensor) -> Tensor: ...
 
@@ -156,11 +164,14 @@ def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
         delta = linear_solver(system, lam)
         if callback is not None:
             callback(it, ev, system, delta)
-        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ, from δ itself: the solve may be
-        # inexact (conjugate gradients).
+        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ; with (JᵀJ + λI)δ = −g solved
+        # exactly, δᵀJᵀJδ = −gᵀδ − λ‖δ‖², which saves a banded mat-vec per iteration.
         S_ = delta.reshape(S, -1)
         g_delta = (system.g.reshape(S, -1) * S_).sum(-1)
-        predicted = cost + 2.0 * g_delta + system.quadratic(delta)
+        if system.inexact:
+            predicted = cost + 2.0 * g_delta + system.quadratic(delta)
+        else:
+            predicted = cost + g_delta - lam * S_.square().sum(-1)
         new_quats = problem.retract(quats, delta)
         ev_new = problem.evaluate(new_quats)
         new_cost = ev_new.cost
