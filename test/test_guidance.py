@@ -235,22 +235,24 @@ def test_block_jacobi_pcg_solves_the_whole_system() -> None:
             r = torch.randn(B, T, group.stop - group.start, dtype=torch.float64)
             torch.testing.assert_close(solve(r), sub.solve(r, lam))
     groups = [slice(0, n - m), slice(n - m, n)]
-    x = block_jacobi_pcg(band, rhs, lam, groups, rtol=1e-13, max_iters=200)
+    x, _ = block_jacobi_pcg(band, rhs, lam, groups, rtol=1e-13, max_iters=200)
     torch.testing.assert_close(x, ref, atol=1e-9, rtol=1e-9)
     # One group holding every variable: the preconditioner is the inverse, one step solves it.
-    x1 = block_jacobi_pcg(band, rhs, lam, [slice(0, n)], rtol=1e-13, max_iters=1)
+    x1, _ = block_jacobi_pcg(band, rhs, lam, [slice(0, n)], rtol=1e-13, max_iters=1)
     torch.testing.assert_close(x1, ref, atol=1e-9, rtol=1e-9)
     # Weakly coupled groups converge in a few steps, strongly coupled ones take more.
 
     def residual(system: BlockBanded) -> float:
-        x = block_jacobi_pcg(system, rhs, lam, groups, rtol=0.0, max_iters=3)
-        return float((rhs - system.matvec(x) - lam[:, None, None] * x).norm() / rhs.norm())
+        x, r = block_jacobi_pcg(system, rhs, lam, groups, rtol=0.0, max_iters=3)
+        # the residual CG carries is the true one, up to rounding
+        torch.testing.assert_close(r, rhs - system.matvec(x) - lam[:, None, None] * x)
+        return float(r.norm() / rhs.norm())
     assert residual(_random_banded(B, T, n, m, 0.05)) < 1e-6
     assert residual(_random_banded(B, T, n, m, 3.0)) > 0.1
     # An indefinite group gives NaN for that entry only (the LM rejects the step).
     bad = BlockBanded(band.diag.clone(), band.off1, band.off2)
     bad.diag[1, 4, 2, 2] = -1e3
-    xb = block_jacobi_pcg(bad, rhs, lam, groups, rtol=1e-13, max_iters=50)
+    xb, _ = block_jacobi_pcg(bad, rhs, lam, groups, rtol=1e-13, max_iters=50)
     assert bool(torch.isfinite(xb[0]).all()) and bool(torch.isnan(xb[1]).any())
 
 
@@ -263,7 +265,7 @@ def test_reprojection_steps_match_the_exact_solve(model: BodyModel) -> None:
                      parameter_tolerance=0.0, gradient_tolerance=0.0)
     problem = build_problem(model, clip.T_world_cpf, clip.init, params, hands=hands)
     system = problem.linearize(problem.evaluate(problem.q_init))
-    assert len(system.groups) == 3 and system.inexact  # left hand, right hand, body
+    assert len(system.groups) == 3  # left hand, right hand, body
     lam = torch.tensor([0.1, 1e-4])
     exact = system.solve(lam, exact=True)
 
@@ -271,11 +273,15 @@ def test_reprojection_steps_match_the_exact_solve(model: BodyModel) -> None:
         S = x.shape[0]
         return -((system.g * x).reshape(S, -1).sum(-1) + 0.5 * system.quadratic(x)
                  + 0.5 * lam * x.reshape(S, -1).square().sum(-1))
-    ratio = model_decrease(system.solve(lam)) / model_decrease(exact)
+    step = system.step(lam)
+    assert step.curvature is not None and system.step(lam, exact=True).curvature is None
+    # δᵀJᵀJδ from CG's residual is the mat-vec's.
+    torch.testing.assert_close(step.curvature, system.quadratic(step.delta), rtol=1e-4, atol=0)
+    ratio = model_decrease(step.delta) / model_decrease(exact)
     assert bool((ratio > 0.999).all()) and bool((ratio < 1.0 + 1e-4).all())
     cg = solve_lm(problem, max_iters=10)
     ref = solve_lm(problem, max_iters=10,
-                   linear_solver=lambda system, lam: system.solve(lam, exact=True))
+                   linear_solver=lambda system, lam: system.step(lam, exact=True))
     torch.testing.assert_close(cg.costs[-1], ref.costs[-1], rtol=1e-3, atol=0)
     assert float(cg.costs[-1].max()) < 0.5 * float(cg.costs[0].min())
 
@@ -321,7 +327,7 @@ def test_dense_reference_takes_the_same_steps(model: BodyModel, mode: str) -> No
                                atol=1e-9, rtol=1e-9)
     # Whole LM runs agree step for step (with the exact solve: reprojection's is inexact).
     ours = solve_lm(problem, max_iters=iters,
-                    linear_solver=lambda system, lam: system.solve(lam, exact=True))
+                    linear_solver=lambda system, lam: system.step(lam, exact=True))
     ref = solve_lm_dense(problem, "autograd", max_iters=iters)
     assert torch.equal(ours.accepted, ref.accepted)
     torch.testing.assert_close(ours.costs, ref.costs, rtol=1e-9, atol=0)

@@ -350,7 +350,7 @@ class BandCholesky:
 
 
 def block_jacobi_pcg(H: BlockBanded, rhs: Tensor, damping: Tensor | float,
-                     groups: list[slice], rtol: float, max_iters: int) -> Tensor:
+                     groups: list[slice], rtol: float, max_iters: int) -> tuple[Tensor, Tensor]:
     """(H + λI) x = rhs (B, T, n) by conjugate gradients, preconditioned block-Jacobi by group.
 
     The preconditioner is the exact banded solve of H + λI restricted to each group of
@@ -359,7 +359,8 @@ def block_jacobi_pcg(H: BlockBanded, rhs: Tensor, damping: Tensor | float,
     hands' reprojection terms against the body's), a step or two of CG gives the whole
     solution for a fraction of the whole band's factorization. Stops per batch entry when the
     preconditioned residual norm √(rᵀM⁻¹r) falls to `rtol` of its start, or after
-    `max_iters`; NaN where a group's system is not positive definite.
+    `max_iters`. Returns x and its residual rhs − (H + λI)x (as CG updates it: no extra
+    mat-vec), both NaN where a group's system is not positive definite.
     """
     B = rhs.shape[0]
     lam = torch.as_tensor(damping, dtype=rhs.dtype, device=rhs.device).expand(B)
@@ -394,7 +395,8 @@ def block_jacobi_pcg(H: BlockBanded, rhs: Tensor, damping: Tensor | float,
         p = torch.where(on, z + (rz_next / rz)[:, None, None] * p, p)
         rz = torch.where(active, rz_next, rz)
         active = active & (rz_next > stop)
-    return torch.where(torch.isfinite(stop)[:, None, None], x, torch.nan)
+    ok = torch.isfinite(stop)[:, None, None]
+    return torch.where(ok, x, torch.nan), torch.where(ok, r, torch.nan)
 
 
 def _cholesky(A: Tensor) -> Tensor:

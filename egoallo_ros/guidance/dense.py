@@ -27,7 +27,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
+from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem, Step
 from egoallo_ros.guidance.solver import LMResult, solve_lm_with
 
 
@@ -37,7 +37,6 @@ class DenseSystem:
 
     H: Tensor
     g: Tensor
-    inexact: bool = False
 
     def solve(self, damping: Tensor) -> Tensor:
         N = self.H.shape[-1]
@@ -102,4 +101,4 @@ def solve_lm_dense(problem: GuidanceProblem,
                    max_iters: int | None = None) -> LMResult:
     """The same LM with a dense linear system (reference / baseline)."""
     return solve_lm_with(DenseProblem(problem, jacobian), max_iters,
-                         lambda system, lam: system.solve(lam))
+                         lambda system, lam: Step(system.solve(lam)))

@@ -29,26 +29,17 @@ from torch import Tensor
 
 from egoallo_ros.guidance.banded import BlockBanded
 from egoallo_ros.guidance.params import GuidanceParams
-from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem
+from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem, Step
 
-#: (linear system, λ (S,)) -> δ (S, T, J, 3); swap in a dense solver for references. Either
-#: exact or the system's own `solve` (LM's predicted decrease relies on it: `LMSystem.inexact`).
-LinearSolver = Callable[[LinearSystem, Tensor], Tensor]
+#: (linear system, λ (S,)) -> its step (δ, and δᵀJᵀJδ where inexact); swap in a dense solver
+#: for references.
+LinearSolver = Callable[[LinearSystem, Tensor], Step]
 
 
 class LMSystem(Protocol):
-    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3) and xᵀJᵀJx (S,).
-
-    `inexact`: whether the system's own solve is (conjugate gradients); LM then takes δᵀJᵀJδ
-    from a mat-vec instead of the exact solve's identity.
-    """
+    """What LM itself reads of a linearization: g = Jᵀr (S, T, J, 3)."""
 
     g: Tensor
-
-    @property
-    def inexact(self) -> bool: ...
-
-    def quadratic(self, x: Tensor) -> Tensor: ...
 
 
 SystemT = TypeVar("SystemT", bound=LMSystem)
@@ -71,9 +62,9 @@ class LMProblem(Protocol[SystemT_co]):
     def linearize(self, ev: Evaluation) -> SystemT_co: ...
 
 
-def banded_solver(system: LinearSystem, damping: Tensor) -> Tensor:
+def banded_solver(system: LinearSystem, damping: Tensor) -> Step:
     """The structured O(T) solve."""
-    return system.solve(damping)
+    return system.step(damping)
 
 
 def _decouple(band: BlockBanded, fixed: int) -> None:
@@ -94,13 +85,13 @@ def pinned_solver(fixed: int) -> LinearSolver:
     exactly the reduced normal equations of the free frames, so LM's predicted decrease stays
     consistent. Edits the system in place (it is rebuilt every iteration).
     """
-    def solve(system: LinearSystem, damping: Tensor) -> Tensor:
+    def solve(system: LinearSystem, damping: Tensor) -> Step:
         if fixed > 0:
             system.g[:, :fixed] = 0.0
             for band in (system.coupled, system.chains):
                 if band is not None:
                     _decouple(band, fixed)
-        return system.solve(damping)
+        return system.step(damping)
 
     return solve
 
@@ -140,7 +131,7 @@ def solve_lm(problem: GuidanceProblem, max_iters: int | None = None,
 
 
 def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
-                  linear_solver: Callable[[SystemT, Tensor], Tensor],
+                  linear_solver: Callable[[SystemT, Tensor], Step],
                   callback: Callable[[int, Evaluation, SystemT, Tensor], None] | None = None,
                   ) -> LMResult:
     """`solve_lm` for any problem and its own kind of linear system (the dense reference)."""
@@ -161,17 +152,18 @@ def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
             active = active & (grad_max >= P.gradient_tolerance)
         if not bool(active.any()):
             break
-        delta = linear_solver(system, lam)
+        step = linear_solver(system, lam)
+        delta = step.delta
         if callback is not None:
             callback(it, ev, system, delta)
         # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ; with (JᵀJ + λI)δ = −g solved
         # exactly, δᵀJᵀJδ = −gᵀδ − λ‖δ‖², which saves a banded mat-vec per iteration.
         S_ = delta.reshape(S, -1)
         g_delta = (system.g.reshape(S, -1) * S_).sum(-1)
-        if system.inexact:
-            predicted = cost + 2.0 * g_delta + system.quadratic(delta)
-        else:
+        if step.curvature is None:
             predicted = cost + g_delta - lam * S_.square().sum(-1)
+        else:  # an inexact solve (conjugate gradients) says δᵀJᵀJδ itself
+            predicted = cost + 2.0 * g_delta + step.curvature
         new_quats = problem.retract(quats, delta)
         ev_new = problem.evaluate(new_quats)
         new_cost = ev_new.cost
