@@ -274,9 +274,12 @@ def test_reprojection_steps_match_the_exact_solve(model: BodyModel) -> None:
         return -((system.g * x).reshape(S, -1).sum(-1) + 0.5 * system.quadratic(x)
                  + 0.5 * lam * x.reshape(S, -1).square().sum(-1))
     step = system.step(lam)
-    assert step.curvature is not None and system.step(lam, exact=True).curvature is None
+    assert step.residual_dot is not None and system.step(lam, exact=True).residual_dot is None
     # δᵀJᵀJδ from CG's residual is the mat-vec's.
-    torch.testing.assert_close(step.curvature, system.quadratic(step.delta), rtol=1e-4, atol=0)
+    d = step.delta.reshape(2, -1)
+    curvature = -(system.g.reshape(2, -1) * d).sum(-1) - lam * d.square().sum(-1) \
+        - step.residual_dot
+    torch.testing.assert_close(curvature, system.quadratic(step.delta), rtol=1e-4, atol=0)
     ratio = model_decrease(step.delta) / model_decrease(exact)
     assert bool((ratio > 0.999).all()) and bool((ratio < 1.0 + 1e-4).all())
     cg = solve_lm(problem, max_iters=10)

@@ -246,13 +246,14 @@ class Evaluation:
 
 @dataclass
 class Step:
-    """An LM step δ (S, T, J, 3) and, where it was solved inexactly, δᵀJᵀJδ (S,).
+    """An LM step δ (S, T, J, 3) and, where it was solved inexactly, δᵀr (S,).
 
-    None: the solve was exact, so δᵀJᵀJδ = −gᵀδ − λ‖δ‖² (the LM uses that identity).
+    r = −g − (JᵀJ + λI)δ is the solve's residual, so δᵀJᵀJδ = −gᵀδ − λ‖δ‖² − δᵀr; None: the
+    solve was exact (r = 0).
     """
 
     delta: Tensor
-    curvature: Tensor | None = None
+    residual_dot: Tensor | None = None
 
 
 @dataclass
@@ -293,32 +294,25 @@ class LinearSystem:
         return self.step(damping, exact).delta
 
     def step(self, damping: Tensor, exact: bool = False) -> Step:
-        """`solve`'s δ, and δᵀJᵀJδ where the solve is inexact.
+        """`solve`'s δ, and δᵀr where the solve is inexact.
 
         With `groups` the coupled part is solved by preconditioned conjugate gradients, to
-        `PCG_RTOL`; the residual it leaves gives δᵀJᵀJδ = δᵀ(b − r) − λ‖δ‖² (b = −g) for the
-        LM's predicted decrease. `exact` factors it whole instead.
+        `PCG_RTOL`, whose residual gives δᵀr (the chains are solved exactly: r = 0 there) for
+        the LM's predicted decrease. `exact` factors it whole instead.
         """
         bc, bf = self._split(-self.g)
         xc, xf = bc, bf
-        curvature = None
+        residual_dot = None
         if self.coupled is not None:
             if self.groups and not exact:
                 xc, rc = block_jacobi_pcg(self.coupled, bc, damping, self.groups, PCG_RTOL,
                                           PCG_MAX_ITERS)
-                S = xc.shape[0]
-                curvature = (xc * (bc - rc)).reshape(S, -1).sum(-1) \
-                    - damping * xc.reshape(S, -1).square().sum(-1)
+                residual_dot = (xc * rc).reshape(xc.shape[0], -1).sum(-1)
             else:
                 xc = self.coupled.solve(bc, damping)
         if self.chains is not None:
-            lam_f = damping.repeat_interleave(len(self.free_joints))
-            xf = self.chains.solve(bf, lam_f)
-            if curvature is not None:  # solved exactly (r = 0): δᵀb − λ‖δ‖² as well
-                per_chain = (xf * bf).reshape(xf.shape[0], -1).sum(-1) \
-                    - lam_f * xf.reshape(xf.shape[0], -1).square().sum(-1)
-                curvature = curvature + per_chain.reshape(curvature.shape[0], -1).sum(-1)
-        return Step(self._merge(xc, xf), curvature)
+            xf = self.chains.solve(bf, damping.repeat_interleave(len(self.free_joints)))
+        return Step(self._merge(xc, xf), residual_dot)
 
     def quadratic(self, x: Tensor) -> Tensor:
         """xᵀ(JᵀJ)x per sample, (S,)."""

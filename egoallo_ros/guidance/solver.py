@@ -31,8 +31,8 @@ from egoallo_ros.guidance.banded import BlockBanded
 from egoallo_ros.guidance.params import GuidanceParams
 from egoallo_ros.guidance.problem import Evaluation, GuidanceProblem, LinearSystem, Step
 
-#: (linear system, λ (S,)) -> its step (δ, and δᵀJᵀJδ where inexact); swap in a dense solver
-#: for references.
+#: (linear system, λ (S,)) -> its step (δ, and δᵀr where inexact); swap in a dense solver for
+#: references.
 LinearSolver = Callable[[LinearSystem, Tensor], Step]
 
 
@@ -156,14 +156,14 @@ def solve_lm_with(problem: LMProblem[SystemT], max_iters: int | None,
         delta = step.delta
         if callback is not None:
             callback(it, ev, system, delta)
-        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ; with (JᵀJ + λI)δ = −g solved
-        # exactly, δᵀJᵀJδ = −gᵀδ − λ‖δ‖², which saves a banded mat-vec per iteration.
+        # Linearized cost ‖r + Jδ‖² = ‖r‖² + 2 gᵀδ + δᵀJᵀJδ; with (JᵀJ + λI)δ = −g − ρ
+        # (ρ the solve's residual, 0 when exact), δᵀJᵀJδ = −gᵀδ − λ‖δ‖² − δᵀρ, which saves a
+        # banded mat-vec per iteration.
         S_ = delta.reshape(S, -1)
         g_delta = (system.g.reshape(S, -1) * S_).sum(-1)
-        if step.curvature is None:
-            predicted = cost + g_delta - lam * S_.square().sum(-1)
-        else:  # an inexact solve (conjugate gradients) says δᵀJᵀJδ itself
-            predicted = cost + 2.0 * g_delta + step.curvature
+        predicted = cost + g_delta - lam * S_.square().sum(-1)
+        if step.residual_dot is not None:  # an inexact solve (conjugate gradients)
+            predicted = predicted - step.residual_dot
         new_quats = problem.retract(quats, delta)
         ev_new = problem.evaluate(new_quats)
         new_cost = ev_new.cost
