@@ -634,6 +634,23 @@ class GuidanceProblem:
             S, T, K, 3, 3 * V)
         return (X - Y) * self._signs(targets, variables, rotation=False)
 
+    def _mapped_position_jacobian(self, ev: Evaluation, targets: list[int],
+                                  variables: list[int], A: Tensor) -> Tensor:
+        """d (A_k p_k) / d δ_j (S, T, K·m, 3V) for row maps A (S, T, K, m, 3) held fixed.
+
+        A_k·sign·[p_j − p_k]×R_j = sign·(A_k [p_j]×R_j − (A_k [p_k]×) R_j): one (K·m × 6)·(6 × 3V)
+        product per frame, without the (K, 3, 3V) position Jacobian in between.
+        """
+        S, T = ev.p.shape[:2]
+        K, m, V = len(targets), A.shape[-2], len(variables)
+        Rv = ev.R[:, :, variables]  # (S, T, V, 3, 3)
+        Rv_row = Rv.permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
+        X_row = (skew(ev.p[:, :, variables]) @ Rv).permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
+        B = A @ skew(ev.p[:, :, targets])  # (S, T, K, m, 3)
+        lhs = torch.cat((A, -B), dim=-1).reshape(S, T, K * m, 6)
+        out = (lhs @ torch.cat((X_row, Rv_row), dim=-2)).reshape(S, T, K, m, 3 * V)
+        return (out * self._signs(targets, variables, rotation=False)).reshape(S, T, K * m, -1)
+
     def _rotation_jacobian(self, ev: Evaluation, targets: list[int],
                            variables: list[int]) -> Tensor:
         """d ω_k (world axis) / d δ_j (S, T, K, 3, 3V): sign·R_j."""
@@ -766,16 +783,15 @@ class GuidanceProblem:
             for side, idx in enumerate(REPROJ_JOINTS):
                 w = P.hand_reproj_weight * self.mask_reproj[:, side]  # (T,)
                 vr, cr = self._dependencies(list(idx))
-                Jpos = self._position_jacobian(ev, list(idx), vr)  # (S, T, 16, 3, k)
                 pc = pc_all[:, :, side]
                 z = pc[..., 2].clamp_min(1e-6)
                 zero = torch.zeros_like(z)
                 Pi = torch.stack((1 / z, zero, -pc[..., 0] / (z * z),
                                   zero, 1 / z, -pc[..., 1] / (z * z)), dim=-1)
                 Pi = Pi.reshape(pc.shape[:-1] + (2, 3)) @ self.R_cam_world[:, None]
-                Jrep = w[:, None, None, None] * (Pi @ Jpos)  # (S, T, 16, 2, k)
-                rows.append((Jrep.reshape(S, T, -1, len(cr)),
-                             ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
+                Jrep = self._mapped_position_jacobian(  # (S, T, 16·2, k)
+                    ev, list(idx), vr, w[:, None, None, None] * Pi)
+                rows.append((Jrep, ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
         for Jm, r, cols in rows:
             G = _gram([Jm], r.reshape(S, T, -1))
             add_gram(Dk, G[..., :-1, :-1], cols)
