@@ -618,38 +618,28 @@ class GuidanceProblem:
                 len(targets), 1, len(variables), 3).reshape(len(targets), 1, -1)
         return self.layout.sign_cache[key]
 
-    def _position_jacobian(self, ev: Evaluation, targets: list[int],
-                           variables: list[int]) -> Tensor:
-        """d p_k / d δ_j (S, T, K, 3, 3V) for target joints k and variable joints j.
+    def _position_jacobian(self, ev: Evaluation, targets: list[int], variables: list[int],
+                           A: Tensor | None = None) -> Tensor:
+        """d (A_k p_k) / d δ_j (S, T, K, m, 3V) for target joints k and variable joints j.
 
-        Block (k, j) = sign·[p_j − p_k]×·R_j = sign·([p_j]× R_j − [p_k]× R_j); the second term
-        for all (k, j) is one (3K × 3)·(3 × 3V) product per frame.
+        A (S, T, K, m, 3): row maps held fixed (e.g. a projection's); None: the positions
+        themselves (m = 3). Block (k, j) = sign·A_k[p_j − p_k]×R_j = sign·(A_k[p_j]×R_j −
+        (A_k[p_k]×)R_j): one (K·m × 6)·(6 × 3V) product per frame, so a map costs nothing
+        beyond it (no (K, 3, 3V) Jacobian in between).
         """
         S, T = ev.p.shape[:2]
         K, V = len(targets), len(variables)
         Rv = ev.R[:, :, variables]  # (S, T, V, 3, 3)
         Rv_row = Rv.permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
-        X = (skew(ev.p[:, :, variables]) @ Rv).permute(0, 1, 3, 2, 4).reshape(S, T, 1, 3, 3 * V)
-        Y = (skew(ev.p[:, :, targets]).reshape(S, T, 3 * K, 3) @ Rv_row).reshape(
-            S, T, K, 3, 3 * V)
-        return (X - Y) * self._signs(targets, variables, rotation=False)
-
-    def _mapped_position_jacobian(self, ev: Evaluation, targets: list[int],
-                                  variables: list[int], A: Tensor) -> Tensor:
-        """d (A_k p_k) / d δ_j (S, T, K·m, 3V) for row maps A (S, T, K, m, 3) held fixed.
-
-        A_k·sign·[p_j − p_k]×R_j = sign·(A_k [p_j]×R_j − (A_k [p_k]×) R_j): one (K·m × 6)·(6 × 3V)
-        product per frame, without the (K, 3, 3V) position Jacobian in between.
-        """
-        S, T = ev.p.shape[:2]
-        K, m, V = len(targets), A.shape[-2], len(variables)
-        Rv = ev.R[:, :, variables]  # (S, T, V, 3, 3)
-        Rv_row = Rv.permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
         X_row = (skew(ev.p[:, :, variables]) @ Rv).permute(0, 1, 3, 2, 4).reshape(S, T, 3, 3 * V)
-        B = A @ skew(ev.p[:, :, targets])  # (S, T, K, m, 3)
-        lhs = torch.cat((A, -B), dim=-1).reshape(S, T, K * m, 6)
-        out = (lhs @ torch.cat((X_row, Rv_row), dim=-2)).reshape(S, T, K, m, 3 * V)
-        return (out * self._signs(targets, variables, rotation=False)).reshape(S, T, K * m, -1)
+        P = skew(ev.p[:, :, targets])  # (S, T, K, 3, 3)
+        if A is None:
+            lhs = torch.cat((torch.eye(3, dtype=P.dtype, device=P.device).expand_as(P), -P), -1)
+        else:
+            lhs = torch.cat((A, -(A @ P)), dim=-1)
+        m = lhs.shape[-2]
+        out = (lhs.reshape(S, T, K * m, 6) @ torch.cat((X_row, Rv_row), dim=-2))
+        return out.reshape(S, T, K, m, 3 * V) * self._signs(targets, variables, rotation=False)
 
     def _rotation_jacobian(self, ev: Evaluation, targets: list[int],
                            variables: list[int]) -> Tensor:
@@ -789,9 +779,10 @@ class GuidanceProblem:
                 Pi = torch.stack((1 / z, zero, -pc[..., 0] / (z * z),
                                   zero, 1 / z, -pc[..., 1] / (z * z)), dim=-1)
                 Pi = Pi.reshape(pc.shape[:-1] + (2, 3)) @ self.R_cam_world[:, None]
-                Jrep = self._mapped_position_jacobian(  # (S, T, 16·2, k)
+                Jrep = self._position_jacobian(  # (S, T, 16, 2, k)
                     ev, list(idx), vr, w[:, None, None, None] * Pi)
-                rows.append((Jrep, ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
+                rows.append((Jrep.reshape(S, T, -1, len(cr)),
+                             ev.terms["reproj"][:, :, side].reshape(S, T, -1), cr))
         for Jm, r, cols in rows:
             G = _gram([Jm], r.reshape(S, T, -1))
             add_gram(Dk, G[..., :-1, :-1], cols)
