@@ -48,11 +48,11 @@ def _score(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     denoiser = load_default_denoiser(args.checkpoint).eval()
-    variants = [LatencyVariant("low_latency", LOW_LATENCY)]
-    variants += [LatencyVariant(f"low_latency_skate{w:g}",
-                                replace(LOW_LATENCY, live_skate_weight=w))
+    preset = replace(LOW_LATENCY, seed=args.seed)
+    variants = [LatencyVariant("low_latency", preset)]
+    variants += [LatencyVariant(f"low_latency_skate{w:g}", replace(preset, live_skate_weight=w))
                  for w in args.live_skate_weights]
-    variants += [LatencyVariant(f"low_latency_seam{d:g}", replace(LOW_LATENCY, seam_decay=d))
+    variants += [LatencyVariant(f"low_latency_seam{d:g}", replace(preset, seam_decay=d))
                  for d in args.seam_decays]
     report = accuracy_on_val(denoiser, BodyModel.load(), args.data, tuple(variants),
                              length=args.length, max_windows=args.windows, seed=args.seed)
@@ -104,7 +104,8 @@ def main() -> int:
     p.add_argument("--checkpoint", default=None, help="checkpoint dir (default: shipped)")
     p.add_argument("--windows", type=int, default=32)
     p.add_argument("--length", type=int, default=128)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="the sampler seed, offline and streamed (0: the files scored so far)")
     p.add_argument("--live-skate-weights", type=float, nargs="*", default=[],
                    help="also the low-latency stream with these live skating weights")
     p.add_argument("--seam-decays", type=float, nargs="*", default=[],
