@@ -48,11 +48,11 @@ def _score(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     denoiser = load_default_denoiser(args.checkpoint).eval()
-    preset = replace(LOW_LATENCY, seed=args.seed)
-    variants = [LatencyVariant("low_latency", preset)]
-    variants += [LatencyVariant(f"low_latency_skate{w:g}", replace(preset, live_skate_weight=w))
+    variants = [LatencyVariant("low_latency", LOW_LATENCY)]
+    variants += [LatencyVariant(f"low_latency_skate{w:g}",
+                                replace(LOW_LATENCY, live_skate_weight=w))
                  for w in args.live_skate_weights]
-    variants += [LatencyVariant(f"low_latency_seam{d:g}", replace(preset, seam_decay=d))
+    variants += [LatencyVariant(f"low_latency_seam{d:g}", replace(LOW_LATENCY, seam_decay=d))
                  for d in args.seam_decays]
     report = accuracy_on_val(denoiser, BodyModel.load(), args.data, tuple(variants),
                              length=args.length, max_windows=args.windows, seed=args.seed)

@@ -42,7 +42,7 @@ in one run (so the ratios hold on a loaded machine):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from pathlib import Path
 import time
@@ -173,6 +173,8 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
     Beside the streamed settings: the offline 30-step sampler without guidance (the accuracy
     reference) and with the reference's post guidance (the foot-skate reference). Slices of
     `length` + 1 poses from `evaluate.deterministic_slices`, at floor 0 as evaluation does.
+    `seed`: the sampler seed of every setting, offline and streamed (it replaces each
+    variant's own).
     """
     from egoallo_ros.diffusion.sampler import sample, SamplerConfig
     from egoallo_ros.guidance.optimizer import make_guidance
@@ -202,8 +204,8 @@ def accuracy_on_val(denoiser: Denoiser, body_model: BodyModel, data_path: str | 
             with torch.inference_mode():
                 preds[name] = pose_bodies(body_model, state, Ts[1:]).joints_world()[0].numpy()
         for v in variants:
-            preds[v.name] = streamed_joints(StreamingEstimator(denoiser, body_model, v.stream),
-                                            traj)
+            preds[v.name] = streamed_joints(
+                StreamingEstimator(denoiser, body_model, replace(v.stream, seed=seed)), traj)
         for name, pred in preds.items():
             row[name] = {"mpjpe_mm": mpjpe_mm(pred, gt), "foot_skate": foot_skate(pred),
                          "acceleration_mm": acceleration_mm(pred), **part_mpjpe_mm(pred, gt)}
