@@ -46,10 +46,6 @@ class DenseSystem:
         x = torch.cholesky_solve(-self.g.reshape(self.g.shape[0], N, 1), L)
         return x.reshape(self.g.shape)
 
-    def quadratic(self, x: Tensor) -> Tensor:
-        v = x.reshape(x.shape[0], -1, 1)
-        return (v.transpose(-1, -2) @ self.H @ v)[:, 0, 0]
-
 
 def autograd_system(problem: GuidanceProblem, quats: Tensor) -> DenseSystem:
     """Dense JᵀJ and Jᵀr at `quats` with J = ∂r(q ⊗ exp(δ))/∂δ at δ = 0 by forward-mode AD."""
