@@ -434,6 +434,7 @@ def test_1khz_head_gives_30hz_joint_states_and_drops_bad_input(graph: Graph,
     assert pose.drop_counts["wrong_frame"] == 1
     assert pose.resets == 0 and est.counts["resets"] == 0
     assert (pose.loss.gaps, est.counts["input_gaps"]) == (0, 0)  # reliable: nothing lost
+    assert pose.received == len(stamps) + 5  # every pose taken, in batches (input_batch_s)
     wait_for(lambda: any(d.get("dropped") == "5" for d in diag_values(diags, "pose input")),
              5, "the drop counts on /diagnostics")
     d = [d for d in diag_values(diags, "pose input") if d.get("dropped") == "5"][-1]

@@ -32,6 +32,12 @@ counted from the stamps the continuity gate accepts (`GapCounter`): a step longe
 median of the recent steps and no longer than `max_gap_s` is a gap of `round(step / median) − 1`
 missing poses (`input_gaps`, `input_missing` on /diagnostics); longer breaks restart the stream.
 
+Input is taken in batches (`input_batch_s`): after a pose, the node waits that long and then
+takes every pose queued behind it at once. rclpy's executor costs about 0.2 ms per wake-up, so
+a 1 kHz stream taken one pose at a time kept a fifth of a core busy on this project's 2-core
+machines before the node did anything with it; batches of ~3 poses cost a little over half
+that, and a few milliseconds are nothing against the 33 ms output period.
+
 Output: `egoallo/cpf_pose` (geometry_msgs/PoseStamped in `world_frame`, reliable, depth 900).
 """
 
@@ -39,6 +45,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import threading
+import time
 from typing import Callable, Unpack
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -158,6 +165,11 @@ class PoseNode(Node):
             self, "input_queue_depth", 1000,
             "Input queue depth (1 kHz input: 1 s of poses, to ride out diffusion windows).",
             int_range=(1, 100000))
+        self.input_batch_s: float = declare(
+            self, "input_batch_s", 0.003,
+            "After a pose, wait this long and take every pose queued by then at once (0: one "
+            "per executor wake-up, which costs ~0.2 ms each at 1 kHz).",
+            float_range=(0.0, 0.02))
         self.input_reliability: str = declare(
             self, "input_reliability", "best_effort",
             "Input QoS reliability: best_effort matches every publisher (a lost pose is "
@@ -229,9 +241,9 @@ class PoseNode(Node):
         input_qos = best_effort_qos(self.input_queue_depth)
         if self.input_reliability == "reliable":
             input_qos.reliability = ReliabilityPolicy.RELIABLE
-        self.create_subscription(INPUT_TYPES[self.input_type], self.input_topic, self._on_input,
-                                 input_qos,
-                                 callback_group=self._group)
+        self._input = self.create_subscription(
+            INPUT_TYPES[self.input_type], self.input_topic, self._on_input_batch, input_qos,
+            callback_group=self._group)
         if self.cpf_source == "tf_static":
             if TFMessage is None:
                 reject(self, "cpf_source", "tf_static", "needs tf2_msgs, which is not importable "
@@ -285,6 +297,17 @@ class PoseNode(Node):
     def _drop(self, reason: str) -> None:
         self.drop_counts[reason] += 1
         self.get_logger().warn(f"dropping input pose: {reason}", throttle_duration_sec=2.0)
+
+    def _on_input_batch(self, msg: PoseStamped | TransformStamped | Odometry) -> None:
+        """Take `msg`, then after `input_batch_s` every pose queued behind it (the module)."""
+        self._on_input(msg)
+        if self.input_batch_s <= 0.0:
+            return
+        time.sleep(self.input_batch_s)
+        sub = self._input
+        with sub.handle:
+            while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                self._on_input(taken[0])
 
     def _on_input(self, msg: PoseStamped | TransformStamped | Odometry) -> None:
         """Validate one pose; feed the resampler; publish the grid samples it yields."""
