@@ -14,7 +14,7 @@
 
 """The pose node in a process of its own, started and ended by `egoallo_bringup` (and the soak).
 
-Why: the pose node takes the device's 1 kHz stream, about 0.4 of a core in rclpy's executor.
+Why: the pose node takes the device's 1 kHz stream, 0.2–0.4 of a core in rclpy's executor.
 In the estimator's interpreter it held the GIL that the estimator's many small torch calls
 wait for (README, Performance, "Over DDS"). A child process (multiprocessing's spawn context:
 a fresh interpreter, no forked rclpy or DDS state) has an interpreter of its own; the nodes
