@@ -452,7 +452,8 @@ class StreamConfig:
 #: mocap 0.73); step 36,993: 70.2 mm, 0.28 (offline 35.2, 0.33); on 24 slices with step
 #: 36,993, weight 30 (now): 60.0 mm, 0.59 against weight 100's 66.5, 0.22 (unguided 59.6,
 #: 1.89; mocap 0.81); on 48 slices with step 42,121: 52.3 mm, 0.53 (offline + post
-#: guidance: 33.4 mm, 0.37); with step 45,721 (now): 49.7 mm, 0.52 (34.0, 0.38) (README).
+#: guidance: 33.4 mm, 0.37); step 45,721: 49.7 mm, 0.52 (34.0, 0.38); the soup
+#: `checkpoints_47996` (now): 48.0 mm, 0.52 (33.3, 0.36) (README).
 LOW_LATENCY = StreamConfig(window=64, hop=2, lookahead=2, first_window=32, steps=10,
                            warm_steps=1, t_restart=1000, seam_decay=0.7, sample_every=2,
                            guidance="live", guidance_iters=1)
