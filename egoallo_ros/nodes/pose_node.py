@@ -299,14 +299,21 @@ class PoseNode(Node):
         self.get_logger().warn(f"dropping input pose: {reason}", throttle_duration_sec=2.0)
 
     def _on_input_batch(self, msg: PoseStamped | TransformStamped | Odometry) -> None:
-        """Take `msg`, then after `input_batch_s` every pose queued behind it (the module)."""
+        """Take `msg`, then after `input_batch_s` every pose queued behind it (the module).
+
+        At most a queue's depth per batch: a publisher faster than the node cannot keep it
+        here and starve its timer and `/tf_static`.
+        """
         self._on_input(msg)
         if self.input_batch_s <= 0.0:
             return
         time.sleep(self.input_batch_s)
         sub = self._input
         with sub.handle:
-            while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+            for _ in range(self.input_queue_depth):
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    return
                 self._on_input(taken[0])
 
     def _on_input(self, msg: PoseStamped | TransformStamped | Odometry) -> None:
